@@ -1,0 +1,12 @@
+"""jaxdrn: identify the dynamics of an industrial robot with Digital Recurrent Networks.
+
+This module only re-exports; each concept lives in one private module.
+"""
+
+__version__ = "0.1.0"
+
+# --- plant: arm, motors, uncertainty, simulation, experiments (issue 2) ---
+
+# --- model and derivatives: DRN, RTRL, BPTT (issue 3) ---
+
+# --- training, ensembles, metrics, persistence (issue 3) ---

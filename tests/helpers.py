@@ -1,0 +1,27 @@
+"""Small helpers shared by the tests."""
+
+import equinox as eqx
+import jax
+import numpy as np
+
+
+def tree_allclose(x, y, *, rtol=1e-7, atol=1e-9) -> bool:
+    """True when two PyTrees have the same structure and allclose leaves."""
+    return bool(eqx.tree_equal(x, y, typematch=False, rtol=rtol, atol=atol))
+
+
+def central_difference(f, x, eps=1e-6):
+    """Central finite-difference gradient of a scalar function of a flat float64 array."""
+    x = np.asarray(x, dtype=np.float64)
+    g = np.zeros_like(x)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[i] = eps
+        g.flat[i] = (float(f(x + e)) - float(f(x - e))) / (2 * eps)
+    return g
+
+
+def flat(tree):
+    """Concatenate the inexact-array leaves of a PyTree into one flat NumPy array."""
+    leaves = jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_inexact_array))
+    return np.concatenate([np.ravel(np.asarray(leaf)) for leaf in leaves])
