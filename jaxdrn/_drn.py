@@ -1,0 +1,360 @@
+"""The Digital Recurrent Network of the paper's Fig. 1, eqs. (9)-(11), generalised.
+
+Generalised to delay sets and MIMO. Layout of the weights (the paper's case is
+`input_delays=(0, 1)`, `feedback_delays=(1, 2)`, one input and one output): column `k * n_in + i`
+of `w1` multiplies input `i` delayed by `input_delays[k]`; column `k * n_out + o` of `w3`
+multiplies output `o` delayed by `feedback_delays[k]`. So for the paper `w1[j] = (omega1_1j,
+omega1_2j)` multiplies `[p(t), p(t-1)]` and `w3[j] = (omega3_1j, omega3_2j)` multiplies
+`[c(t-1), c(t-2)]`. With one output `w2` is (m,) and `b2` a scalar; with several, (n_out, m) and
+(n_out,).
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from ._validate import check_choice, check_finite, check_positive_int, is_concrete
+
+Scaling = tuple[tuple[float, ...], tuple[float, ...]]
+
+
+def _as_delays(name: str, delays, minimum: int) -> tuple[int, ...]:
+    try:
+        out = tuple(int(d) for d in delays)
+    except TypeError:
+        raise TypeError(f"`{name}` must be a sequence of integers; got {delays!r}.") from None
+    if not out or any(d < minimum for d in out) or len(set(out)) != len(out):
+        raise ValueError(
+            f"`{name}` must be a non-empty set of distinct integers >= {minimum}; got {delays!r}."
+        )
+    return tuple(sorted(out))
+
+
+def _as_scaling(name: str, scaling, n: int) -> Scaling | None:
+    if scaling is None:
+        return None
+    offset, scale = (np.broadcast_to(np.asarray(s, dtype=np.float64), (n,)) for s in scaling)
+    check_finite(f"{name}[0]", offset)
+    if np.any(scale <= 0) or not np.all(np.isfinite(scale)):
+        raise ValueError(f"`{name}[1]` (the scale) must be finite and positive; got {scale}.")
+    return tuple(float(v) for v in offset), tuple(float(v) for v in scale)
+
+
+class DRN(eqx.Module):
+    """A Digital Recurrent Network: tanh hidden layer fed by delayed inputs and fed-back outputs.
+
+    `__call__` handles one (unbatched) sequence; `vmap` for batches of networks or sequences.
+    """
+
+    w1: Float[Array, "m di"]
+    w3: Float[Array, "m df"]
+    b1: Float[Array, " m"]
+    w2: Float[Array, "*o m"]
+    b2: Float[Array, "*o"]
+    hidden: int = eqx.field(static=True)
+    n_in: int = eqx.field(static=True)
+    n_out: int = eqx.field(static=True)
+    input_delays: tuple[int, ...] = eqx.field(static=True)
+    feedback_delays: tuple[int, ...] = eqx.field(static=True)
+    input_scaling: Scaling | None = eqx.field(static=True)
+    output_scaling: Scaling | None = eqx.field(static=True)
+
+    def __init__(
+        self,
+        hidden: int = 10,
+        *,
+        key: PRNGKeyArray,
+        n_in: int = 1,
+        n_out: int = 1,
+        input_delays=(0, 1),
+        feedback_delays=(1, 2),
+        input_scaling=None,
+        output_scaling=None,
+        dtype=None,
+    ):
+        """Build a DRN with weights drawn uniformly in +-1/sqrt(fan-in) (as `eqx.nn.Linear`).
+
+        **Arguments:**
+        - `hidden`: number m of tanh hidden neurons.
+        - `key`: PRNG key for the initial weights.
+        - `n_in`, `n_out`: number of input and output channels (one MIMO DRN for both joints: 2, 2).
+        - `input_delays`: delays d >= 0 of the inputs p(t - d) fed to the hidden layer (paper: (0,
+          1)).
+        - `feedback_delays`: delays d >= 1 of the fed-back outputs c(t - d) (paper: (1, 2)).
+        - `input_scaling`, `output_scaling`: optional `(offset, scale)` per channel, not trained:
+          the
+          network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
+        - `dtype`: floating dtype of the weights (default: JAX's default float).
+
+        **Returns:** the network.
+        """
+        self.hidden = check_positive_int("hidden", hidden)
+        self.n_in = check_positive_int("n_in", n_in)
+        self.n_out = check_positive_int("n_out", n_out)
+        self.input_delays = _as_delays("input_delays", input_delays, 0)
+        self.feedback_delays = _as_delays("feedback_delays", feedback_delays, 1)
+        self.input_scaling = _as_scaling("input_scaling", input_scaling, self.n_in)
+        self.output_scaling = _as_scaling("output_scaling", output_scaling, self.n_out)
+        dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+        m, di, df = (
+            self.hidden,
+            self.n_in * len(self.input_delays),
+            self.n_out * len(self.feedback_delays),
+        )
+        k1, k3, kb1, k2, kb2 = jax.random.split(key, 5)
+        lim1 = 1.0 / math.sqrt(di + df)
+        lim2 = 1.0 / math.sqrt(m)
+        out_shape = () if self.n_out == 1 else (self.n_out,)
+        uni = lambda k, shape, lim: jax.random.uniform(k, shape, dtype, -lim, lim)
+        self.w1 = uni(k1, (m, di), lim1)
+        self.w3 = uni(k3, (m, df), lim1)
+        self.b1 = uni(kb1, (m,), lim1)
+        self.w2 = uni(k2, out_shape + (m,), lim2)
+        self.b2 = uni(kb2, out_shape, lim2)
+
+    def __check_init__(self):
+        if is_concrete((self.w1, self.w3)) and self.w1.ndim == 2:
+            di, df = self.n_in * len(self.input_delays), self.n_out * len(self.feedback_delays)
+            if self.w1.shape != (self.hidden, di) or self.w3.shape != (self.hidden, df):
+                raise ValueError("DRN weights do not match hidden/n_in/n_out/delays.")
+
+    # ----------------------------------------------------------------------------------------------
+    @property
+    def n_params(self) -> int:
+        """Number of trainable weights and biases (the length of the vector x of eq. 12)."""
+        return sum(int(np.prod(a.shape)) for a in (self.w1, self.w3, self.b1, self.w2, self.b2))
+
+    @property
+    def max_input_delay(self) -> int:
+        """Largest input delay (rows of `u_init`)."""
+        return max(self.input_delays)
+
+    @property
+    def max_feedback_delay(self) -> int:
+        """Largest feedback delay (rows of `y_init`)."""
+        return max(self.feedback_delays)
+
+    def _scale_in(self, u):
+        if self.input_scaling is None:
+            return u
+        off, sc = (jnp.asarray(s, u.dtype) for s in self.input_scaling)
+        return (u - off) / sc
+
+    def _scale_out(self, c):
+        if self.output_scaling is None:
+            return c
+        off, sc = (jnp.asarray(s, c.dtype) for s in self.output_scaling)
+        return off + sc * c
+
+    def _unscale_out(self, y):
+        if self.output_scaling is None:
+            return y
+        off, sc = (jnp.asarray(s, y.dtype) for s in self.output_scaling)
+        return (y - off) / sc
+
+    def _w2(self):
+        return self.w2.reshape(self.n_out, self.hidden)
+
+    def _b2(self):
+        return self.b2.reshape(self.n_out)
+
+    def _prepare(self, u, u_init):
+        """Normalised inputs (Q, n_in) and the delayed-input regressor z_in(t) for every t (Q,
+        di)."""
+        u = _as_signal("u", u, self.n_in)
+        u = self._scale_in(u.astype(self.w1.dtype))
+        hist = self.max_input_delay
+        if u_init is None:
+            pre = jnp.zeros((hist, self.n_in), u.dtype)
+        else:
+            pre = self._scale_in(_as_init("u_init", u_init, hist, self.n_in).astype(u.dtype))
+        # padded[hist + t] = p(t); u_init[k - 1] = p(-k), so reverse it in front.
+        padded = jnp.concatenate([pre[::-1], u], axis=0)
+        q = u.shape[0]
+        cols = [jax.lax.dynamic_slice_in_dim(padded, hist - d, q, 0) for d in self.input_delays]
+        return jnp.concatenate(cols, axis=1)
+
+    def _c_init(self, y_init, dtype):
+        hist = self.max_feedback_delay
+        if y_init is None:
+            return jnp.zeros((hist, self.n_out), dtype)
+        return self._unscale_out(_as_init("y_init", y_init, hist, self.n_out).astype(dtype))
+
+    def _fb(self, chist):
+        """The fed-back regressor z_fb(t) = [c(t - d) for d in feedback_delays] from the history
+        buffer."""
+        return chist[jnp.asarray(self.feedback_delays) - 1].reshape(-1)
+
+    def cell(self, z_in, z_fb):
+        """One step of eqs. (9)-(11) in normalised units: c(t) from z_in(t) and z_fb(t).
+
+        **Arguments:**
+        - `z_in`: delayed inputs, shape (n_in * len(input_delays),).
+        - `z_fb`: delayed outputs, shape (n_out * len(feedback_delays),).
+
+        **Returns:** c(t), shape (n_out,).
+        """
+        n = self.w1 @ z_in + self.w3 @ z_fb + self.b1  # eq. (11)
+        return self._w2() @ jnp.tanh(n) + self._b2()  # eqs. (10), (9)
+
+    def __call__(
+        self,
+        u: Float[Array, "Q ..."],
+        *,
+        u_init=None,
+        y_init=None,
+        y: Float[Array, "Q ..."] | None = None,
+        mode: str = "parallel",
+    ) -> Float[Array, "Q ..."]:
+        """Run the network over an input sequence.
+
+        **Arguments:**
+        - `u`: inputs, (Q,) or (Q, 1) for one input, (Q, n_in) otherwise.
+        - `u_init`: inputs before t = 0, shape (max input delay, n_in) with `u_init[k-1] = p(-k)`;
+          default zeros.
+        - `y_init`: outputs before t = 0, shape (max feedback delay, n_out) with `y_init[k-1] =
+          c(-k)`;
+          default zeros (the paper's p(-1) = c(-1) = c(-2) = 0).
+        - `y`: measured outputs; required for `mode="series-parallel"`.
+        - `mode`: `"parallel"` (closed loop: the network's own outputs are fed back, a free-run
+          simulation) or `"series-parallel"` (teacher forcing: measured outputs are fed back, giving
+          one-step-ahead predictions).
+
+        **Returns:** outputs c(t), (Q,) for one output, (Q, n_out) otherwise.
+        """
+        check_choice("mode", mode, ("parallel", "series-parallel"))
+        z_in = self._prepare(u, u_init)
+        dtype = z_in.dtype
+        c0 = self._c_init(y_init, dtype)
+        if mode == "series-parallel":
+            if y is None:
+                raise ValueError("`y` (measured outputs) is required for mode='series-parallel'.")
+            yn = self._unscale_out(_as_signal("y", y, self.n_out).astype(dtype))
+            if yn.shape[0] != z_in.shape[0]:
+                raise ValueError(f"`y` has {yn.shape[0]} samples but `u` has {z_in.shape[0]}.")
+            hist = self.max_feedback_delay
+            padded = jnp.concatenate([c0[::-1], yn], axis=0)
+            q = yn.shape[0]
+            cols = [
+                jax.lax.dynamic_slice_in_dim(padded, hist - d, q, 0) for d in self.feedback_delays
+            ]
+            c = jax.vmap(self.cell)(z_in, jnp.concatenate(cols, axis=1))
+        else:
+            c = self.rollout(z_in, c0)
+        c = self._scale_out(c)
+        return c[:, 0] if self.n_out == 1 else c
+
+    def rollout(self, z_in, c0):
+        """Closed-loop rollout in normalised units from prepared regressors.
+
+        **Arguments:**
+        - `z_in`: delayed-input regressors, (Q, n_in * len(input_delays)).
+        - `c0`: normalised output history, (max feedback delay, n_out), row k-1 = c(-k).
+
+        **Returns:** normalised outputs, (Q, n_out).
+        """
+        # The input part of eq. (11) does not depend on the recurrence: one matmul for all t, so the
+        # scan carries only the output history and does m * (df + n_out) work per step.
+        a = z_in @ self.w1.T + self.b1
+        w3, w2, b2 = self.w3, self._w2(), self._b2()
+        idx = jnp.asarray(self.feedback_delays) - 1
+
+        def step(chist, a_t):
+            c = w2 @ jnp.tanh(a_t + w3 @ chist[idx].reshape(-1)) + b2
+            return jnp.concatenate([c[None], chist[:-1]], axis=0), c
+
+        _, c = jax.lax.scan(step, c0, a)
+        return c
+
+
+def _as_signal(name: str, x, n: int):
+    """A (Q, n) array from (Q,) / (Q, n) input, with a named error otherwise."""
+    x = jnp.asarray(x)
+    if x.ndim == 1 and n == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[1] != n:
+        want = "(Q,) or (Q, 1)" if n == 1 else f"(Q, {n})"
+        raise ValueError(f"`{name}` must have shape {want}; got shape {tuple(x.shape)}.")
+    if x.shape[0] == 0:
+        raise ValueError(f"`{name}` is empty; it needs at least one sample.")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.zeros(()).dtype)
+    check_finite(name, x)
+    return x
+
+
+def _as_init(name: str, x, rows: int, n: int):
+    x = jnp.asarray(x)
+    if x.ndim == 1 and n == 1:
+        x = x[:, None]
+    if x.shape != (rows, n):
+        raise ValueError(f"`{name}` must have shape ({rows}, {n}); got shape {tuple(x.shape)}.")
+    check_finite(name, x)
+    return x
+
+
+_TABLES = {
+    # columns: w1_1j, w1_2j, w3_1j, w3_2j, b1_j, w2_j (Tables 1 and 2, as printed)
+    1: (
+        [
+            [0.6756, -0.6968, 1.2764, -1.3655, 8.3455, -0.0014],
+            [0.0009, -0.0027, 0.8931, 1.004, 1.7489, 0.0002],
+            [0.0002, 0.0002, 0.3327, -0.1527, 0.6613, 4.3376],
+            [0.0005, 0.0005, 0.717, -0.3619, 1.9828, 0.3877],
+            [0.8378, -0.2689, -2.5506, -4.1931, 2.847, 0.0012],
+            [-0.0002, -0.0001, -0.4816, 0.1228, 0.0136, 2.7535],
+            [-0.4032, 0.4195, 1.508, -1.7804, -3.0111, 0.0012],
+            [-0.5782, 0.5798, 0.5896, -0.1379, 1.3202, -0.0012],
+            [-0.0002, -0.0002, -0.3527, 0.1644, 0.885, 4.4162],
+            [-0.0002, -0.0001, -0.4971, 0.1476, 0.0085, -2.9235],
+        ],
+        0.2658,
+    ),
+    2: (
+        [
+            [0.7326, 0.7812, 1.3481, 1.8925, 5.0934, 0.065],
+            [0.1679, -0.3247, 1.2673, -1.3108, 3.2674, -0.0563],
+            [-0.2952, -0.0341, 0.2814, -0.0057, 0.0347, 2.765],
+            [0.1275, -0.3714, 1.9159, 0.7096, 3.1207, 0.5184],
+            [0.6284, 0.1983, -1.8367, -2.3967, 2.0986, 0.0738],
+            [0.0065, -0.0034, -1.3827, 3.2903, -0.9834, 4.9152],
+            [-0.6245, 0.8713, 0.3861, -1.9314, 2.9671, 0.0367],
+            [-0.9478, 0.2597, -0.2967, -3.1098, -1.4967, 0.06206],
+            [-0.0001, -0.0352, 1.3094, 0.3769, 0.9977, -3.496],
+            [-0.0782, -0.0017, 2.2001, 0.2394, 0.0192, 1.5031],
+        ],
+        0.4903,
+    ),
+}
+
+
+def paper_drn(which: int, *, dtype=None) -> DRN:
+    """The paper's trained networks, Tables 1 and 2, exactly as printed (no scaling).
+
+    **Arguments:**
+    - `which`: 1 for DRN 1 (Table 1, b2 = 0.2658) or 2 for DRN 2 (Table 2, b2 = 0.4903).
+    - `dtype`: floating dtype of the weights (default: JAX's default float).
+
+    **Returns:** a SISO `DRN` with m = 10, input delays (0, 1) and feedback delays (1, 2).
+    """
+    if which not in _TABLES:
+        raise ValueError(f"`which` must be 1 or 2 (Table 1 or 2); got {which!r}.")
+    rows, b2 = _TABLES[which]
+    t = np.asarray(rows, dtype=np.float64)
+    model = DRN(10, key=jax.random.PRNGKey(0), dtype=dtype)
+    dt = model.w1.dtype
+    return eqx.tree_at(
+        lambda d: (d.w1, d.w3, d.b1, d.w2, d.b2),
+        model,
+        (
+            jnp.asarray(t[:, 0:2], dt),
+            jnp.asarray(t[:, 2:4], dt),
+            jnp.asarray(t[:, 4], dt),
+            jnp.asarray(t[:, 5], dt),
+            jnp.asarray(b2, dt),
+        ),
+    )

@@ -1,0 +1,147 @@
+"""Training data in the network's normalised units, and the performance index F of eq. (12).
+
+A `SeqData` holds one sequence (or, with a leading axis, several padded to a common length): the
+delayed-input regressors, the initial output history, the normalised targets and per-sample
+weights. The weights carry the output scaling (F is measured in physical units:
+e = scale * (y_n - c_n)) and the padding mask (padded samples weigh 0; padding at the end never
+changes earlier outputs of a causal rollout).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._drn import DRN, _as_signal
+from ._validate import check_finite
+
+
+class SeqData(NamedTuple):
+    """One sequence prepared for a given DRN configuration (all fields in the network's dtype)."""
+
+    z_in: Float[Array, "Q di"]
+    c0: Float[Array, "h n_out"]
+    yn: Float[Array, "Q n_out"]
+    w: Float[Array, "Q n_out"]
+
+
+def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
+    """Validate one input/target pair and bring it to the network's normalised units.
+
+    **Arguments:**
+    - `model`: the DRN whose configuration (delays, scaling, dtype) the data is prepared for.
+    - `u`, `y`: inputs (Q,)/(Q, n_in) and targets (Q,)/(Q, n_out).
+    - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
+    - `name`: suffix for error messages (e.g. "[2]" for the third experiment).
+
+    **Returns:** a `SeqData`.
+    """
+    u_arr = _as_signal(f"u{name}", u, model.n_in)
+    y_arr = _as_signal(f"y{name}", y, model.n_out)
+    if u_arr.shape[0] != y_arr.shape[0]:
+        raise ValueError(
+            f"`u{name}` has {u_arr.shape[0]} samples but `y{name}` has {y_arr.shape[0]}; "
+            "they must have the same length."
+        )
+    dtype = model.w1.dtype
+    z_in = model._prepare(u_arr, u_init)
+    c0 = model._c_init(y_init, dtype)
+    yn = model._unscale_out(y_arr.astype(dtype))
+    sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
+    w = jnp.ones_like(yn) * jnp.asarray(sc, dtype) ** 2
+    return SeqData(z_in, c0, yn, w)
+
+
+def stack(seqs: list[SeqData]) -> SeqData:
+    """Pad sequences at the end (weight 0) to a common length and stack them on a leading axis.
+
+    **Arguments:**
+    - `seqs`: prepared sequences of one configuration.
+
+    **Returns:** a `SeqData` whose fields have a leading experiment axis.
+    """
+    q = max(s.z_in.shape[0] for s in seqs)
+
+    def pad(a):
+        return jnp.pad(a, [(0, q - a.shape[0])] + [(0, 0)] * (a.ndim - 1))
+
+    return SeqData(
+        jnp.stack([pad(s.z_in) for s in seqs]),
+        jnp.stack([s.c0 for s in seqs]),
+        jnp.stack([pad(s.yn) for s in seqs]),
+        jnp.stack([pad(s.w) for s in seqs]),
+    )
+
+
+def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
+    """F of eq. (12) for a closed-loop rollout: sum of weighted squared errors over one sequence.
+
+    **Arguments:**
+    - `model`: the DRN.
+    - `data`: one prepared sequence (no leading axis).
+
+    **Returns:** the scalar F.
+    """
+    c = model.rollout(data.z_in, data.c0)
+    return jnp.sum(data.w * (data.yn - c) ** 2)
+
+
+def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
+    """Prepare one sequence or several and stack them on a leading experiment axis.
+
+    The convention used throughout jaxdrn: an array `u` is one experiment; a list or tuple of arrays
+    is several experiments (e.g. payload variants), then `y` must be a list/tuple of the same
+    length and
+    each pair (u[i], y[i]) is rolled out from its own initial conditions. Lengths may differ.
+
+    **Arguments:**
+    - `model`: the DRN.
+    - `u`, `y`: one array each, or equally long lists/tuples of arrays.
+    - `u_init`, `y_init`: initial histories (one experiment only; default zeros).
+    - `name`: prefix for error messages (e.g. "validation" gives "validation u[0]").
+
+    **Returns:** a `SeqData` with a leading experiment axis.
+    """
+    pre = f"{name} " if name else ""
+    if isinstance(u, (list, tuple)) != isinstance(y, (list, tuple)):
+        raise TypeError(
+            f"{pre}`u` and `y` must both be arrays (one experiment) or both lists/tuples of arrays "
+            f"(several experiments); got {type(u).__name__} and {type(y).__name__}."
+        )
+    if isinstance(u, (list, tuple)):
+        if len(u) == 0:
+            raise ValueError(f"{pre}`u` is an empty list; give at least one experiment.")
+        if len(u) != len(y):
+            raise ValueError(f"{pre}`u` has {len(u)} experiments but `y` has {len(y)}.")
+        if u_init is not None or y_init is not None:
+            raise ValueError("`u_init`/`y_init` are supported for a single experiment only.")
+        return stack(
+            [prepare(model, a, b, name=f"[{i}]") for i, (a, b) in enumerate(zip(u, y, strict=True))]
+        )
+    return stack([prepare(model, u, y, u_init=u_init, y_init=y_init)])
+
+
+def check_data(u, y=None, *, name: str = "") -> None:
+    """Eagerly locate non-finite values in one sequence or a list of them (skipped for tracers).
+
+    Called at the public API boundary, before anything is jitted, so that a NaN in measured data is
+    reported as e.g. "u[17, 0] is NaN" rather than surfacing as a NaN loss.
+
+    **Arguments:**
+    - `u`, `y`: arrays or lists/tuples of arrays (`y` may be None).
+    - `name`: prefix for the messages (e.g. "validation").
+
+    **Returns:** None; raises ValueError naming the first non-finite entry.
+    """
+    pre = f"{name} " if name else ""
+    for label, x in (("u", u), ("y", y)):
+        if x is None:
+            continue
+        if isinstance(x, (list, tuple)):
+            for i, a in enumerate(x):
+                check_finite(f"{pre}{label}[{i}]", jnp.asarray(a))
+        else:
+            a = jnp.asarray(x)
+            check_finite(f"{pre}{label}", a[:, None] if a.ndim == 1 else a)

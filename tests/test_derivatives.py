@@ -1,0 +1,117 @@
+"""RTRL (eqs. 13-14) vs BPTT vs central finite differences; the dynamic Jacobian vs jax.jacrev."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference, flat, tree_allclose
+from jax.flatten_util import ravel_pytree
+
+from jaxdrn import DRN, jacobian, loss_and_grad
+
+CONFIGS = [
+    dict(),
+    dict(n_in=2, n_out=2),
+    dict(n_in=2, n_out=3, input_delays=(0, 2), feedback_delays=(1, 3, 4)),
+    dict(input_scaling=(0.2, 1.5), output_scaling=(0.1, 3.0)),
+]
+
+
+def _problem(cfg, seed, q=30):
+    keys = jax.random.split(jax.random.PRNGKey(seed), 3)
+    model = DRN(5, key=keys[0], **cfg)
+    u = jax.random.normal(keys[1], (q, model.n_in))
+    y = jax.random.normal(keys[2], (q, model.n_out))
+    return model, u, y
+
+
+@pytest.mark.parametrize("cfg", CONFIGS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rtrl_bptt_finite_differences(cfg, seed):
+    model, u, y = _problem(cfg, seed)
+    results = {m: loss_and_grad(model, u, y, method=m) for m in ("rtrl", "jvp", "bptt")}
+    f_ref, g_ref = results["bptt"]
+    for f, g in results.values():
+        assert abs(float(f) - float(f_ref)) < 1e-10
+        assert tree_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
+    assert isinstance(g_ref, DRN) and g_ref.w1.shape == model.w1.shape
+    x, unravel = ravel_pytree(model)
+    fd = central_difference(lambda xx: loss_and_grad(unravel(jnp.asarray(xx)), u, y)[0], x)
+    np.testing.assert_allclose(flat(results["rtrl"][1]), fd, rtol=1e-6, atol=1e-6)
+
+
+def test_several_experiments_sum():
+    model, u, y = _problem({}, 3)
+    u2, y2 = u[:17] * 0.5, y[:17]
+    f, g = loss_and_grad(model, [u, u2], [y, y2], method="rtrl")
+    fa, ga = loss_and_grad(model, u, y)
+    fb, gb = loss_and_grad(model, u2, y2)
+    assert np.isclose(f, fa + fb, rtol=1e-12)
+    assert tree_allclose(g, jax.tree_util.tree_map(jnp.add, ga, gb))
+    fbp, gbp = loss_and_grad(model, [u, u2], [y, y2], method="bptt")
+    assert tree_allclose(g, gbp, rtol=1e-10)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3])
+def test_jacobian_vs_jacrev(cfg):
+    model, u, _ = _problem(cfg, 5, q=20)
+    x, unravel = ravel_pytree(model)
+    ref = jax.jacrev(lambda xx: unravel(xx)(u))(x)
+    for s in ("vjp", "jvp"):
+        jac = jacobian(model, u, sensitivity=s)
+        assert jac.shape == ref.shape
+        np.testing.assert_allclose(jac, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_vmap_grad_equals_per_member_and_jit():
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    models = eqx.filter_vmap(lambda k: DRN(4, key=k))(keys)
+    u = jnp.sin(jnp.arange(25) * 0.3)
+    y = jnp.cos(jnp.arange(25) * 0.2)
+    for method in ("rtrl", "bptt"):
+        fs, gs = eqx.filter_vmap(lambda m, method=method: loss_and_grad(m, u, y, method=method))(
+            models
+        )
+        for i, k in enumerate(keys):
+            f, g = loss_and_grad(DRN(4, key=k), u, y, method=method)
+            assert np.isclose(fs[i], f, rtol=1e-12)
+            assert tree_allclose(jax.tree_util.tree_map(lambda a, i=i: a[i], gs), g)
+    jitted = eqx.filter_jit(lambda m, a, b: loss_and_grad(m, a, b))
+    assert np.isclose(
+        jitted(DRN(4, key=keys[0]), u, y)[0], loss_and_grad(DRN(4, key=keys[0]), u, y)[0]
+    )
+
+
+def test_no_retrace_and_float32():
+    from jaxdrn import _grad
+
+    model, u, y = _problem({}, 0)
+    loss_and_grad(model, u, y)
+    before = _grad._loss_and_grad._cached._cache_size()
+    loss_and_grad(model, u + 1.0, y)
+    loss_and_grad(eqx.tree_at(lambda m: m.b2, model, model.b2 + 1), u, y)
+    assert _grad._loss_and_grad._cached._cache_size() == before
+    m32 = DRN(5, key=jax.random.PRNGKey(0), dtype=jnp.float32)
+    f32, g32 = loss_and_grad(m32, u.astype(jnp.float32), y.astype(jnp.float32))
+    assert f32.dtype == jnp.float32 and g32.w1.dtype == jnp.float32
+    f64, g64 = loss_and_grad(jax.tree_util.tree_map(lambda a: a.astype(jnp.float64), m32), u, y)
+    np.testing.assert_allclose(flat(g32), flat(g64), rtol=1e-3, atol=1e-3)
+
+
+def test_bad_input():
+    model, u, y = _problem({}, 0)
+    with pytest.raises(ValueError, match="method"):
+        loss_and_grad(model, u, y, method="newton")
+    with pytest.raises(ValueError, match="same length"):
+        loss_and_grad(model, u, y[:-1])
+    yb = np.array(y)
+    yb[3, 0] = np.inf
+    with pytest.raises(ValueError, match=r"y\[3, 0\] is \+inf"):
+        loss_and_grad(model, u, yb)
+    with pytest.raises(TypeError, match="lists"):
+        loss_and_grad(model, [u], y)
+    with pytest.raises(ValueError, match="experiments"):
+        loss_and_grad(model, [u, u], [y])
+    with pytest.raises(ValueError, match="sensitivity"):
+        jacobian(model, u, sensitivity="fd")
