@@ -1,0 +1,346 @@
+"""jaxdrn against the tools a user would pick instead: pyrenn (LM, NumPy) and PyTorch (BPTT, Adam).
+
+Same network (the paper's m = 10 SISO DRN: p(t), p(t-1), c(t-1), c(t-2) -> tanh -> linear), same data
+(the paper's identification record, joint 1, Q = 1000; synthetic fallback), same run, float64.
+
+Measured:
+- the check that pyrenn's ``CreateNN([1, m, 1], dIn=[0, 1], dIntern=[], dOut=[1, 2])`` is the DRN of
+  eqs. (9)–(11): its weight layout mapped onto w1/w3/b1/w2/b2, its forward output against a plain NumPy
+  implementation (and jaxdrn's model) with the same weights, its RTRL Jacobian against jaxdrn's;
+- Levenberg–Marquardt: pyrenn's ``train_LM`` and jaxdrn's ``fit(method="lm")`` for 50 iterations, per
+  iteration and end to end including compilation, and one Jacobian (RTRL) each;
+- one gradient: jaxdrn (RTRL and BPTT), PyTorch eager BPTT, ``torch.compile`` (of the step cell)
+  where it works, and Adam steps per gradient.
+
+Run: ``python benchmarks/peers.py [--quick]``; writes ``benchmarks/results/peers.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import signal
+import time
+
+import _common as C
+import _reference as R
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+NAME = "peers"
+
+
+# ---------------------------------------------------------------- pyrenn
+
+
+def pyrenn_net(p: dict[str, np.ndarray]):
+    """A pyrenn network with the DRN's structure and weights ``p``, its normalisation switched off.
+
+    pyrenn divides inputs and targets by max(|x|, 1) per channel unless ``normP``/``normY`` are
+    preset; they are set to 1 so that pyrenn trains exactly the same network on the same numbers.
+    """
+    import pyrenn
+
+    m = p["w1"].shape[0]
+    net = pyrenn.CreateNN([1, m, 1], dIn=[0, 1], dIntern=[], dOut=[1, 2])
+    net["w"] = R.params_to_pyrenn_w(p)
+    net["normP"] = np.ones(1)
+    net["normY"] = np.ones(1)
+    return net
+
+
+def check_pyrenn_is_drn(m: int = 10, Q: int = 200, *, seed: int = 0, u=None, y=None) -> dict:
+    """Verify that pyrenn's network is the DRN: layout, forward output, and (if jaxdrn is there) J.
+
+    Returns max abs differences; all should be at rounding level (~1e-15).
+    """
+    import pyrenn
+
+    p = R.random_params(m, seed=seed)
+    if u is None:
+        d = R.synthetic_data(Q, seed=seed)
+        u, y = d["u"], d["y"]
+    net = pyrenn_net(p)
+    out: dict = {"m": m, "Q": int(len(u)), "n_weights_pyrenn": int(net["N"]),
+                 "n_weights_drn": int(sum(np.size(v) for v in p.values()))}
+    # 1. pyrenn's own matrices, read by name through w2Wb, equal the weights we put in.
+    lay = R.pyrenn_layout_from_net(net)
+    out["layout_max_abs_diff"] = max(float(np.max(np.abs(np.asarray(lay[k]) - p[k]))) for k in p)
+    # 2. pyrenn's forward pass equals the NumPy eqs. (9)-(11).
+    c_ref = R.drn_numpy(p, u)
+    c_pyrenn = np.asarray(pyrenn.NNOut(u, net))
+    out["forward_max_abs_diff_vs_numpy"] = float(np.max(np.abs(c_pyrenn - c_ref)))
+    out["output_scale"] = float(np.max(np.abs(c_ref)))
+    # 3. jaxdrn's model on the same weights; pyrenn's RTRL Jacobian against jaxdrn's.
+    model = R.jaxdrn_model(p)
+    if model is not None:
+        c_jax = np.asarray(model(jnp.asarray(u)))
+        out["forward_max_abs_diff_jaxdrn_vs_numpy"] = float(np.max(np.abs(c_jax - c_ref)))
+    data, net2 = pyrenn.prepare_data(u, y, net)
+    J_pyrenn, E_pyrenn, _ = pyrenn.RTRL(net2, data)
+    # pyrenn's J is d(y - c)/dw in its vector order; jaxdrn's is dc/dx in ravel_pytree(model) order.
+    if model is not None and "jacobian" in R.jaxdrn_api():
+        J = np.asarray(R.jaxdrn_api()["jacobian"](model, jnp.asarray(u)))
+        order = _pyrenn_columns(m, lambda q: ravel_pytree(R.jaxdrn_model(q))[0])
+        out["jacobian_compared_with"] = "jaxdrn.jacobian"
+    else:
+        J = np.asarray(R.jax_rtrl(R.jax_params(p), jnp.asarray(u), jnp.asarray(y), jacobian=True)[2][1])
+        order = _pyrenn_columns(m, lambda q: ravel_pytree(R.jax_params(q))[0])
+        out["jacobian_compared_with"] = "benchmark-local reference RTRL"
+    out["jacobian_max_abs_diff"] = float(np.max(np.abs(-J_pyrenn - J[:, order])))
+    out["jacobian_scale"] = float(np.max(np.abs(J_pyrenn)))
+    out["sse_pyrenn"] = float(E_pyrenn)
+    out["sse_numpy"] = float(np.sum((y - c_ref) ** 2))
+    out["equal"] = bool(
+        out["layout_max_abs_diff"] == 0.0
+        and out["forward_max_abs_diff_vs_numpy"] <= 1e-12 * max(1.0, out["output_scale"])
+        and out["jacobian_max_abs_diff"] <= 1e-9 * max(1.0, out["jacobian_scale"])
+    )
+    return out
+
+
+def _pyrenn_columns(m: int, ravel) -> np.ndarray:
+    """Index array: column k of pyrenn's Jacobian is column ``order[k]`` of ``ravel(params)``.
+
+    Found by tagging every weight with a distinct number, not by assuming either layout.
+    """
+    tagged = {k: np.arange(np.size(v), dtype=np.float64).reshape(np.shape(v)) + 1000 * i
+              for i, (k, v) in enumerate(R.random_params(m).items())}
+    pos = {float(v): j for j, v in enumerate(np.asarray(ravel(tagged)))}
+    return np.array([pos[float(v)] for v in R.params_to_pyrenn_w(tagged)])
+
+
+class _Timeout(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _time_limit(seconds: float):
+    """pyrenn's train_LM retries a rejected step forever once no step lowers F: bound it."""
+
+    def handler(*_):
+        raise _Timeout
+
+    old = signal.signal(signal.SIGALRM, handler)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def time_pyrenn(p, u, y, iterations: int, *, limit_s: float = 300) -> dict:
+    """pyrenn: ``train_LM`` for ``iterations`` iterations, and one RTRL (Jacobian) call."""
+    import pyrenn
+
+    net = pyrenn_net(p)
+    data, net = pyrenn.prepare_data(u, y, net)
+    t0 = time.perf_counter()
+    pyrenn.RTRL(net, data)
+    t_jac = time.perf_counter() - t0
+    net = pyrenn_net(p)
+    t0 = time.perf_counter()
+    try:
+        with _time_limit(limit_s), contextlib.redirect_stdout(io.StringIO()):
+            net = pyrenn.train_LM(u, y, net, k_max=iterations, E_stop=0.0)
+        status = "ok"
+    except _Timeout:
+        status = f"stopped after {limit_s} s"
+    total = time.perf_counter() - t0
+    hist = np.asarray(net.get("ErrorHistory", []))
+    c = np.asarray(pyrenn.NNOut(u, net))
+    return {"jacobian_s": t_jac, "train_s": total, "iterations": iterations,
+            "per_iteration_s": total / iterations, "status": status,
+            "sse_first": float(hist[0]) if hist.size else None,
+            "sse_final": float(np.sum((y - c) ** 2))}
+
+
+# ---------------------------------------------------------------- jaxdrn
+
+
+def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
+    """jaxdrn's ``fit(method="lm")``: first call (with compilation) and later calls, per iteration."""
+    api = R.jaxdrn_api()
+    uj, yj = jnp.asarray(u), jnp.asarray(y)
+    if "fit" in api:
+        model = R.jaxdrn_model(p)
+        run = lambda: api["fit"](model, uj, yj, method="lm", epochs=iterations)
+        impl = "jaxdrn.fit(method='lm', gradient='rtrl')"
+    else:
+        f = jax.jit(R.lm_reference, static_argnums=3)
+        run = lambda: f(R.jax_params(p), uj, yj, iterations)
+        impl = "benchmark-local reference LM (jaxdrn.fit not available yet)"
+    t0 = time.perf_counter()
+    res = run()
+    jax.block_until_ready(res)
+    first = time.perf_counter() - t0
+    t = C.time_median(run, repeats=repeats, warmup=0)
+    done = iterations
+    final = None
+    if hasattr(res, "history"):
+        loss = res.history.get("loss", [])
+        done = max(len(loss) - 1, 1) if len(loss) > iterations else max(len(loss), 1)
+        final = float(np.sum((y - np.asarray(res.model(uj))) ** 2))
+        stop = str(getattr(res, "stop_reason", getattr(res, "reason", "")))
+    else:
+        final = float(res[1][-1])
+        stop = "iterations"
+    return {"impl": impl, "first_call_s": first, "run": t, "iterations_done": int(done),
+            "per_iteration_s": t["median_s"] / done, "sse_final": final, "stop": stop}
+
+
+def jaxdrn_grad_fns(p, u, y) -> dict:
+    """Compiled jaxdrn gradient callables (RTRL, BPTT) and their compile records."""
+    api = R.jaxdrn_api()
+    uj, yj = jnp.asarray(u), jnp.asarray(y)
+    out = {}
+    if "loss_and_grad" in api:
+        model = R.jaxdrn_model(p)
+        for method in ("rtrl", "bptt"):
+            fn = lambda mod, a, b, method=method: api["loss_and_grad"](mod, a, b, method=method)
+            compiled, rec = C.compile_stats(fn, model, uj, yj)
+            out[method] = (lambda c=compiled, mod=model: c(mod, uj, yj), rec, "jaxdrn.loss_and_grad")
+    else:
+        jp = R.jax_params(p)
+        for method, fn in (("rtrl", R.jax_rtrl), ("bptt", jax.value_and_grad(R.jax_loss))):
+            compiled, rec = C.compile_stats(fn, jp, uj, yj)
+            out[method] = (lambda c=compiled: c(jp, uj, yj), rec, "reference (jaxdrn not there yet)")
+    return out
+
+
+# ---------------------------------------------------------------- PyTorch
+
+
+def torch_drn(p: dict[str, np.ndarray]):
+    """The DRN as PyTorch float64 tensors with gradients, and an eager closed-loop forward."""
+    import torch
+
+    params = {k: torch.tensor(np.asarray(v, dtype=np.float64), requires_grad=True) for k, v in p.items()}
+
+    def cell(ut, p1, c1, c2, w1, w3, b1, w2, b2):
+        n = w1[:, 0] * ut + w1[:, 1] * p1 + w3[:, 0] * c1 + w3[:, 1] * c2 + b1
+        return torch.dot(w2, torch.tanh(n)) + b2  # eqs. (9)-(11)
+
+    def forward(u, cell_fn=cell):
+        zero = torch.zeros((), dtype=torch.float64)
+        p1 = c1 = c2 = zero
+        outs = []
+        for t in range(u.shape[0]):
+            c = cell_fn(u[t], p1, c1, c2, params["w1"], params["w3"], params["b1"], params["w2"],
+                        params["b2"])
+            outs.append(c)
+            p1, c2, c1 = u[t], c1, c
+        return torch.stack(outs)
+
+    return params, cell, forward
+
+
+def time_torch(p, u, y, *, repeats: int, adam_steps: int, try_compile: bool) -> dict:
+    """PyTorch eager BPTT per gradient, Adam steps, and torch.compile of the cell where it works."""
+    import torch
+
+    torch.set_default_dtype(torch.float64)
+    params, cell, forward = torch_drn(p)
+    ut, yt = torch.tensor(u), torch.tensor(y)
+
+    def grad(cell_fn=cell):
+        for v in params.values():
+            v.grad = None
+        loss = torch.sum((forward(ut, cell_fn) - yt) ** 2)  # eq. (12)
+        loss.backward()
+        return loss.detach()
+
+    out = {"torch": torch.__version__, "threads": torch.get_num_threads()}
+    t = C.time_median(grad, repeats=repeats, warmup=1)
+    out["eager_grad"] = t
+    # check against NumPy: same loss
+    out["eager_loss_vs_numpy"] = float(abs(grad().item() - np.sum((R.drn_numpy(p, u) - y) ** 2)))
+    opt = torch.optim.Adam(params.values(), lr=1e-2)
+
+    def adam_run():
+        for _ in range(adam_steps):
+            opt.zero_grad()
+            loss = torch.sum((forward(ut) - yt) ** 2)
+            loss.backward()
+            opt.step()
+        return loss.detach()
+
+    t0 = time.perf_counter()
+    adam_run()
+    out["adam"] = {"steps": adam_steps, "total_s": time.perf_counter() - t0,
+                   "per_step_s": (time.perf_counter() - t0) / adam_steps}
+    if try_compile:
+        try:
+            ccell = torch.compile(cell, dynamic=False)
+            t0 = time.perf_counter()
+            grad(ccell)
+            out["compiled_cell_first_call_s"] = time.perf_counter() - t0
+            out["compiled_cell_grad"] = C.time_median(lambda: grad(ccell), repeats=repeats, warmup=1)
+        except Exception as err:  # noqa: BLE001 - torch.compile is optional and platform-dependent
+            out["compile_error"] = f"{type(err).__name__}: {err}"[:400]
+    return out
+
+
+# ---------------------------------------------------------------- main
+
+
+def run(quick: bool = False) -> dict:
+    m = 10
+    Q = 200 if quick else 1000
+    iterations = 3 if quick else 50
+    repeats = 3 if quick else 7
+    data = R.identification_data(Q)
+    u, y = data["u"], data["y"]
+    p = R.random_params(m, seed=0)
+    res: dict = {"quick": quick, "m": m, "Q": Q, "data": data["source"], "iterations": iterations}
+
+    res["pyrenn_is_drn"] = check_pyrenn_is_drn(m, u=u, y=y)
+    print("pyrenn == DRN:", res["pyrenn_is_drn"])
+    res["pyrenn"] = time_pyrenn(p, u, y, iterations)
+    print("pyrenn:", res["pyrenn"])
+    res["jaxdrn_lm"] = time_jaxdrn_lm(p, u, y, iterations, repeats=3 if quick else 5)
+    print("jaxdrn LM:", res["jaxdrn_lm"])
+
+    grads = {}
+    for method, (fn, rec, impl) in jaxdrn_grad_fns(p, u, y).items():
+        grads[method] = {"impl": impl, "compile": rec, "time": C.time_median(fn, repeats=repeats * 5)}
+    res["jaxdrn_grad"] = grads
+    print("jaxdrn grad:", {k: v["time"]["median_s"] for k, v in grads.items()})
+    try:
+        res["torch"] = time_torch(p, u, y, repeats=repeats, adam_steps=3 if quick else 10,
+                                  try_compile=not quick)
+    except ImportError as err:
+        res["torch"] = {"error": str(err)}
+    print("torch:", {k: v for k, v in res["torch"].items() if not isinstance(v, dict)})
+
+    pr, jl = res["pyrenn"], res["jaxdrn_lm"]
+    best_grad = min(g["time"]["median_s"] for g in grads.values())
+    ratios = {
+        "lm_per_iteration_pyrenn_over_jaxdrn": pr["per_iteration_s"] / jl["per_iteration_s"],
+        "lm_end_to_end_pyrenn_over_jaxdrn_first_call": pr["train_s"] / jl["first_call_s"],
+        "jacobian_pyrenn_over_jaxdrn_lm_iteration": pr["jacobian_s"] / jl["per_iteration_s"],
+        "grad_rtrl_s": grads["rtrl"]["time"]["median_s"],
+        "grad_bptt_s": grads["bptt"]["time"]["median_s"],
+    }
+    if "eager_grad" in res["torch"]:
+        ratios["torch_eager_over_jaxdrn_grad"] = res["torch"]["eager_grad"]["median_s"] / best_grad
+        ratios["torch_eager_over_jaxdrn_rtrl_grad"] = (
+            res["torch"]["eager_grad"]["median_s"] / grads["rtrl"]["time"]["median_s"])
+    if "compiled_cell_grad" in res["torch"]:
+        ratios["torch_compiled_cell_over_jaxdrn_grad"] = (
+            res["torch"]["compiled_cell_grad"]["median_s"] / best_grad)
+    res["ratios"] = ratios
+    print("ratios:", ratios)
+    return res
+
+
+def main(argv=None):
+    args = C.parse_args(__doc__.splitlines()[0], argv)
+    C.write_json(NAME, run(args.quick), args.out)
+
+
+if __name__ == "__main__":
+    main()

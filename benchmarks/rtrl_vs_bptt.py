@@ -1,0 +1,293 @@
+"""RTRL against BPTT: time and memory per gradient and per full Jacobian (Q x P), and how they grow.
+
+One axis at a time around m = 10, Q = 1000, K = 1: sequence length Q in {1e2, 1e3, 1e4, 1e5}, hidden size
+m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped over the same data).
+
+Variants, per gradient of F (eq. 12):
+- ``rtrl``: jaxdrn's eq. (14) recursion (``loss_and_grad(method="rtrl")``: one reverse pass per step
+  gives the explicit derivatives, the total sensitivities are carried forward);
+- ``rtrl_jvp``: jaxdrn's eq. (14) with ``jax.jvp`` tangents (``method="jvp"``);
+- ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
+- ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``).
+Per Jacobian dc(t)/dx (Q x P):
+- ``rtrl``: ``jaxdrn.jacobian`` (the same eq. (14) pass, rows stored);
+- ``jacfwd``: ``jax.jacfwd`` through ``model(u)``;
+- ``jacrev``: ``jax.jacrev`` through ``model(u)`` (Q reverse passes, vmapped).
+
+Each case is compiled first (compile seconds and XLA's ``temp_size_in_bytes`` recorded), then timed
+(median of repeats, ``block_until_ready``). Peak RSS comes from one fresh process per case along the Q
+axis (and K = 4096). Cases that would blow up are recorded as skipped with the reason.
+
+Run: ``python benchmarks/rtrl_vs_bptt.py [--quick]``; writes ``results/rtrl_vs_bptt.json`` and
+``rtrl_vs_bptt.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import _common as C
+import _reference as R
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+NAME = "rtrl_vs_bptt"
+GRAD_VARIANTS = ("rtrl", "rtrl_jvp", "fwd", "bptt")
+JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
+BASE = {"Q": 1000, "m": 10, "K": 1}
+AXES = {"Q": (100, 1000, 10_000, 100_000), "m": (5, 10, 40, 160), "K": (1, 16, 256, 4096)}
+QUICK_AXES = {"Q": (100, 1000), "m": (5, 10), "K": (1, 16)}
+# Memory the result and the stored intermediates may take before a case is skipped.
+MAX_BYTES = 3 * 2**30
+
+
+def make_case(Q: int, m: int, K: int, *, seed: int = 0):
+    """Models (stacked on a leading axis when K > 1) and data for one case."""
+    import jaxdrn
+
+    d = R.synthetic_data(Q, seed=seed)
+    u, y = jnp.asarray(d["u"]), jnp.asarray(d["y"])
+    keys = jax.random.split(jax.random.key(seed), K)
+    if K == 1:
+        models = jaxdrn.DRN(m, key=keys[0])
+    else:
+        models = eqx.filter_vmap(lambda k: jaxdrn.DRN(m, key=k))(keys)
+    return models, u, y
+
+
+def grad_fn(variant: str):
+    """f(model, u, y) -> (F, gradient) for one network."""
+    import jaxdrn
+
+    if variant in ("rtrl", "rtrl_jvp", "bptt"):
+        method = {"rtrl": "rtrl", "rtrl_jvp": "jvp", "bptt": "bptt"}[variant]
+        return lambda mod, u, y: jaxdrn.loss_and_grad(mod, u, y, method=method)
+    if variant == "fwd":
+
+        def f(mod, u, y):
+            x, unravel = ravel_pytree(mod)
+            loss = lambda xx: jnp.sum((unravel(xx)(u) - y) ** 2)
+            return loss(x), unravel(jax.jacfwd(loss)(x))
+
+        return f
+    raise ValueError(variant)
+
+
+def jac_fn(variant: str):
+    """f(model, u) -> Jacobian (Q, P) of the closed-loop outputs for one network."""
+    import jaxdrn
+
+    if variant == "rtrl":
+        return lambda mod, u: jaxdrn.jacobian(mod, u)
+
+    def f(mod, u):
+        x, unravel = ravel_pytree(mod)
+        out = lambda xx: unravel(xx)(u)
+        return (jax.jacfwd if variant == "jacfwd" else jax.jacrev)(out)(x)
+
+    return f
+
+
+def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
+    """Why a case is not run (its memory or time would blow up), or None."""
+    P = 6 * m + 1
+    if kind == "jac" and K * Q * P * 8 > MAX_BYTES / 4:
+        return f"Jacobian output alone is K*Q*P*8 = {K * Q * P * 8 / 2**30:.1f} GiB"
+    if kind == "jac" and variant == "jacrev" and Q * Q * m * K > 2e9:
+        return f"jacrev does Q reverse passes of Q steps: Q^2*m*K = {Q * Q * m * K:.1e} (> 2e9)"
+    if kind == "jac" and variant == "jacrev" and K > 1:
+        return "jacrev of an ensemble: measured 8.9 s and 2.5 GiB temp at K = 16, Q = 1000"
+    if kind == "jac" and K > 16:
+        return "Jacobians of large ensembles are not a use case (LM uses J^T J); skipped for time"
+    if kind == "grad" and variant == "fwd" and K * Q * P * m > 5e10:
+        return f"forward mode pushes P = {P} tangents through every step: K*Q*P*m = {K * Q * P * m:.1e}"
+    if kind == "grad" and variant == "rtrl_jvp" and K * Q * P * m > 5e10:
+        return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
+    return None
+
+
+def build(kind: str, variant: str, Q: int, m: int, K: int):
+    """The compiled function and its arguments for one case."""
+    models, u, y = make_case(Q, m, K)
+    f = grad_fn(variant) if kind == "grad" else jac_fn(variant)
+    args = (models, u, y) if kind == "grad" else (models, u)
+    if K > 1:
+        f = jax.vmap(f, in_axes=(0,) + (None,) * (len(args) - 1))
+    compiled, rec = C.compile_stats(f, *args)
+    return compiled, args, rec
+
+
+def time_case(kind, variant, Q, m, K, *, repeats: int, budget_s: float) -> dict:
+    rec: dict = {"kind": kind, "variant": variant, "Q": Q, "m": m, "K": K, "P": 6 * m + 1}
+    reason = skip_reason(kind, variant, Q, m, K)
+    if reason:
+        rec["skipped"] = reason
+        return rec
+    try:
+        compiled, args, comp = build(kind, variant, Q, m, K)
+        rec.update(comp)
+        t = C.time_median(lambda: compiled(*args), repeats=repeats, warmup=1, max_seconds=budget_s)
+        rec.update(t)
+        rec["network_steps_per_s"] = K * Q / t["median_s"]
+    except Exception as err:  # noqa: BLE001 - record and go on
+        rec["error"] = f"{type(err).__name__}: {err}"[:400]
+    return rec
+
+
+CHILD = """
+import json, sys
+sys.argv = ['x']
+import _common as C
+import rtrl_vs_bptt as B
+import jax
+base = C.current_rss_bytes()
+compiled, args, comp = B.build({kind!r}, {variant!r}, {Q}, {m}, {K})
+jax.block_until_ready(compiled(*args))
+jax.block_until_ready(compiled(*args))
+print(json.dumps({{"baseline_rss": base, "peak_rss": C.peak_rss_bytes(), "temp_bytes": comp.get("temp_bytes")}}))
+"""
+
+
+def rss_case(kind, variant, Q, m, K) -> dict:
+    """Peak RSS of a fresh process that compiles and runs one case (minus its RSS after imports)."""
+    if skip_reason(kind, variant, Q, m, K):
+        return {"skipped": skip_reason(kind, variant, Q, m, K)}
+    out = C.run_child(CHILD.format(kind=kind, variant=variant, Q=Q, m=m, K=K))
+    if "peak_rss" in out:
+        out["peak_rss_increase"] = out["peak_rss"] - out["baseline_rss"]
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    axes = QUICK_AXES if quick else AXES
+    repeats = 3 if quick else 7
+    budget = 0.5 if quick else 3.0
+    cases = []
+    seen = set()
+    for axis, values in axes.items():
+        for v in values:
+            point = dict(BASE, **{axis: v})
+            for kind, variants in (("grad", GRAD_VARIANTS), ("jac", JAC_VARIANTS)):
+                for variant in variants:
+                    key = (kind, variant, point["Q"], point["m"], point["K"])
+                    if key in seen:
+                        continue
+                    seen.add(key)
+                    rec = time_case(kind, variant, point["Q"], point["m"], point["K"],
+                                    repeats=repeats, budget_s=budget)
+                    cases.append(rec)
+                    print(json.dumps({k: rec.get(k) for k in
+                                      ("kind", "variant", "Q", "m", "K", "median_s", "compile_s",
+                                       "temp_bytes", "skipped", "error")}))
+    rss = []
+    rss_points = [(Q, 10, 1) for Q in axes["Q"]] + ([] if quick else [(1000, 10, 4096)])
+    for Q, m, K in rss_points:
+        for variant in ("rtrl", "bptt") if quick else ("rtrl", "fwd", "bptt"):
+            r = rss_case("grad", variant, Q, m, K)
+            r.update(kind="grad", variant=variant, Q=Q, m=m, K=K)
+            rss.append(r)
+            print("rss", json.dumps(r))
+    res = {"quick": quick, "base": BASE, "axes": axes, "cases": cases, "rss": rss,
+           "summary": summarize(cases)}
+    plot(res)
+    return res
+
+
+def _find(cases, **kw):
+    for c in cases:
+        if all(c.get(k) == v for k, v in kw.items()) and "median_s" in c:
+            return c
+    return None
+
+
+def summarize(cases) -> dict:
+    """Headline ratios against the issue's targets."""
+    s: dict = {}
+    r1 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=1)
+    b1 = _find(cases, kind="grad", variant="bptt", Q=1000, m=10, K=1)
+    if r1 and b1:
+        s["rtrl_over_bptt_K1"] = r1["median_s"] / b1["median_s"]
+    r256 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=256)
+    b256 = _find(cases, kind="grad", variant="bptt", Q=1000, m=10, K=256)
+    if r256 and b256:
+        s["rtrl_over_bptt_K256"] = r256["median_s"] / b256["median_s"]
+    for variant in ("rtrl", "bptt", "fwd"):
+        a = _find(cases, kind="grad", variant=variant, Q=1000, m=10, K=1)
+        b = _find(cases, kind="grad", variant=variant, Q=100_000, m=10, K=1)
+        if a and b and a.get("temp_bytes") and b.get("temp_bytes") is not None:
+            s[f"{variant}_temp_bytes_Q1e3"] = a["temp_bytes"]
+            s[f"{variant}_temp_bytes_Q1e5"] = b["temp_bytes"]
+            s[f"{variant}_temp_growth_Q1e3_to_1e5"] = b["temp_bytes"] / a["temp_bytes"]
+    r4096 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=4096)
+    if r4096:
+        s["rtrl_throughput_K4096"] = r4096["network_steps_per_s"]
+    b4096 = _find(cases, kind="grad", variant="bptt", Q=1000, m=10, K=4096)
+    if b4096:
+        s["bptt_throughput_K4096"] = b4096["network_steps_per_s"]
+    jr = _find(cases, kind="jac", variant="rtrl", Q=1000, m=10, K=1)
+    for v in ("jacfwd", "jacrev"):
+        o = _find(cases, kind="jac", variant=v, Q=1000, m=10, K=1)
+        if jr and o:
+            s[f"jacobian_{v}_over_rtrl"] = o["median_s"] / jr["median_s"]
+    return s
+
+
+def plot(res) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = res["cases"]
+    fig, axs = plt.subplots(1, 4, figsize=(18, 4))
+    for variant in GRAD_VARIANTS:
+        pts = [(c["Q"], c["median_s"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
+               and c["m"] == 10 and c["K"] == 1 and "median_s" in c]
+        if pts:
+            axs[0].loglog(*zip(*sorted(pts)), "o-", label=f"grad {variant}")
+    for variant in JAC_VARIANTS:
+        pts = [(c["Q"], c["median_s"]) for c in cases if c["kind"] == "jac" and c["variant"] == variant
+               and c["m"] == 10 and c["K"] == 1 and "median_s" in c]
+        if pts:
+            axs[0].loglog(*zip(*sorted(pts)), "s--", label=f"jac {variant}")
+    axs[0].set(xlabel="Q (samples)", ylabel="time per call (s)", title="m = 10, K = 1")
+    for variant in GRAD_VARIANTS:
+        pts = [(c["Q"], c["temp_bytes"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
+               and c["m"] == 10 and c["K"] == 1 and c.get("temp_bytes")]
+        if pts:
+            axs[1].loglog(*zip(*sorted(pts)), "o-", label=variant)
+    axs[1].set(xlabel="Q (samples)", ylabel="XLA temp bytes", title="gradient: temporary memory")
+    for variant in GRAD_VARIANTS:
+        pts = [(c["m"], c["median_s"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
+               and c["Q"] == 1000 and c["K"] == 1 and "median_s" in c]
+        if pts:
+            axs[2].loglog(*zip(*sorted(pts)), "o-", label=variant)
+    axs[2].set(xlabel="hidden size m", ylabel="time per gradient (s)", title="Q = 1000, K = 1")
+    for variant in GRAD_VARIANTS:
+        pts = [(c["K"], c["network_steps_per_s"]) for c in cases if c["kind"] == "grad"
+               and c["variant"] == variant and c["Q"] == 1000 and c["m"] == 10 and "median_s" in c]
+        if pts:
+            axs[3].loglog(*zip(*sorted(pts)), "o-", label=variant)
+    axs[3].axhline(20e6, color="gray", ls=":", label="target 20 M/s")
+    axs[3].set(xlabel="ensemble size K", ylabel="network-steps / s", title="gradient throughput")
+    for ax in axs:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores"
+                 f"{', quick' if res['quick'] else ''})")
+    fig.tight_layout()
+    fig.savefig(C.plot_path(NAME, res["quick"]), dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    args = C.parse_args(__doc__.splitlines()[0], argv)
+    C.write_json(NAME, run(args.quick), args.out)
+
+
+if __name__ == "__main__":
+    main()
