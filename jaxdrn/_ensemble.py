@@ -1,0 +1,254 @@
+"""Ensembles: K initialisations (optionally x V dataset variants) trained in one vmapped call.
+
+The ensemble's state is the `TrainState` of `fit` with a leading member axis (member index
+`v * K + k` for variant v and initialisation k), advanced by the same chunk runner under `vmap`:
+one compiled call per chunk for all members. Members that are done (stopped, or diverged with a
+non-finite loss) are frozen by the loop's `done` flag while the others train on. Because every
+leaf of the state has the member axis first, the state can be placed on several devices by
+`jax.device_put` with a `NamedSharding` over that axis without changing this module.
+"""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ._drn import DRN
+from ._loss import SeqData
+from ._train import (
+    STOP_REASONS,
+    FitResult,
+    Hyper,
+    Options,
+    _static,
+    check_options,
+    drive,
+    history_of,
+    init_state,
+    prepare_data,
+    run_chunk,
+)
+from ._validate import check_positive, check_positive_int
+
+
+def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
+    """K freshly initialised DRNs stacked on a leading axis (member k equals `DRN(key=keys[k])`).
+
+    **Arguments:**
+    - `keys`: PRNG keys, shape (K, 2) (e.g. `jax.random.split(key, K)`).
+    - `hidden`: hidden neurons per network.
+    - `kwargs`: further `DRN` options (n_in, n_out, delays, scaling, dtype).
+
+    **Returns:** a `DRN` whose arrays have a leading axis of size K.
+    """
+    keys = jnp.asarray(keys)
+    if keys.ndim != 2 or keys.shape[0] == 0:
+        raise ValueError(f"`keys` must have shape (K, 2) with K >= 1; got {tuple(keys.shape)}.")
+    return eqx.filter_vmap(lambda k: DRN(hidden, key=k, **kwargs))(keys)
+
+
+def _pad_variants(seqs: list[SeqData]) -> SeqData:
+    """Stack per-variant datasets (E_v, Q_v, ...) to (V, E, Q, ...), padding with zero weights."""
+    e = max(s.z_in.shape[0] for s in seqs)
+    q = max(s.z_in.shape[1] for s in seqs)
+
+    def pad(a, axis_q=True):
+        widths = [(0, e - a.shape[0])] + [(0, q - a.shape[1]) if axis_q else (0, 0)]
+        return jnp.pad(a, widths + [(0, 0)] * (a.ndim - 2))
+
+    return SeqData(
+        jnp.stack([pad(s.z_in) for s in seqs]),
+        jnp.stack([pad(s.c0, axis_q=False) for s in seqs]),
+        jnp.stack([pad(s.yn) for s in seqs]),
+        jnp.stack([pad(s.w) for s in seqs]),
+    )
+
+
+def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants):
+    split = lambda a: a.reshape((n_variants, -1) + a.shape[1:])
+    s = jax.tree_util.tree_map(split, state)
+    one = lambda st, d, v: run_chunk(st, template, d, v, opts, hp, n)
+    inner = jax.vmap(one, in_axes=(0, None, None))  # K initialisations share a dataset
+    outer = jax.vmap(inner, in_axes=(0, 0, 0 if val is not None else None))
+    s = outer(s, data, val)
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
+
+
+_run_ensemble_chunk = eqx.filter_jit(_ensemble_chunk)
+
+
+@dataclasses.dataclass
+class EnsembleResult:
+    """Outcome of `fit_ensemble`, per member (index `v * K + k`).
+
+    Attributes: `models` and `final_models` (DRNs with a leading member axis: best and last
+    iterates), `history` (dict of arrays (members, epochs + 1), NaN after a member stopped, and
+    "time", one list for all), `stop_reasons` (list of str), `best_val` (each member's selection
+    criterion: best validation loss, or training loss without validation), `best_epoch`,
+    `variant` and `init` (the dataset-variant and initialisation index of each member),
+    `diverged` (members stopped by a non-finite loss), `best` (index of the best member) and
+    `best_model`.
+    """
+
+    models: DRN
+    final_models: DRN
+    history: dict
+    stop_reasons: list
+    best_val: np.ndarray
+    best_epoch: np.ndarray
+    variant: np.ndarray
+    init: np.ndarray
+    diverged: np.ndarray
+    best: int
+    best_model: DRN
+    _states: object = dataclasses.field(repr=False, default=None)
+    _opts: object = dataclasses.field(repr=False, default=None)
+    _times: list = dataclasses.field(repr=False, default_factory=list)
+
+    def member(self, i: int) -> FitResult:
+        """The `FitResult` of member `i`, as `fit` would have returned it.
+
+        **Arguments:**
+        - `i`: member index.
+
+        **Returns:** a `FitResult`.
+        """
+        pick = lambda t: jax.tree_util.tree_map(lambda a: a[i], t)
+        s = pick(self._states)
+        return FitResult(
+            model=pick(self.models),
+            final_model=pick(self.final_models),
+            history=history_of(s, self._opts, self._times),
+            stop_reason=self.stop_reasons[i],
+            epochs=int(s.epoch),
+            best_epoch=int(s.best_epoch),
+        )
+
+
+def fit_ensemble(
+    models,
+    u,
+    y,
+    *,
+    variants: bool = False,
+    method: str = "lm",
+    gradient: str = "rtrl",
+    epochs: int = 100,
+    validation=None,
+    learning_rate: float = 1e-3,
+    mu: float = 1e-3,
+    mu_dec: float = 0.1,
+    mu_inc: float = 10.0,
+    mu_max: float = 1e10,
+    min_grad: float = 1e-7,
+    max_fail: int = 6,
+    goal: float = 0.0,
+    chunk: int | None = None,
+    progress: bool = False,
+    checkpoint=None,
+    checkpoint_every: int = 10,
+    resume=None,
+) -> EnsembleResult:
+    """Train K initialisations (x V dataset variants) at once; each member as `fit` would.
+
+    **Arguments:**
+    - `models`: the K initial networks, as a `DRN` with a leading member axis (`init_ensemble`)
+      or a list of DRNs of one configuration.
+    - `u`, `y`: the training data as for `fit` (an array or a list of experiments), shared by all
+      members; with `variants=True`, lists of V such datasets, and every initialisation is trained
+      on every variant (K * V members).
+    - `variants`: whether `u`, `y` (and `validation`) hold V dataset variants (e.g. payloads).
+    - `validation`: `(u_val, y_val)` as for `fit`; with `variants=True`, a list of V such pairs.
+    - the other options: as for `fit`.
+
+    **Returns:** an `EnsembleResult`.
+    """
+    from ._io import read_checkpoint, write_checkpoint
+
+    if isinstance(models, (list, tuple)):
+        if not models or not all(isinstance(m, DRN) for m in models):
+            raise TypeError("`models` must be a non-empty list of jaxdrn.DRN or a batched DRN.")
+        models = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *models)
+    if not isinstance(models, DRN) or models.w1.ndim != 3:
+        raise TypeError("`models` must be a DRN with a leading member axis (see init_ensemble).")
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    check_options(template, method, gradient, epochs, learning_rate, mu, goal, min_grad, max_fail)
+    for name, v in (("mu_dec", mu_dec), ("mu_inc", mu_inc), ("mu_max", mu_max)):
+        check_positive(name, v)
+    every = check_positive_int("checkpoint_every", checkpoint_every)
+    chunk = (
+        check_positive_int("chunk", chunk) if chunk is not None else (every if checkpoint else 20)
+    )
+    if variants:
+        if not isinstance(u, (list, tuple)) or not isinstance(y, (list, tuple)) or len(u) != len(y):
+            raise TypeError("with `variants=True`, `u` and `y` must be equally long lists.")
+        if not u:
+            raise ValueError("`u` holds no dataset variants.")
+        vals = [None] * len(u) if validation is None else validation
+        if not isinstance(vals, (list, tuple)) or len(vals) != len(u):
+            raise ValueError("with `variants=True`, `validation` must be a list of V (u, y) pairs.")
+        pairs = [prepare_data(template, a, b, v) for a, b, v in zip(u, y, vals, strict=True)]
+        data = _pad_variants([p[0] for p in pairs])
+        val = None if validation is None else _pad_variants([p[1] for p in pairs])
+    else:
+        d, v = prepare_data(template, u, y, validation)
+        data = jax.tree_util.tree_map(lambda a: a[None], d)
+        val = None if v is None else jax.tree_util.tree_map(lambda a: a[None], v)
+    n_var = data.z_in.shape[0]
+    k = models.w1.shape[0]
+    opts = Options(
+        method, gradient, int(epochs), float(learning_rate), float(goal), float(min_grad),
+        float(mu_dec), float(mu_inc), float(mu_max), int(max_fail), val is not None,
+    )  # fmt: skip
+    state = eqx.filter_vmap(lambda m: init_state(m, opts, mu))(models)
+    state = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * n_var), state)
+    times: list = []
+    if resume is not None:
+        state, times = read_checkpoint(resume, state, opts, template)
+    hp = Hyper.of(opts, state.x.dtype)
+    run = lambda s, n: _run_ensemble_chunk(s, template, data, val, _static(opts), hp, n, n_var)
+    n_rec = lambda s: int(jnp.max(s.epoch + s.done.astype(jnp.int32)))
+
+    def describe(s):
+        best = float(jnp.min(s.best_val))
+        live = int(jnp.sum(~s.done))
+        return f"epoch {n_rec(s) - 1}/{opts.epochs}  best {best:.6g}  running {live}/{s.done.size}"
+
+    save = None
+    if checkpoint is not None:
+        save = lambda s, t: write_checkpoint(checkpoint, s, t, opts, template)
+    state = drive(
+        run, state, n_recorded=n_rec, chunk=chunk, times=times, progress=progress,
+        describe=describe, save=save, every=every,
+    )  # fmt: skip
+    unravel = jax.vmap(ravel_pytree(template)[1])
+    stop = np.asarray(state.stop)
+    best_val = np.asarray(state.best_val)
+    n = n_rec(state)
+    mask = np.arange(n)[None, :] < (np.asarray(state.epoch) + np.asarray(state.done))[:, None]
+    hist = {"loss": np.where(mask, np.asarray(state.loss[:, :n]), np.nan), "time": times[:n]}
+    if opts.has_val:
+        hist["val_loss"] = np.where(mask, np.asarray(state.val_loss[:, :n]), np.nan)
+    if opts.method == "lm":
+        hist["mu"] = np.where(mask, np.asarray(state.mu_hist[:, :n]), np.nan)
+    best_models = unravel(state.best_x)
+    best = int(np.argmin(np.where(np.isfinite(best_val), best_val, np.inf)))
+    return EnsembleResult(
+        models=best_models,
+        final_models=unravel(state.x),
+        history=hist,
+        stop_reasons=[STOP_REASONS[int(c)] for c in stop],
+        best_val=best_val,
+        best_epoch=np.asarray(state.best_epoch),
+        variant=np.repeat(np.arange(n_var), k),
+        init=np.tile(np.arange(k), n_var),
+        diverged=stop == STOP_REASONS.index("non-finite loss"),
+        best=best,
+        best_model=jax.tree_util.tree_map(lambda a: a[best], best_models),
+        _states=state,
+        _opts=opts,
+        _times=times,
+    )
