@@ -1,0 +1,74 @@
+"""fit_ensemble: equals separate fits, variants, a diverging member does not spoil the others."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import tree_allclose
+
+from jaxdrn import DRN, fit, fit_ensemble, init_ensemble
+
+TRUE = DRN(3, key=jax.random.PRNGKey(5))
+U = jax.random.uniform(jax.random.PRNGKey(2), (100,), minval=-1, maxval=1)
+Y = TRUE(U)
+UV = jax.random.uniform(jax.random.PRNGKey(3), (50,), minval=-1, maxval=1)
+YV = TRUE(UV)
+KEYS = jax.random.split(jax.random.PRNGKey(0), 3)
+
+
+def _pick(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+@pytest.mark.parametrize("method", ["lm", "adam"])
+def test_equals_separate_fits(method):
+    kw = dict(method=method, epochs=15, validation=(UV, YV), learning_rate=1e-2)
+    ens = fit_ensemble(init_ensemble(KEYS, 3), U, Y, **kw)
+    assert ens.models.w1.shape == (3, 3, 2) and len(ens.stop_reasons) == 3
+    for i, key in enumerate(KEYS):
+        one = fit(DRN(3, key=key), U, Y, **kw)
+        mem = ens.member(i)
+        assert mem.stop_reason == one.stop_reason and mem.best_epoch == one.best_epoch
+        np.testing.assert_allclose(mem.history["loss"], one.history["loss"], rtol=1e-9)
+        np.testing.assert_allclose(mem.history["val_loss"], one.history["val_loss"], rtol=1e-9)
+        assert tree_allclose(mem.model, one.model, rtol=1e-8, atol=1e-10)
+    assert ens.best == int(np.argmin(ens.best_val))
+    assert tree_allclose(ens.best_model, _pick(ens.models, ens.best))
+
+
+def test_diverging_member_is_masked():
+    models = init_ensemble(KEYS, 3)
+    models = eqx.tree_at(lambda m: m.w2, models, models.w2.at[1].multiply(1e200))
+    ens = fit_ensemble(models, U, Y, method="gd", epochs=20, learning_rate=1e-3)
+    assert ens.diverged.tolist() == [False, True, False]
+    assert ens.stop_reasons[1] == "non-finite loss" and ens.best != 1
+    for i in (0, 2):
+        one = fit(DRN(3, key=KEYS[i]), U, Y, method="gd", epochs=20, learning_rate=1e-3)
+        np.testing.assert_allclose(ens.member(i).history["loss"], one.history["loss"], rtol=1e-9)
+    assert np.isnan(ens.history["loss"][1, 1:]).all()
+
+
+def test_variants_grid():
+    uv2, yv2 = U[:70] * 0.8, TRUE(U[:70] * 0.8) * 1.2
+    ens = fit_ensemble(
+        init_ensemble(KEYS[:2], 3), [U, uv2], [Y, yv2], variants=True, epochs=6,
+        validation=[(UV, YV), (UV, YV * 1.2)],
+    )  # fmt: skip
+    assert ens.variant.tolist() == [0, 0, 1, 1] and ens.init.tolist() == [0, 1, 0, 1]
+    one = fit(DRN(3, key=KEYS[1]), uv2, yv2, epochs=6, validation=(UV, YV * 1.2))
+    np.testing.assert_allclose(ens.member(3).history["loss"], one.history["loss"], rtol=1e-9)
+    assert tree_allclose(_pick(ens.models, 3), one.model, rtol=1e-8, atol=1e-10)
+
+
+def test_bad_input():
+    with pytest.raises(TypeError, match="models"):
+        fit_ensemble(DRN(3, key=KEYS[0]), U, Y)
+    with pytest.raises(ValueError, match="keys"):
+        init_ensemble(jnp.zeros((0, 2), jnp.uint32))
+    with pytest.raises(TypeError, match="variants"):
+        fit_ensemble(init_ensemble(KEYS, 3), U, Y, variants=True)
+    with pytest.raises(ValueError, match="validation"):
+        fit_ensemble(init_ensemble(KEYS, 3), [U], [Y], variants=True, validation=(UV, YV))
+    with pytest.raises(ValueError, match="epochs"):
+        fit_ensemble([DRN(3, key=k) for k in KEYS], U, Y, epochs=-1)
