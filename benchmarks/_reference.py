@@ -167,6 +167,47 @@ def jax_rtrl(p, u, y, *, jacobian: bool = False):
     return (F, unravel(g), rows) if jacobian else (F, unravel(g))
 
 
+def rtrl_ensemble(p, u, y, *, chunk: int = 128):
+    """Eq. (14) for K networks at once, the ensemble axis last and processed in cache-sized chunks.
+
+    ``p`` holds stacked weights with a leading K axis (as ``vmap`` would take them). Written for
+    the benchmark as a yardstick of what XLA:CPU reaches: closed-form explicit derivatives
+    (dc/dn = w2 (1 - h^2), ...), elementwise ops only (no batched ``dot_general``), the sensitivity
+    arrays laid out (P, chunk) so each step touches a few contiguous, cache-resident arrays.
+    Returns F (K,) and the flat gradient (K, P) in the order w1[:,0], w1[:,1], w3[:,0], w3[:,1],
+    b1, w2, b2.
+    """
+    K, m = p["b1"].shape
+    chunk = min(chunk, K)
+    if K % chunk:
+        raise ValueError(f"K = {K} must be a multiple of chunk = {chunk}")
+    # (n_chunks, ..., chunk): ensemble axis last inside a chunk.
+    lay = lambda a: jnp.moveaxis(a.reshape((K // chunk, chunk) + a.shape[1:]), 1, -1)
+    w1, w3, b1, w2, b2 = (lay(p[k]) for k in FIELDS)
+
+    def one_chunk(w):
+        w1, w3, b1, w2, b2 = w
+
+        def step(carry, inp):
+            p1, c1, c2, s1, s2, F, g = carry
+            ut, yt = inp
+            h = jnp.tanh(w1[:, 0] * ut + w1[:, 1] * p1 + w3[:, 0] * c1 + w3[:, 1] * c2 + b1)
+            c = jnp.sum(w2 * h, 0) + b2
+            dn = w2 * (1 - h * h)  # dc/dn_j
+            ex = jnp.concatenate([dn * ut, dn * p1, dn * c1, dn * c2, dn, h, jnp.ones_like(c)[None]])
+            s = ex + jnp.sum(dn * w3[:, 0], 0) * s1 + jnp.sum(dn * w3[:, 1], 0) * s2  # eq. (14)
+            e = c - yt
+            return (jnp.full_like(c, ut), c, c1, s, s1, F + e * e, g + 2 * e * s), None
+
+        z = jnp.zeros((chunk,), u.dtype)
+        zs = jnp.zeros((6 * m + 1, chunk), u.dtype)
+        (_, _, _, _, _, F, g), _ = jax.lax.scan(step, (z, z, z, zs, zs, z, zs), (u, y))
+        return F, g
+
+    F, g = jax.lax.map(one_chunk, (w1, w3, b1, w2, b2))
+    return F.reshape(K), jnp.moveaxis(g, -1, 1).reshape(K, 6 * m + 1)
+
+
 def jax_loss(p, u, y):
     e = jax_rollout(p, u) - y
     return e @ e  # eq. (12)

@@ -8,7 +8,10 @@ Variants, per gradient of F (eq. 12):
   gives the explicit derivatives, the total sensitivities are carried forward);
 - ``rtrl_jvp``: jaxdrn's eq. (14) with ``jax.jvp`` tangents (``method="jvp"``);
 - ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
-- ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``).
+- ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``);
+- yardsticks, not jaxdrn: ``rtrl_ref`` (a 30-line eq. (14) scan over u, y, ``_reference.jax_rtrl``)
+  and ``rtrl_ens_ref`` (closed-form eq. (14) with the ensemble axis last, in chunks of 128,
+  ``_reference.rtrl_ensemble``), to tell what XLA:CPU can reach from what jaxdrn reaches.
 Per Jacobian dc(t)/dx (Q x P):
 - ``rtrl``: ``jaxdrn.jacobian`` (the same eq. (14) pass, rows stored);
 - ``jacfwd``: ``jax.jacfwd`` through ``model(u)``;
@@ -36,7 +39,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
-GRAD_VARIANTS = ("rtrl", "rtrl_jvp", "fwd", "bptt")
+GRAD_VARIANTS = ("rtrl", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+REFERENCE = ("rtrl_ref", "rtrl_ens_ref")
 JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
 BASE = {"Q": 1000, "m": 10, "K": 1}
 AXES = {"Q": (100, 1000, 10_000, 100_000), "m": (5, 10, 40, 160), "K": (1, 16, 256, 4096)}
@@ -66,6 +70,8 @@ def grad_fn(variant: str):
     if variant in ("rtrl", "rtrl_jvp", "bptt"):
         method = {"rtrl": "rtrl", "rtrl_jvp": "jvp", "bptt": "bptt"}[variant]
         return lambda mod, u, y: jaxdrn.loss_and_grad(mod, u, y, method=method)
+    if variant == "rtrl_ref":
+        return lambda mod, u, y: R.jax_rtrl({k: getattr(mod, k) for k in R.FIELDS}, u, y)
     if variant == "fwd":
 
         def f(mod, u, y):
@@ -107,12 +113,19 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
         return f"forward mode pushes P = {P} tangents through every step: K*Q*P*m = {K * Q * P * m:.1e}"
     if kind == "grad" and variant == "rtrl_jvp" and K * Q * P * m > 5e10:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
+    if variant == "rtrl_ens_ref" and K == 1 and (Q != BASE["Q"] or m != BASE["m"]):
+        return "ensemble yardstick: run along the K axis only"
     return None
 
 
 def build(kind: str, variant: str, Q: int, m: int, K: int):
     """The compiled function and its arguments for one case."""
     models, u, y = make_case(Q, m, K)
+    if variant == "rtrl_ens_ref":  # takes the whole stacked ensemble, no vmap
+        stacked = {k: getattr(models, k) if K > 1 else getattr(models, k)[None] for k in R.FIELDS}
+        f = lambda p, u, y: R.rtrl_ensemble(p, u, y, chunk=min(K, 128))
+        compiled, rec = C.compile_stats(f, stacked, u, y)
+        return compiled, (stacked, u, y), rec
     f = grad_fn(variant) if kind == "grad" else jac_fn(variant)
     args = (models, u, y) if kind == "grad" else (models, u)
     if K > 1:
