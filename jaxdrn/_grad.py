@@ -9,10 +9,12 @@ from jax.flatten_util import ravel_pytree
 from ._bptt import bptt_loss_and_grad
 from ._drn import DRN
 from ._loss import as_dataset, check_data
-from ._rtrl import rtrl_loss_and_flat_grad, rtrl_scan
+from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._validate import check_choice
 
-GRADIENT_METHODS = ("rtrl", "jvp", "bptt")
+GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
+# RTRL variants by the way they get the per-step derivatives (see jaxdrn._rtrl).
+SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "structured"}
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -21,15 +23,16 @@ def flat_loss_and_grad(model: DRN, data, method: str):
     **Arguments:**
     - `model`: the DRN.
     - `data`: a `SeqData` with a leading experiment axis.
-    - `method`: `"rtrl"` (RTRL, reverse-mode explicit derivatives), `"jvp"` (RTRL with `jax.jvp`
-      forward sensitivities) or `"bptt"`.
+    - `method`: `"rtrl"` (RTRL, hand-derived explicit derivatives), `"vjp"` (RTRL, explicit
+      derivatives by one reverse pass per step), `"jvp"` (RTRL with `jax.jvp` forward tangents)
+      or `"bptt"`.
 
     **Returns:** (F, gradient (P,)) over the flat x of `ravel_pytree(model)`.
     """
     if method == "bptt":
         f, g = bptt_loss_and_grad(model, data)
         return f, ravel_pytree(g)[0]
-    return rtrl_loss_and_flat_grad(model, data, sensitivity="jvp" if method == "jvp" else "vjp")
+    return rtrl_loss_and_flat_grad(model, data, sensitivity=SENSITIVITY[method])
 
 
 @eqx.filter_jit
@@ -47,8 +50,9 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
     - `u`, `y`: inputs and targets; one array each, or lists/tuples of arrays for several
       experiments
       (F is then summed over them).
-    - `method`: `"rtrl"` (eqs. 13-14 forward in time, explicit derivatives by one reverse pass per
-      step), `"jvp"` (RTRL with `jax.jvp` tangents) or `"bptt"` (reverse mode through the scan).
+    - `method`: `"rtrl"` (eqs. 13-14 forward in time with hand-derived explicit derivatives),
+      `"vjp"` (RTRL, explicit derivatives by one reverse pass per step), `"jvp"` (RTRL with
+      `jax.jvp` forward tangents) or `"bptt"` (reverse mode through the scan).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
 
     **Returns:** (F, gradient as a `DRN` whose arrays are dF/d(weight)).
@@ -83,19 +87,19 @@ def _index(data, i):
     return jax.tree_util.tree_map(lambda a: a[i], data)
 
 
-def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "vjp"):
+def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "structured"):
     """The dynamic Jacobian dc(t)/dx of the closed-loop outputs, by the RTRL pass of eq. (14).
 
     **Arguments:**
     - `model`: the DRN.
     - `u`: inputs, one array (or a list of arrays: one Jacobian each).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__`.
-    - `sensitivity`: `"vjp"` or `"jvp"` (see `jaxdrn._rtrl`).
+    - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"` (see `jaxdrn._rtrl`).
 
     **Returns:** (Q, P) for one output, (Q, n_out, P) otherwise (a list of those for a list `u`);
     the columns follow `jax.flatten_util.ravel_pytree(model)[0]`.
     """
-    check_choice("sensitivity", sensitivity, ("vjp", "jvp"))
+    check_choice("sensitivity", sensitivity, SENSITIVITIES)
     check_data(u)
     rows = _jacobian(model, u, u_init, y_init, sensitivity)
     if model.n_out == 1:

@@ -5,11 +5,13 @@ in the order w1, w3, b1, w2, b2, each row-major); that is also the column order 
 The scan carries the output history c(t-1..t-h), the total sensitivities dc(t-k)/dx of eq. (14)
 for k = 1..h, and the accumulators, so memory does not grow with the sequence length Q.
 
-Two ways of getting the per-step derivatives are offered (`sensitivity=`):
-- `"vjp"` (default): one reverse pass through the cell per output channel gives all explicit
+Three ways of getting the per-step derivatives are offered (`sensitivity=`):
+- `"structured"` (default): the explicit derivatives written out by hand from eqs. (9)-(11) (the
+  DRN's structure makes them a few outer products); fastest, above all for vmapped ensembles.
+- `"vjp"`: one reverse pass through the cell per output channel gives all explicit
   derivatives at once, de c(t)/dx (n_out x P) and de c(t)/dc(t-k) (n_out x n_out per delay).
   With a scalar output this is a single reverse pass per step, O(P) work instead of the O(P m)
-  of P forward tangents: cheaper, and the reason it is the default.
+  of P forward tangents.
 - `"jvp"`: `jax.jvp` pushes the P tangent directions (e_i for x, dc(t-k)/dx_i for the fed-back
   outputs) through the cell, which gives the total derivative of eq. (14) directly, as forward
   mode intends.
@@ -24,29 +26,72 @@ from jax.flatten_util import ravel_pytree
 from ._drn import DRN
 from ._loss import SeqData
 
-SENSITIVITIES = ("vjp", "jvp")
+SENSITIVITIES = ("structured", "vjp", "jvp")
+
+
+def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
+    """c(t) and dc(t)/dx from hand-derived explicit derivatives (checked against autodiff in tests).
+
+    With delta_o = w2[o] * (1 - y^2): de c_o/dw1 = delta_o (x) z_in, de c_o/dw3 = delta_o (x) z_fb,
+    de c_o/db1 = delta_o, de c_o/dw2[o] = y, de c_o/db2[o] = 1, and de c_o/dz_fb = w3^T delta_o.
+    Written with broadcasts and small reductions instead of dots: under `vmap` over many networks
+    XLA fuses them into a few loops per step, where batched tiny matmuls would each be a kernel.
+    """
+    w1, w3, b1, w2, b2 = model.w1, model.w3, model.b1, model._w2(), model._b2()
+    n_out = w2.shape[0]
+    n = w1 @ z_in_t + w3 @ z_fb + b1  # eq. (11)
+    y = jnp.tanh(n)  # eq. (10)
+    c = w2 @ y + b2  # eq. (9)
+    delta = w2 * (1.0 - y * y)  # (n_out, m)
+    eye = jnp.eye(n_out, dtype=c.dtype)
+    if n_out == 1:
+        d0 = delta[0]
+        one = jnp.ones((1,), c.dtype)
+        pieces = [jnp.outer(d0, z_in_t).ravel(), jnp.outer(d0, z_fb).ravel(), d0, y, one]
+        ex = jnp.concatenate(pieces)[None]
+    else:
+        ex = jnp.concatenate(
+            [
+                (delta[:, :, None] * z_in_t).reshape(n_out, -1),
+                (delta[:, :, None] * z_fb).reshape(n_out, -1),
+                delta,
+                (eye[:, :, None] * y).reshape(n_out, -1),
+                eye,
+            ],
+            axis=1,
+        )  # same order as ravel_pytree(model): w1, w3, b1, w2, b2
+    efb = delta @ w3  # (n_out, df)
+    s = ex
+    for k, s_k in enumerate(s_fb):  # eq. (14)
+        d_k = efb[:, k * n_out : (k + 1) * n_out]
+        # (a size-1 reduction would end XLA's fusion, so SISO multiplies directly)
+        s = s + (d_k * s_k if n_out == 1 else jnp.sum(d_k[:, :, None] * s_k[None], axis=1))
+    return c, s
 
 
 def _step_sensitivity(model_of, x, z_in_t, z_fb, s_fb, sensitivity):
-    """c(t) and its total derivative dc(t)/dx (n_out, P), eq. (14); s_fb is (nfb, n_out, P)."""
+    """c(t) and its total derivative dc(t)/dx (n_out, P), eq. (14); s_fb lists dc(t-d_k)/dx."""
+    if sensitivity == "structured":
+        return _structured_step(model_of(x), z_in_t, z_fb, s_fb)
     cell = lambda xx, zz: model_of(xx).cell(z_in_t, zz)
     if sensitivity == "jvp":
-        tangents_fb = s_fb.reshape(-1, x.shape[0]).T  # (P, nfb * n_out)
+        tangents_fb = jnp.concatenate(s_fb, axis=0).T  # (P, nfb * n_out)
         eye = jnp.eye(x.shape[0], dtype=x.dtype)
         push = lambda tx, tz: jax.jvp(cell, (x, z_fb), (tx, tz))
         c, dc = jax.vmap(push, out_axes=(None, 0))(eye, tangents_fb)
         return c, dc.T
     c, vjp_fn = jax.vjp(cell, x, z_fb)
     n_out = c.shape[0]
-    ex, efb = jax.vmap(vjp_fn)(
-        jnp.eye(n_out, dtype=c.dtype)
-    )  # explicit derivatives, rows per output
-    nfb = s_fb.shape[0]
-    d = efb.reshape(n_out, nfb, n_out)  # de c(t)/dc(t - d_k), eq. (14)
-    return c, ex + jnp.einsum("okj,kjp->op", d, s_fb)
+    # explicit derivatives de c(t)/dx and de c(t)/dc(t - d_k), one row per output channel
+    ex, efb = jax.vmap(vjp_fn)(jnp.eye(n_out, dtype=c.dtype))
+    s = ex
+    for k, s_k in enumerate(s_fb):  # eq. (14)
+        d_k = efb[:, k * n_out : (k + 1) * n_out]
+        s = s + (d_k * s_k if n_out == 1 else d_k @ s_k)
+    return c, s
 
 
-def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str = "vjp"):
+def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str = "structured"):
     """One forward-in-time pass over one sequence with the sensitivities of eq. (14).
 
     **Arguments:**
@@ -55,7 +100,7 @@ def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str
     - `want`: `"grad"` for (F, dF/dx) by eq. (13); `"gn"` for (F, J^T W J, J^T W r) with r = c - y,
       the Gauss-Newton terms that Levenberg-Marquardt needs, accumulated in the scan; `"jac"` for
       (F, J) with the Jacobian rows dc(t)/dx in physical units, shape (Q, n_out, P).
-    - `sensitivity`: `"vjp"` or `"jvp"` (see the module docstring).
+    - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"` (see the module docstring).
 
     **Returns:** a tuple as described for `want`; all vectors over the flat x of
     `ravel_pytree(model)`.
@@ -64,9 +109,11 @@ def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str
     p = x.shape[0]
     n_out = model.n_out
     h = model.max_feedback_delay
-    idx = jnp.asarray(model.feedback_delays) - 1
+    delays = model.feedback_delays
     dtype = x.dtype
-    s_init = jnp.zeros((h, n_out, p), dtype)  # initial conditions do not depend on x
+    # The histories are tuples (index k-1 holds time t-k), so shifting them is free: no copies.
+    c_init = tuple(data.c0[k] for k in range(h))
+    s_init = tuple(jnp.zeros((n_out, p), dtype) for _ in range(h))  # ICs do not depend on x
     if want == "grad":
         acc0 = (jnp.zeros((), dtype), jnp.zeros((p,), dtype))
     elif want == "gn":
@@ -77,40 +124,40 @@ def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str
     def step(carry, xs):
         chist, shist, acc = carry
         z_in_t, y_t, w_t = xs
-        c, s = _step_sensitivity(
-            unravel, x, z_in_t, chist[idx].reshape(-1), shist[idx], sensitivity
-        )
+        z_fb = jnp.concatenate([chist[d - 1] for d in delays])
+        s_fb = [shist[d - 1] for d in delays]
+        c, s = _step_sensitivity(unravel, x, z_in_t, z_fb, s_fb, sensitivity)
         r = c - y_t
         f = acc[0] + jnp.sum(w_t * r * r)
         if want == "grad":
-            acc = (f, acc[1] + 2.0 * (w_t * r) @ s)  # eq. (13): dF/dc(t) = -2 w e(t)
+            # eq. (13), with dF/dc(t) = -2 w e(t)
+            wr = w_t * r
+            g = wr[0] * s[0] if n_out == 1 else jnp.sum(wr[:, None] * s, axis=0)
+            acc = (f, acc[1] + 2.0 * g)
         elif want == "gn":
             ws = w_t[:, None] * s
             acc = (f, acc[1] + s.T @ ws, acc[2] + ws.T @ r)
         else:
             acc = (f,)
-        carry = (
-            jnp.concatenate([c[None], chist[:-1]], axis=0),
-            jnp.concatenate([s[None], shist[:-1]], axis=0),
-            acc,
-        )
+        carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc)
         return carry, (s if want == "jac" else None)
 
-    (_, _, acc), rows = jax.lax.scan(step, (data.c0, s_init, acc0), (data.z_in, data.yn, data.w))
+    xs = (data.z_in, data.yn, data.w)
+    (_, _, acc), rows = jax.lax.scan(step, (c_init, s_init, acc0), xs)
     if want == "jac":
         sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
         return acc[0], rows * jnp.reshape(sc, (-1, 1))
     return acc
 
 
-def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "vjp"):
+def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
     """F, J^T W J and J^T W r summed over a batch of sequences (leading axis), for
     Levenberg-Marquardt.
 
     **Arguments:**
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
-    - `sensitivity`: `"vjp"` or `"jvp"`.
+    - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"`.
 
     **Returns:** (F, JtJ (P, P), Jtr (P,)); the gradient of F is 2 * Jtr.
     """
@@ -118,13 +165,13 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "vjp"):
     return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)
 
 
-def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "vjp"):
+def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
     """F and dF/dx (flat) summed over a batch of sequences (leading axis) by RTRL.
 
     **Arguments:**
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
-    - `sensitivity`: `"vjp"` or `"jvp"`.
+    - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"`.
 
     **Returns:** (F, flat gradient (P,)).
     """

@@ -24,7 +24,7 @@ from jax.flatten_util import ravel_pytree
 
 from ._bptt import total_sse
 from ._drn import DRN
-from ._grad import GRADIENT_METHODS, flat_loss_and_grad
+from ._grad import GRADIENT_METHODS, SENSITIVITY, flat_loss_and_grad
 from ._lm import lm_step
 from ._loss import as_dataset, check_data
 from ._rtrl import gauss_newton
@@ -141,8 +141,7 @@ def _epoch(state: TrainState, template: DRN, data, val, opts: Options, hp: Hyper
     x, k = state.x, state.epoch
     model = unravel(x)
     if opts.method == "lm":
-        sens = "jvp" if opts.gradient == "jvp" else "vjp"
-        f, jtj, jtr = gauss_newton(model, data, sensitivity=sens)
+        f, jtj, jtr = gauss_newton(model, data, sensitivity=SENSITIVITY[opts.gradient])
         g = 2.0 * jtr
     else:
         f, g = flat_loss_and_grad(model, data, opts.gradient)
@@ -358,8 +357,8 @@ def fit(
       experiments (each rolled out from zero initial conditions; F sums over them).
     - `method`: `"lm"` (Levenberg-Marquardt on exact RTRL Jacobians, MATLAB trainlm semantics),
       `"gd"` (plain gradient descent, as the paper) or `"adam"`.
-    - `gradient`: how derivatives are computed: `"rtrl"`, `"jvp"` (RTRL with forward tangents) or
-      `"bptt"` (LM always uses RTRL Jacobians; `"jvp"` selects their forward-tangent variant).
+    - `gradient`: how derivatives are computed: `"rtrl"`, `"vjp"` or `"jvp"` (RTRL variants, see
+      `loss_and_grad`) or `"bptt"` (LM always uses RTRL Jacobians; `"vjp"`/`"jvp"` select how).
     - `epochs`: maximum number of epochs (parameter updates).
     - `validation`: optional `(u_val, y_val)` (arrays or lists); then training stops after
       `max_fail` epochs without a new best validation loss and the best network is returned.

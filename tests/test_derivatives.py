@@ -30,14 +30,16 @@ def _problem(cfg, seed, q=30):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_rtrl_bptt_finite_differences(cfg, seed):
     model, u, y = _problem(cfg, seed)
-    results = {m: loss_and_grad(model, u, y, method=m) for m in ("rtrl", "jvp", "bptt")}
+    results = {m: loss_and_grad(model, u, y, method=m) for m in ("rtrl", "vjp", "jvp", "bptt")}
     f_ref, g_ref = results["bptt"]
     for f, g in results.values():
         assert abs(float(f) - float(f_ref)) < 1e-10
         assert tree_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
     assert isinstance(g_ref, DRN) and g_ref.w1.shape == model.w1.shape
     x, unravel = ravel_pytree(model)
-    fd = central_difference(lambda xx: loss_and_grad(unravel(jnp.asarray(xx)), u, y)[0], x)
+    sse = jax.jit(lambda xx: jnp.sum((unravel(xx)(u).reshape(y.shape) - y) ** 2))
+    assert np.isclose(sse(x), f_ref, rtol=1e-12)  # F is eq. (12) on the closed-loop output
+    fd = central_difference(lambda xx: sse(jnp.asarray(xx)), x)
     np.testing.assert_allclose(flat(results["rtrl"][1]), fd, rtol=1e-6, atol=1e-6)
 
 
@@ -57,8 +59,8 @@ def test_several_experiments_sum():
 def test_jacobian_vs_jacrev(cfg):
     model, u, _ = _problem(cfg, 5, q=20)
     x, unravel = ravel_pytree(model)
-    ref = jax.jacrev(lambda xx: unravel(xx)(u))(x)
-    for s in ("vjp", "jvp"):
+    ref = jax.jit(jax.jacrev(lambda xx: unravel(xx)(u)))(x)
+    for s in ("structured", "vjp", "jvp"):
         jac = jacobian(model, u, sensitivity=s)
         assert jac.shape == ref.shape
         np.testing.assert_allclose(jac, ref, rtol=1e-10, atol=1e-12)
@@ -70,9 +72,8 @@ def test_vmap_grad_equals_per_member_and_jit():
     u = jnp.sin(jnp.arange(25) * 0.3)
     y = jnp.cos(jnp.arange(25) * 0.2)
     for method in ("rtrl", "bptt"):
-        fs, gs = eqx.filter_vmap(lambda m, method=method: loss_and_grad(m, u, y, method=method))(
-            models
-        )
+        per_member = lambda m, method=method: loss_and_grad(m, u, y, method=method)
+        fs, gs = eqx.filter_jit(eqx.filter_vmap(per_member))(models)
         for i, k in enumerate(keys):
             f, g = loss_and_grad(DRN(4, key=k), u, y, method=method)
             assert np.isclose(fs[i], f, rtol=1e-12)
