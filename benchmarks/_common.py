@@ -191,6 +191,38 @@ def _jsonable(x):
     return str(x)
 
 
+def figure(ncols: int, figsize):
+    """A row of matplotlib axes on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, ncols, figsize=figsize)
+    return fig, list(np.atleast_1d(axes))
+
+
+def save_figure(fig, axes, name: str, quick: bool, title: str) -> Path:
+    """Grid and legend on every axis, a title, and the PNG at :func:`plot_path`."""
+    import matplotlib.pyplot as plt
+
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title + (" (quick)" if quick else ""), fontsize=9)
+    fig.tight_layout()
+    path = plot_path(name, quick)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def main(name: str, doc: str, run: Callable[[bool], dict], argv=None) -> None:
+    """The `__main__` of a benchmark script: parse `--quick`, run, write the JSON."""
+    args = parse_args(doc.splitlines()[0], argv)
+    write_json(name, run(args.quick), args.out)
+
+
 def fmt_s(seconds: float | None) -> str:
     """Seconds in a compact human unit."""
     if seconds is None or not np.isfinite(seconds):

@@ -178,16 +178,12 @@ def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
     jax.block_until_ready(res)
     first = time.perf_counter() - t0
     t = C.time_median(run, repeats=repeats, warmup=0)
-    done = iterations
-    final = None
     if hasattr(res, "history"):
-        loss = res.history.get("loss", [])
-        done = max(len(loss) - 1, 1) if len(loss) > iterations else max(len(loss), 1)
-        final = float(np.sum((y - np.asarray(res.model(uj))) ** 2))
-        stop = str(getattr(res, "stop_reason", getattr(res, "reason", "")))
+        done = max(int(res.epochs), 1)
+        final = float(np.sum((y - np.asarray(res.final_model(uj))) ** 2))
+        stop = res.stop_reason
     else:
-        final = float(res[1][-1])
-        stop = "iterations"
+        done, final, stop = iterations, float(res[1][-1]), "iterations"
     return {"impl": impl, "first_call_s": first, "run": t, "iterations_done": int(done),
             "per_iteration_s": t["median_s"] / done, "sse_final": final, "stop": stop}
 
@@ -334,13 +330,31 @@ def run(quick: bool = False) -> dict:
             res["torch"]["compiled_cell_grad"]["median_s"] / best_grad)
     res["ratios"] = ratios
     print("ratios:", ratios)
+    plot(res)
     return res
 
 
-def main(argv=None):
-    args = C.parse_args(__doc__.splitlines()[0], argv)
-    C.write_json(NAME, run(args.quick), args.out)
+def plot(res) -> None:
+    """Bars: one LM iteration (pyrenn, jaxdrn) and one gradient (PyTorch, jaxdrn), log scale."""
+    fig, (a1, a2) = C.figure(2, (11, 3.8))
+    lm = {"pyrenn train_LM": res["pyrenn"]["per_iteration_s"],
+          "jaxdrn fit(lm)": res["jaxdrn_lm"]["per_iteration_s"]}
+    a1.barh(list(lm), list(lm.values()), color=["C3", "C0"], label="median per iteration")
+    a1.set(xscale="log", xlabel="seconds per LM iteration")
+    g = {}
+    t = res.get("torch", {})
+    if "eager_grad" in t:
+        g["PyTorch eager BPTT"] = t["eager_grad"]["median_s"]
+    if "compiled_cell_grad" in t:
+        g["PyTorch compiled cell"] = t["compiled_cell_grad"]["median_s"]
+    for k, v in res["jaxdrn_grad"].items():
+        g[f"jaxdrn {k}"] = v["time"]["median_s"]
+    a2.barh(list(g), list(g.values()), color=["C3", "C1", "C0", "C2"][: len(g)],
+            label="median per gradient")
+    a2.set(xscale="log", xlabel="seconds per gradient (F and dF/dx)")
+    C.save_figure(fig, (a1, a2), NAME, res["quick"],
+                  f"Peers, m = {res['m']}, Q = {res['Q']}, float64")
 
 
 if __name__ == "__main__":
-    main()
+    C.main(NAME, __doc__, run)

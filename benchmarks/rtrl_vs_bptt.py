@@ -103,8 +103,9 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
     P = 6 * m + 1
     if kind == "jac" and K * Q * P * 8 > MAX_BYTES / 4:
         return f"Jacobian output alone is K*Q*P*8 = {K * Q * P * 8 / 2**30:.1f} GiB"
-    if kind == "jac" and variant == "jacrev" and Q * Q * m * K > 2e9:
-        return f"jacrev does Q reverse passes of Q steps: Q^2*m*K = {Q * Q * m * K:.1e} (> 2e9)"
+    if kind == "jac" and variant == "jacrev" and Q * Q * m * K > 1e8:
+        return (f"jacrev does Q reverse passes of Q steps: Q^2*m = {Q * Q * m * K:.1e} > 1e8 "
+                "(measured 0.15 s and 160 MiB temp at Q = 1e3, m = 10; both grow as Q^2 m)")
     if kind == "jac" and variant == "jacrev" and K > 1:
         return "jacrev of an ensemble: measured 8.9 s and 2.5 GiB temp at K = 16, Q = 1000"
     if kind == "jac" and K > 16:
@@ -250,13 +251,8 @@ def summarize(cases) -> dict:
 
 
 def plot(res) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cases = res["cases"]
-    fig, axs = plt.subplots(1, 4, figsize=(18, 4))
+    fig, axs = C.figure(4, (18, 4))
     for variant in GRAD_VARIANTS:
         pts = [(c["Q"], c["median_s"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
                and c["m"] == 10 and c["K"] == 1 and "median_s" in c]
@@ -287,20 +283,9 @@ def plot(res) -> None:
             axs[3].loglog(*zip(*sorted(pts)), "o-", label=variant)
     axs[3].axhline(20e6, color="gray", ls=":", label="target 20 M/s")
     axs[3].set(xlabel="ensemble size K", ylabel="network-steps / s", title="gradient throughput")
-    for ax in axs:
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores"
-                 f"{', quick' if res['quick'] else ''})")
-    fig.tight_layout()
-    fig.savefig(C.plot_path(NAME, res["quick"]), dpi=90)
-    plt.close(fig)
-
-
-def main(argv=None):
-    args = C.parse_args(__doc__.splitlines()[0], argv)
-    C.write_json(NAME, run(args.quick), args.out)
+    C.save_figure(fig, axs, NAME, res["quick"],
+                  f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores)")
 
 
 if __name__ == "__main__":
-    main()
+    C.main(NAME, __doc__, run)

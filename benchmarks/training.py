@@ -134,12 +134,7 @@ def _median_or_none(values):
 
 
 def plot(res) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, (a1, a2) = C.figure(2, (12, 4.2))
     colors = dict(zip(CONFIGS, ("C0", "C1", "C2", "C3")))
     for r in res["runs"]:
         lab = r["label"] if r["seed"] == res["seeds"][0] else None
@@ -149,20 +144,9 @@ def plot(res) -> None:
     a1.set(xscale="log", xlabel="wall time after compilation (s)", ylabel="F (SSE, training)")
     a2.set(xscale="log", xlabel="wall time after compilation (s)", ylabel="validation FIT %",
            ylim=(-50, 100))
-    for ax in (a1, a2):
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"Training m = 10 on {res['data']} ({len(res['seeds'])} seeds, float64"
-                 f"{', quick' if res['quick'] else ''})", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(C.plot_path(NAME, res["quick"]), dpi=90)
-    plt.close(fig)
-
-
-def main(argv=None):
-    args = C.parse_args(__doc__.splitlines()[0], argv)
-    C.write_json(NAME, run(args.quick), args.out)
+    C.save_figure(fig, (a1, a2), NAME, res["quick"],
+                  f"Training m = 10 on {res['data']} ({len(res['seeds'])} seeds, float64)")
 
 
 if __name__ == "__main__":
-    main()
+    C.main(NAME, __doc__, run)
