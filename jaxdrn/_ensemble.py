@@ -67,11 +67,30 @@ def _pad_variants(seqs: list[SeqData]) -> SeqData:
     )
 
 
-def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants):
+def _block_size(k: int, block: int) -> int:
+    """The largest divisor of k that is <= block (0: no blocking worth doing)."""
+    if k <= block:
+        return 0
+    b = max(d for d in range(1, block + 1) if k % d == 0)
+    return b if 4 * b >= block else 0
+
+
+def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants, block):
     split = lambda a: a.reshape((n_variants, -1) + a.shape[1:])
     s = jax.tree_util.tree_map(split, state)
     one = lambda st, d, v: run_chunk(st, template, d, v, opts, hp, n)
-    inner = jax.vmap(one, in_axes=(0, None, None))  # K initialisations share a dataset
+    members = jax.vmap(one, in_axes=(0, None, None))  # K initialisations share a dataset
+    k = s.x.shape[1]
+    b = _block_size(k, block)
+    if b:
+        # Blocks of b members one after another (lax.map), each block vmapped: a block's scan
+        # state stays in cache, where one vmap over thousands of members is memory-bound.
+        def inner(st, d, v):
+            st = jax.tree_util.tree_map(lambda a: a.reshape((k // b, b) + a.shape[1:]), st)
+            out = jax.lax.map(lambda sb: members(sb, d, v), st)
+            return jax.tree_util.tree_map(lambda a: a.reshape((k,) + a.shape[2:]), out)
+    else:
+        inner = members
     outer = jax.vmap(inner, in_axes=(0, 0, 0 if val is not None else None))
     s = outer(s, data, val)
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
@@ -151,6 +170,7 @@ def fit_ensemble(
     checkpoint=None,
     checkpoint_every: int = 10,
     resume=None,
+    block: int = 256,
 ) -> EnsembleResult:
     """Train K initialisations (x V dataset variants) at once; each member as `fit` would.
 
@@ -162,6 +182,8 @@ def fit_ensemble(
       on every variant (K * V members).
     - `variants`: whether `u`, `y` (and `validation`) hold V dataset variants (e.g. payloads).
     - `validation`: `(u_val, y_val)` as for `fit`; with `variants=True`, a list of V such pairs.
+    - `block`: members vmapped together; larger ensembles run block after block (a divisor of
+      K near `block` is used), which keeps each block's state in cache.
     - the other options: as for `fit`.
 
     **Returns:** an `EnsembleResult`.
@@ -209,7 +231,10 @@ def fit_ensemble(
     if resume is not None:
         state, times = read_checkpoint(resume, state, opts, template)
     hp = Hyper.of(opts, state.x.dtype)
-    run = lambda s, n: _run_ensemble_chunk(s, template, data, val, _static(opts), hp, n, n_var)
+    block = check_positive_int("block", block)
+    run = lambda s, n: _run_ensemble_chunk(
+        s, template, data, val, _static(opts), hp, n, n_var, block
+    )
     n_rec = lambda s: int(jnp.max(s.epoch + s.done.astype(jnp.int32)))
 
     def describe(s):

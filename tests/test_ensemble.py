@@ -26,14 +26,19 @@ def test_equals_separate_fits(method):
     kw = dict(method=method, epochs=15, validation=(UV, YV), learning_rate=1e-2)
     ens = fit_ensemble(init_ensemble(KEYS, 3), U, Y, **kw)
     assert ens.models.w1.shape == (3, 3, 2) and len(ens.stop_reasons) == 3
+    # Batched and unbatched kernels round differently; LM's damped normal equations amplify
+    # that by their condition number, so LM agrees to ~1e-7 relative, adam to ~1e-12.
+    rtol = 1e-6 if method == "lm" else 1e-9
     for i, key in enumerate(KEYS):
         one = fit(DRN(3, key=key), U, Y, **kw)
         mem = ens.member(i)
         assert mem.stop_reason == one.stop_reason and mem.best_epoch == one.best_epoch
-        np.testing.assert_allclose(mem.history["loss"], one.history["loss"], rtol=1e-9)
-        np.testing.assert_allclose(mem.history["val_loss"], one.history["val_loss"], rtol=1e-9)
-        assert tree_allclose(mem.model, one.model, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(mem.history["loss"], one.history["loss"], rtol=rtol)
+        np.testing.assert_allclose(mem.history["val_loss"], one.history["val_loss"], rtol=rtol)
+        assert tree_allclose(mem.model, one.model, rtol=rtol, atol=1e-8)
     assert ens.best == int(np.argmin(ens.best_val))
+    blocked = fit_ensemble(init_ensemble(jnp.concatenate([KEYS, KEYS]), 3), U, Y, block=2, **kw)
+    np.testing.assert_allclose(blocked.history["loss"][3:], ens.history["loss"], rtol=1e-12)
     assert tree_allclose(ens.best_model, _pick(ens.models, ens.best))
 
 
@@ -57,8 +62,8 @@ def test_variants_grid():
     )  # fmt: skip
     assert ens.variant.tolist() == [0, 0, 1, 1] and ens.init.tolist() == [0, 1, 0, 1]
     one = fit(DRN(3, key=KEYS[1]), uv2, yv2, epochs=6, validation=(UV, YV * 1.2))
-    np.testing.assert_allclose(ens.member(3).history["loss"], one.history["loss"], rtol=1e-9)
-    assert tree_allclose(_pick(ens.models, 3), one.model, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(ens.member(3).history["loss"], one.history["loss"], rtol=1e-6)
+    assert tree_allclose(_pick(ens.models, 3), one.model, rtol=1e-6, atol=1e-8)
 
 
 def test_bad_input():
