@@ -63,6 +63,7 @@ class Hyper(NamedTuple):
     mu_inc: jax.Array
     mu_max: jax.Array
     max_fail: jax.Array
+    epochs: jax.Array
 
     @classmethod
     def of(cls, opts: "Options", dtype) -> "Hyper":
@@ -71,12 +72,20 @@ class Hyper(NamedTuple):
         return cls(
             f(opts.learning_rate), f(opts.goal), f(opts.min_grad), f(opts.mu_dec),
             f(opts.mu_inc), f(opts.mu_max), jnp.asarray(opts.max_fail, jnp.int32),
+            jnp.asarray(opts.epochs, jnp.int32),
         )  # fmt: skip
 
 
+def history_length(epochs: int) -> int:
+    """Length of the history buffers: epochs + 1 rounded up to a power of two (>= 16), so that
+    runs with different `epochs` mostly share one compiled program."""
+    return max(16, 1 << (int(epochs)).bit_length())
+
+
 def _static(opts: "Options") -> "Options":
-    # The part of the settings that keys compilation: numbers reset to their defaults.
-    return Options(opts.method, opts.gradient, opts.epochs, has_val=opts.has_val)
+    # The part of the settings that keys compilation (numbers reset to their defaults; epochs
+    # only through the bucketed history length).
+    return Options(opts.method, opts.gradient, history_length(opts.epochs), has_val=opts.has_val)
 
 
 class TrainState(eqx.Module):
@@ -116,8 +125,7 @@ def init_state(model: DRN, opts: Options, mu: float) -> TrainState:
     x = ravel_pytree(model)[0]
     dt = x.dtype
     opt_state = () if opts.method == "lm" else _optimizer(opts, 1.0).init(x)
-    n = opts.epochs + 1
-    nan = jnp.full((n,), jnp.nan, dt)
+    nan = jnp.full((history_length(opts.epochs),), jnp.nan, dt)
     i32 = lambda v: jnp.asarray(v, jnp.int32)
     return TrainState(
         x=x,
@@ -157,7 +165,7 @@ def _epoch(state: TrainState, template: DRN, data, val, opts: Options, hp: Hyper
     # trainlm's order of checks, with a non-finite loss (gd/adam) first.
     checks = [
         (~finite, 6),
-        (k >= opts.epochs, 1),
+        (k >= hp.epochs, 1),
         (f <= hp.goal, 2),
         (gnorm < hp.min_grad, 3),
     ]
