@@ -38,15 +38,18 @@ def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
     """K freshly initialised DRNs stacked on a leading axis (member k equals `DRN(key=keys[k])`).
 
     **Arguments:**
-    - `keys`: PRNG keys, shape (K, 2) (e.g. `jax.random.split(key, K)`).
+    - `keys`: K PRNG keys (e.g. `jax.random.split(key, K)`; typed or raw).
     - `hidden`: hidden neurons per network.
     - `kwargs`: further `DRN` options (n_in, n_out, delays, scaling, dtype).
 
     **Returns:** a `DRN` whose arrays have a leading axis of size K.
     """
     keys = jnp.asarray(keys)
-    if keys.ndim != 2 or keys.shape[0] == 0:
-        raise ValueError(f"`keys` must have shape (K, 2) with K >= 1; got {tuple(keys.shape)}.")
+    typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)  # jax.random.key vs PRNGKey
+    if keys.ndim != (1 if typed else 2) or keys.shape[0] == 0:
+        raise ValueError(
+            f"`keys` must hold K >= 1 keys, shape (K,) typed or (K, 2) raw; got {keys.shape}."
+        )
     return eqx.filter_vmap(lambda k: DRN(hidden, key=k, **kwargs))(keys)
 
 
