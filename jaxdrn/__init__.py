@@ -8,6 +8,35 @@ This module only re-exports; each concept lives in one private module.
 __version__ = "0.1.0"
 
 # --- plant: arm, motors, uncertainty, simulation, experiments (issue 2) ---
+from ._arm import ArmParams as ArmParams
+from ._arm import coriolis as coriolis
+from ._arm import forward_dynamics as forward_dynamics
+from ._arm import gravity as gravity
+from ._arm import mass_matrix as mass_matrix
+from ._arm import with_payload as with_payload
+from ._experiment import Dataset as Dataset
+from ._experiment import DataReport as DataReport
+from ._experiment import make_dataset as make_dataset
+from ._experiment import make_signal as make_signal
+from ._experiment import PDServo as PDServo
+from ._motor import MotorParams as MotorParams
+from ._robot import default_robot as default_robot
+from ._robot import inverse_dynamics as inverse_dynamics
+from ._robot import joint_acceleration as joint_acceleration
+from ._robot import Robot as Robot
+from ._signals import aprbs as aprbs
+from ._signals import chirp as chirp
+from ._signals import multisine as multisine
+from ._signals import random_steps as random_steps
+from ._simulate import simulate as simulate
+from ._simulate import Trajectory as Trajectory
+from ._uncertainty import CoulombFriction as CoulombFriction
+from ._uncertainty import default_uncertainty as default_uncertainty
+from ._uncertainty import DisturbanceTorque as DisturbanceTorque
+from ._uncertainty import PayloadVariation as PayloadVariation
+from ._uncertainty import SumOf as SumOf
+from ._uncertainty import Uncertainty as Uncertainty
+from ._uncertainty import UserTerm as UserTerm
 
 # --- model and derivatives: DRN, RTRL, BPTT (issue 3) ---
 from ._drn import DRN as DRN

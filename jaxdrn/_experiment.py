@@ -1,0 +1,277 @@
+"""Identification experiments of Section 4: the PD joint servo, and `make_dataset`."""
+
+import dataclasses
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._arm import with_payload
+from ._motor import _per_joint
+from ._robot import Robot, default_robot
+from ._signals import aprbs, chirp, multisine, random_steps
+from ._simulate import simulate
+from ._validate import check_choice, check_finite, check_positive, check_positive_int, check_shape
+
+THETA_LIMIT = 1.57
+COMMAND_LIMIT = 10.0
+SIGNALS = ("aprbs", "random_steps", "multisine", "chirp")
+
+
+class PDServo(eqx.Module):
+    """The conventional decentralized PD joint servo named in the paper's introduction.
+
+    A command p [V] in [-10, 10] is a position reference `theta_ref = p * pi/20` rad (so +-10 V maps
+    to +-pi/2 rad); the armature voltage is `kp (theta_ref - theta) - kd dtheta` per joint, and the
+    amplifier saturates it at `motors.u_max` (done by `simulate`). Evaluated at every RK4 stage: an
+    analog (or kHz-rate digital) servo loop, much faster than the 10 ms identification sample.
+
+    **Arguments:**
+
+    - `kp`: proportional gains [V/rad], scalar or shape (2,).
+    - `kd`: derivative gains [V s/rad], scalar or shape (2,).
+    - `ref_scale`: reference per command volt [rad/V].
+    """
+
+    kp: Float[ArrayLike, "2"] = eqx.field(default=(12.0, 12.0), converter=_per_joint)
+    kd: Float[ArrayLike, "2"] = eqx.field(default=(0.0, 0.0), converter=_per_joint)
+    ref_scale: Float[ArrayLike, ""] = eqx.field(default=np.pi / 20, converter=jnp.asarray)
+
+    def __check_init__(self):
+        check_positive("kp", self.kp)
+        check_positive("kd", self.kd, allow_zero=True)
+        check_positive("ref_scale", self.ref_scale)
+
+    def __call__(self, theta, dtheta, command):
+        """Armature voltage demanded for `command` at state (`theta`, `dtheta`), shape (2,)."""
+        return self.kp * (self.ref_scale * command - theta) - self.kd * dtheta
+
+
+@dataclasses.dataclass(frozen=True)
+class DataReport:
+    """What `make_dataset` did to keep the data in range.
+
+    **Arguments:**
+
+    - `theta_limit`, `command_limit`: the bounds [rad], [V].
+    - `clipped_train`, `clipped_val`: number of output samples clipped to `theta_limit`.
+    - `max_abs_theta`: the largest |theta| before clipping [rad].
+    - `saturated_fraction`: fraction of samples with the armature voltage at its limit.
+    - `messages`: human-readable notes.
+    """
+
+    theta_limit: float
+    command_limit: float
+    clipped_train: int
+    clipped_val: int
+    max_abs_theta: float
+    saturated_fraction: float
+    messages: tuple[str, ...] = ()
+
+
+class Dataset(eqx.Module):
+    """Training block and validation record of one identification experiment.
+
+    Arrays carry a leading payload axis (P, ...) when `make_dataset` got several payloads.
+
+    **Arguments:**
+
+    - `u_train`, `y_train`: commands p [V] and joint angles [rad], (Q_train, 2); column j is the
+      input and output of DRN j+1.
+    - `u_val`, `y_val`: the same for the validation record, driven by a different signal.
+    - `v_train`, `v_val`: the armature voltages applied [V].
+    - `dt`: sample time [s].
+    - `mode`: `"servo"` or `"open_loop"`.
+    - `payloads`: the nominal payloads [kg], shape (P,), or `None`.
+    - `report`: a `DataReport`.
+    """
+
+    u_train: Float[Array, "... Q 2"]
+    y_train: Float[Array, "... Q 2"]
+    u_val: Float[Array, "... Q 2"]
+    y_val: Float[Array, "... Q 2"]
+    v_train: Float[Array, "... Q 2"]
+    v_val: Float[Array, "... Q 2"]
+    dt: float = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    payloads: Float[Array, " P"] | None
+    report: DataReport = eqx.field(static=True)
+
+
+def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
+    """One of the named excitation signals for both joints (independent channels), shape (Q, 2).
+
+    **Arguments:**
+
+    - `name`: `"aprbs"`, `"random_steps"`, `"multisine"` or `"chirp"`.
+    - `key`: a `jax.random` key or int seed.
+    - `n_samples`: Q.
+    - `dt`: sample time [s].
+    - `amplitude`: peak magnitude [V].
+    - `hold_min`, `hold_max`: hold times in samples (APRBS; random steps use their mean); the
+      multisine and chirp span 0.5 / (hold_max dt) ... 1 / (hold_min dt) Hz.
+
+    **Returns:**
+
+    The signal, shape (Q, 2).
+    """
+    check_choice("signal", name, SIGNALS)
+    f_lo, f_hi = 0.5 / (hold_max * dt), 1.0 / (hold_min * dt)
+    if name == "aprbs":
+        return aprbs(
+            key, n_samples, amplitude=amplitude, hold_min=hold_min, hold_max=hold_max, channels=2
+        )
+    if name == "random_steps":
+        hold = (hold_min + hold_max) // 2
+        return random_steps(key, n_samples, amplitude=amplitude, hold=hold, channels=2)
+    if name == "multisine":
+        return multisine(
+            key, n_samples, dt=dt, amplitude=amplitude, f_min=f_lo, f_max=f_hi, channels=2
+        )
+    phase = jax.random.uniform(
+        jax.random.key(key) if isinstance(key, int) else key, (2,), maxval=6.28
+    )
+    return jnp.stack(
+        [chirp(n_samples, dt=dt, amplitude=amplitude, f0=f_lo, f1=f_hi, phase=p) for p in phase], 1
+    )
+
+
+def _signal(arg, name, key, n, **kw):
+    if isinstance(arg, str):
+        return make_signal(arg, key, n, **kw)
+    check_shape(name, arg, (n, 2))
+    check_finite(name, arg)
+    return jnp.asarray(arg)
+
+
+def make_dataset(
+    robot: Robot | None = None,
+    *,
+    mode: str = "servo",
+    n_train: int = 1000,
+    n_val: int = 1000,
+    dt: float = 0.01,
+    key=0,
+    train_signal="aprbs",
+    val_signal="aprbs",
+    amplitude: float = 9.0,
+    hold_min: int = 10,
+    hold_max: int = 40,
+    servo: PDServo | None = None,
+    payloads: Float[ArrayLike, " P"] | None = None,
+    settle: int = 100,
+    substeps: int = 10,
+    on_violation: str = "clip",
+) -> Dataset:
+    """Run the identification experiment of Section 4 and return training and validation data.
+
+    The validation record is driven by a different signal (another seed, and optionally another
+    kind) than the training block. Each record starts from rest: `settle` samples holding its first
+    command are simulated first and dropped. Outputs are kept in [-1.57, 1.57] rad and commands in
+    [-10, 10] V; a violation is clipped and reported (with a warning) or raises, per `on_violation`.
+
+    **Arguments:**
+
+    - `robot`: the robot; default `default_robot()` (with the default M_u).
+    - `mode`: `"servo"` (PD joint servo, the default: it keeps the outputs within +-1.57 rad for
+        +-10 V commands) or `"open_loop"` (the commands are armature voltages; the arm falls).
+    - `n_train`, `n_val`: samples in the training block and validation record.
+    - `dt`: sample time [s].
+    - `key`: a `jax.random` key or int seed for the signals.
+    - `train_signal`, `val_signal`: a signal name (see `make_signal`) or commands, shape (Q, 2).
+    - `amplitude`: peak command [V], at most 10.
+    - `hold_min`, `hold_max`: hold times of the step signals, in samples.
+    - `servo`: the servo of `"servo"` mode; default `PDServo()`.
+    - `payloads`: optional nominal payloads [kg], shape (P,): all variants are simulated at once
+        under `jax.vmap` and the arrays gain a leading P axis.
+    - `settle`: samples simulated and dropped before each record.
+    - `substeps`: RK4 steps per sample.
+    - `on_violation`: `"clip"` (clip outputs to +-1.57 rad, report) or `"raise"` (ValueError).
+
+    **Returns:**
+
+    A `Dataset`.
+    """
+    robot = default_robot() if robot is None else robot
+    check_choice("mode", mode, ("servo", "open_loop"))
+    check_choice("on_violation", on_violation, ("clip", "raise"))
+    n_train = check_positive_int("n_train", n_train)
+    n_val = check_positive_int("n_val", n_val)
+    settle = check_positive_int("settle", settle, minimum=0)
+    check_positive("dt", dt)
+    check_positive("amplitude", amplitude)
+    if amplitude > COMMAND_LIMIT:
+        raise ValueError(f"`amplitude` must be <= {COMMAND_LIMIT} V; got {amplitude!r}.")
+    if mode == "servo":
+        servo = PDServo() if servo is None else servo
+    else:
+        servo = None
+    k_train, k_val = jax.random.split(jax.random.key(key) if isinstance(key, int) else key)
+    kw = dict(dt=dt, amplitude=amplitude, hold_min=hold_min, hold_max=hold_max)
+    u_tr = _signal(train_signal, "train_signal", k_train, n_train, **kw)
+    u_va = _signal(val_signal, "val_signal", k_val, n_val, **kw)
+    for name, u in (("train_signal", u_tr), ("val_signal", u_va)):
+        peak = float(jnp.max(jnp.abs(u)))
+        if peak > COMMAND_LIMIT:
+            raise ValueError(f"`{name}` leaves [-10, 10] V (peak {peak:.3g} V).")
+    if (
+        isinstance(train_signal, str)
+        and isinstance(val_signal, str)
+        and bool(jnp.array_equal(u_tr[: min(n_train, n_val)], u_va[: min(n_train, n_val)]))
+    ):
+        raise ValueError("`val_signal` must differ from `train_signal`.")
+
+    def run(rob, u, t0):
+        full = jnp.concatenate([jnp.broadcast_to(u[:1], (settle, 2)), u], axis=0)
+        tr = simulate(rob, full, dt=dt, servo=servo, substeps=substeps, t0=t0 - settle * dt)
+        return tr.theta[settle:], tr.voltage[settle:]
+
+    def both(rob):
+        y1, v1 = run(rob, u_tr, 0.0)
+        y2, v2 = run(rob, u_va, n_train * dt)
+        return y1, v1, y2, v2
+
+    if payloads is None:
+        y_tr, v_tr, y_va, v_va = both(robot)
+        pl = None
+    else:
+        pl = jnp.asarray(payloads)
+        check_shape("payloads", pl, (None,))
+        check_positive("payloads", pl, allow_zero=True)
+        y_tr, v_tr, y_va, v_va = jax.vmap(lambda m: both(with_payload(robot, m)))(pl)
+        u_tr = jnp.broadcast_to(u_tr, (pl.shape[0], n_train, 2))
+        u_va = jnp.broadcast_to(u_va, (pl.shape[0], n_val, 2))
+
+    check_finite("simulated theta (train)", y_tr)
+    check_finite("simulated theta (val)", y_va)
+    peak = float(max(jnp.max(jnp.abs(y_tr)), jnp.max(jnp.abs(y_va))))
+    n_tr = int(jnp.sum(jnp.abs(y_tr) > THETA_LIMIT))
+    n_va = int(jnp.sum(jnp.abs(y_va) > THETA_LIMIT))
+    u_max = robot.motors.u_max
+    sat = float(
+        jnp.mean(
+            jnp.concatenate(
+                [
+                    jnp.abs(v_tr).ravel() >= 0.999 * jnp.max(u_max),
+                    jnp.abs(v_va).ravel() >= 0.999 * jnp.max(u_max),
+                ]
+            )
+        )
+    )
+    messages = []
+    if n_tr or n_va:
+        msg = (
+            f"outputs left [-{THETA_LIMIT}, {THETA_LIMIT}] rad (peak {peak:.3f} rad) in "
+            f"{n_tr} training and {n_va} validation samples"
+        )
+        if on_violation == "raise":
+            raise ValueError(f"{msg}; lower `amplitude`, or use on_violation='clip'.")
+        messages.append(msg + "; clipped")
+        warnings.warn(msg + "; clipped to the limit (see Dataset.report).", stacklevel=2)
+        y_tr = jnp.clip(y_tr, -THETA_LIMIT, THETA_LIMIT)
+        y_va = jnp.clip(y_va, -THETA_LIMIT, THETA_LIMIT)
+    report = DataReport(THETA_LIMIT, COMMAND_LIMIT, n_tr, n_va, peak, sat, tuple(messages))
+    return Dataset(u_tr, y_tr, u_va, y_va, v_tr, v_va, float(dt), mode, pl, report)
