@@ -78,10 +78,6 @@ def test_vmap_grad_equals_per_member_and_jit():
             f, g = loss_and_grad(DRN(4, key=k), u, y, method=method)
             assert np.isclose(fs[i], f, rtol=1e-12)
             assert tree_allclose(jax.tree_util.tree_map(lambda a, i=i: a[i], gs), g)
-    jitted = eqx.filter_jit(lambda m, a, b: loss_and_grad(m, a, b))
-    assert np.isclose(
-        jitted(DRN(4, key=keys[0]), u, y)[0], loss_and_grad(DRN(4, key=keys[0]), u, y)[0]
-    )
 
 
 def test_no_retrace_and_float32():

@@ -5,6 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import jaxdrn
 from jaxdrn import DRN, paper_drn
@@ -106,7 +108,7 @@ def test_jit_vmap_float32_and_no_retrace():
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     models = eqx.filter_vmap(lambda k: DRN(4, key=k))(keys)
     u = jnp.linspace(-1, 1, 30)
-    out = eqx.filter_vmap(lambda m: m(u))(models)
+    out = eqx.filter_jit(eqx.filter_vmap(lambda m: m(u)))(models)
     assert out.shape == (4, 30)
     one = DRN(4, key=keys[2])
     np.testing.assert_allclose(out[2], one(u), rtol=1e-12)
@@ -150,3 +152,37 @@ def test_bad_input():
         model(np.zeros(5), y_init=np.zeros(3))
     with pytest.raises(ValueError, match="`y`"):
         model(np.zeros(5), mode="series-parallel")
+
+
+@settings(max_examples=5, deadline=None)
+@given(
+    hidden=st.integers(1, 6),
+    n_in=st.integers(1, 3),
+    n_out=st.integers(1, 3),
+    in_delays=st.sets(st.integers(0, 3), min_size=1, max_size=3),
+    fb_delays=st.sets(st.integers(1, 4), min_size=1, max_size=3),
+    seed=st.integers(0, 2**16),
+)
+def test_shapes_and_reference_property(hidden, n_in, n_out, in_delays, fb_delays, seed):
+    model = DRN(
+        hidden, key=jax.random.PRNGKey(seed), n_in=n_in, n_out=n_out,
+        input_delays=tuple(in_delays), feedback_delays=tuple(fb_delays),
+    )  # fmt: skip
+    u = np.asarray(jax.random.normal(jax.random.PRNGKey(seed + 1), (9, n_in)))
+    out = model(u)
+    assert out.shape == ((9,) if n_out == 1 else (9, n_out))
+    assert (
+        model.n_params
+        == hidden * (n_in * len(in_delays) + n_out * len(fb_delays) + 1 + n_out) + n_out
+    )
+    np.testing.assert_allclose(out, numpy_drn(model, u), rtol=1e-11, atol=1e-12)
+
+
+def test_long_free_run_stays_finite():
+    # tanh bounds every output by sum|w2| + |b2|, so a finite network cannot blow up
+    u = np.asarray(jax.random.uniform(jax.random.PRNGKey(0), (100_000,), minval=-10, maxval=10))
+    for which in (1, 2):
+        model = paper_drn(which)
+        c = np.asarray(model(u))
+        bound = float(np.sum(np.abs(model.w2)) + abs(float(model.b2)))
+        assert np.isfinite(c).all() and np.abs(c).max() <= bound + 1e-9

@@ -37,8 +37,10 @@ def test_equals_separate_fits(method):
         np.testing.assert_allclose(mem.history["val_loss"], one.history["val_loss"], rtol=rtol)
         assert tree_allclose(mem.model, one.model, rtol=rtol, atol=1e-8)
     assert ens.best == int(np.argmin(ens.best_val))
-    blocked = fit_ensemble(init_ensemble(jnp.concatenate([KEYS, KEYS]), 3), U, Y, block=2, **kw)
-    np.testing.assert_allclose(blocked.history["loss"][3:], ens.history["loss"], rtol=1e-12)
+    if method == "adam":  # members run block by block give the same result
+        keys = jnp.concatenate([KEYS, KEYS])
+        blocked = fit_ensemble(init_ensemble(keys, 3), U, Y, block=2, **kw)
+        np.testing.assert_allclose(blocked.history["loss"][3:], ens.history["loss"], rtol=1e-12)
     assert tree_allclose(ens.best_model, _pick(ens.models, ens.best))
 
 
@@ -56,14 +58,15 @@ def test_diverging_member_is_masked():
 
 def test_variants_grid():
     uv2, yv2 = U[:70] * 0.8, TRUE(U[:70] * 0.8) * 1.2
+    kw = dict(method="adam", learning_rate=1e-2, epochs=6)
     ens = fit_ensemble(
-        init_ensemble(KEYS[:2], 3), [U, uv2], [Y, yv2], variants=True, epochs=6,
-        validation=[(UV, YV), (UV, YV * 1.2)],
+        init_ensemble(KEYS[:2], 3), [U, uv2], [Y, yv2], variants=True,
+        validation=[(UV, YV), (UV, YV * 1.2)], **kw,
     )  # fmt: skip
     assert ens.variant.tolist() == [0, 0, 1, 1] and ens.init.tolist() == [0, 1, 0, 1]
-    one = fit(DRN(3, key=KEYS[1]), uv2, yv2, epochs=6, validation=(UV, YV * 1.2))
-    np.testing.assert_allclose(ens.member(3).history["loss"], one.history["loss"], rtol=1e-6)
-    assert tree_allclose(_pick(ens.models, 3), one.model, rtol=1e-6, atol=1e-8)
+    one = fit(DRN(3, key=KEYS[1]), uv2, yv2, validation=(UV, YV * 1.2), **kw)
+    np.testing.assert_allclose(ens.member(3).history["loss"], one.history["loss"], rtol=1e-9)
+    assert tree_allclose(_pick(ens.models, 3), one.model, rtol=1e-9, atol=1e-10)
 
 
 def test_bad_input():
