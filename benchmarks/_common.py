@@ -147,13 +147,14 @@ def current_rss_bytes() -> int | None:
     return _proc_status("VmRSS")
 
 
-def run_child(code: str, *, timeout: float = 600) -> dict[str, Any]:
+def run_child(code: str, *, timeout: float = 600, env: dict | None = None) -> dict[str, Any]:
     """Run `code` in a fresh Python process and return the JSON dict it prints on its last line.
 
-    Used for peak-RSS measurements, which need a process of their own per case.
+    Used for what needs a process of its own: peak RSS per case, first calls with nothing
+    compiled. `env` adds environment variables.
     """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=timeout, cwd=str(HERE))
+                          timeout=timeout, cwd=str(HERE), env={**os.environ, **(env or {})})
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1:] or [f"exit {proc.returncode}"]}
     return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -188,6 +188,43 @@ def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
             "per_iteration_s": t["median_s"] / done, "sse_final": final, "stop": stop}
 
 
+FRESH = """
+import json, sys, time
+import numpy as np
+import _common as C
+import _reference as R
+import jax.numpy as jnp
+import jaxdrn
+d = np.load({path!r})
+u, y = jnp.asarray(d["u"]), jnp.asarray(d["y"])
+model = R.jaxdrn_model({{k: d[k] for k in R.FIELDS}})
+t0 = time.perf_counter()
+res = jaxdrn.fit(model, u, y, method="lm", epochs={iterations})
+jax_done = time.perf_counter() - t0
+print(json.dumps({{"first_call_s": jax_done, "epochs": int(res.epochs)}}))
+"""
+
+
+def time_jaxdrn_lm_fresh(p, u, y, iterations: int) -> dict:
+    """The first ``fit`` call in a fresh process (model and data built, nothing compiled yet).
+
+    In the benchmark process earlier steps have already compiled some of the small eager ops that
+    ``fit`` also uses; a fresh process pays for all of them, as a user's first call does. Run
+    twice with JAX's persistent compilation cache in an empty directory: the first run is cold
+    (the number that counts), the second shows what a user gets from the cache on later runs.
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = f"{tmp}/data.npz"
+        np.savez(path, u=u, y=y, **p)
+        code = FRESH.format(path=path, iterations=iterations)
+        env = {"JAX_COMPILATION_CACHE_DIR": f"{tmp}/jax_cache"}
+        out = C.run_child(code, env=env)
+        out["warm_persistent_cache"] = C.run_child(code, env=env)
+        return out
+
+
 def jaxdrn_grad_fns(p, u, y) -> dict:
     """Compiled jaxdrn gradient callables (RTRL, BPTT) and their compile records."""
     api = R.jaxdrn_api()
@@ -298,6 +335,7 @@ def run(quick: bool = False) -> dict:
     res["pyrenn"] = time_pyrenn(p, u, y, iterations)
     print("pyrenn:", res["pyrenn"])
     res["jaxdrn_lm"] = time_jaxdrn_lm(p, u, y, iterations, repeats=3 if quick else 5)
+    res["jaxdrn_lm"]["fresh_process"] = time_jaxdrn_lm_fresh(p, u, y, iterations)
     print("jaxdrn LM:", res["jaxdrn_lm"])
 
     grads = {}
@@ -317,6 +355,9 @@ def run(quick: bool = False) -> dict:
     ratios = {
         "lm_per_iteration_pyrenn_over_jaxdrn": pr["per_iteration_s"] / jl["per_iteration_s"],
         "lm_end_to_end_pyrenn_over_jaxdrn_first_call": pr["train_s"] / jl["first_call_s"],
+        "lm_end_to_end_pyrenn_over_jaxdrn_fresh_process": (
+            pr["train_s"] / jl["fresh_process"]["first_call_s"]
+            if "first_call_s" in jl["fresh_process"] else None),
         "jacobian_pyrenn_over_jaxdrn_lm_iteration": pr["jacobian_s"] / jl["per_iteration_s"],
         "grad_rtrl_s": grads["rtrl"]["time"]["median_s"],
         "grad_bptt_s": grads["bptt"]["time"]["median_s"],

@@ -86,10 +86,13 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("One LM iteration ≥ 50× faster than pyrenn (float64)",
                      f"{x(v)} ({C.fmt_s(pe['pyrenn']['per_iteration_s'])} vs "
                      f"{C.fmt_s(pe['jaxdrn_lm']['per_iteration_s'])})", verdict(v and v >= 50), "peers"))
-        v = r.get("lm_end_to_end_pyrenn_over_jaxdrn_first_call")
-        rows.append((f"End to end, {pe['iterations']} LM iterations incl. compilation ≥ 5×",
-                     f"{x(v)} ({C.fmt_s(pe['pyrenn']['train_s'])} vs "
-                     f"{C.fmt_s(pe['jaxdrn_lm']['first_call_s'])})", verdict(v and v >= 5), "peers"))
+        v = r.get("lm_end_to_end_pyrenn_over_jaxdrn_fresh_process")
+        fresh = pe["jaxdrn_lm"].get("fresh_process", {}).get("first_call_s")
+        rows.append((f"End to end, {pe['iterations']} LM iterations incl. compilation ≥ 5× "
+                     "(jaxdrn: first `fit` call in a fresh process)",
+                     f"{x(v)} ({C.fmt_s(pe['pyrenn']['train_s'])} vs {C.fmt_s(fresh)}; "
+                     f"{x(r.get('lm_end_to_end_pyrenn_over_jaxdrn_first_call'))} for the first call "
+                     "in the warmed benchmark process)", verdict(v and v >= 5), "peers"))
         v = r.get("torch_eager_over_jaxdrn_rtrl_grad")
         rows.append(("PyTorch eager BPTT ≥ 50× slower per gradient than jaxdrn (one network)",
                      x(v, 0) + " (vs jaxdrn RTRL)", verdict(v and v >= 50), "peers"))
@@ -149,7 +152,15 @@ def section_peers(r: dict) -> str:
             ["one Jacobian (RTRL pass)", C.fmt_s(pr["jacobian_s"]), "—", ""],
             ["per LM iteration", C.fmt_s(pr["per_iteration_s"]), C.fmt_s(jl["per_iteration_s"]),
              x(r["ratios"]["lm_per_iteration_pyrenn_over_jaxdrn"])],
-            [f"{r['iterations']} iterations, end to end (jaxdrn: first call, incl. compile)",
+            [f"{r['iterations']} iterations, end to end (jaxdrn: first call in a fresh process)",
+             C.fmt_s(pr["train_s"]), C.fmt_s(jl.get("fresh_process", {}).get("first_call_s")),
+             x(r["ratios"].get("lm_end_to_end_pyrenn_over_jaxdrn_fresh_process"))],
+            [f"{r['iterations']} iterations, end to end (jaxdrn: fresh process, JAX persistent "
+             "compilation cache warm from a previous run)", C.fmt_s(pr["train_s"]),
+             C.fmt_s(jl.get("fresh_process", {}).get("warm_persistent_cache", {}).get("first_call_s")),
+             x(pr["train_s"] / jl.get("fresh_process", {}).get("warm_persistent_cache", {}).get(
+                 "first_call_s", float("nan")))],
+            [f"{r['iterations']} iterations, end to end (jaxdrn: first call in this process)",
              C.fmt_s(pr["train_s"]), C.fmt_s(jl["first_call_s"]),
              x(r["ratios"]["lm_end_to_end_pyrenn_over_jaxdrn_first_call"])],
             [f"{r['iterations']} iterations, compiled (second call)", C.fmt_s(pr["train_s"]),
@@ -226,6 +237,9 @@ def section_training(r: dict) -> str:
                      f"{C.fmt_s(s['median_time_to_val_fit_95'])} ({s['seeds_reaching_val_fit_95']}/"
                      f"{len(r['seeds'])})", C.fmt_s(s["time_to_train_fit_95"])])
     fc = r["fit_first_call"]
+    ens = [[e["K"], e["gradient"], e["epochs"], C.fmt_s(e["second_call_s"]),
+            C.fmt_s(e["first_call_s"]), f"{e['network_steps_per_s'] / 1e6:.2f}"]
+           for e in r.get("ensemble", [])]
     return "\n".join([
         f"m = {r['m']}, Q = {r['Q']} training / {r['Q_val']} validation samples, data: {r['data']}; "
         f"seeds {r['seeds']}; validation stopping relaxed (max_fail = epochs), best-by-validation "
@@ -237,6 +251,11 @@ def section_training(r: dict) -> str:
         "",
         f"First call of `fit` (1 epoch, Q = {r['Q']}), minus a second identical call: "
         f"LM {C.fmt_s(fc['lm']['compile_s'])}, Adam (BPTT) {C.fmt_s(fc['adam_bptt']['compile_s'])}.",
+        "",
+        "`fit_ensemble` (Adam, K networks at once, no validation): training throughput "
+        "K·Q·epochs / wall time of a second identical call.",
+        "",
+        table(["K", "gradient", "epochs", "time", "first call", "M net-steps/s"], ens) if ens else "",
         "",
         "![training](training.png)" if not r["quick"] else "", ""])
 

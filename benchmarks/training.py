@@ -98,6 +98,34 @@ def fit_first_call(data) -> dict:
     return out
 
 
+def ensemble_throughput(data, *, quick: bool) -> list[dict]:
+    """``fit_ensemble``: K networks trained at once (Adam, RTRL and BPTT gradients), no validation.
+
+    Throughput counts network-steps of training: K * Q * epochs / wall seconds (second call).
+    """
+    import jaxdrn
+
+    u, y = jnp.asarray(data["u"]), jnp.asarray(data["y"])
+    out = []
+    for K in ((16,) if quick else (16, 256, 4096)):
+        epochs = 3 if quick else (5 if K >= 4096 else 10)
+        models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(7), K), 10)
+        for gradient in ("rtrl", "bptt"):
+            kw = dict(method="adam", gradient=gradient, epochs=epochs, learning_rate=1e-2)
+            t0 = time.perf_counter()
+            jaxdrn.fit_ensemble(models, u, y, **kw)
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            jaxdrn.fit_ensemble(models, u, y, **kw)
+            second = time.perf_counter() - t0
+            rec = {"K": K, "gradient": gradient, "epochs": epochs, "first_call_s": first,
+                   "second_call_s": second,
+                   "network_steps_per_s": K * len(data["u"]) * epochs / second}
+            print("fit_ensemble", rec)
+            out.append(rec)
+    return out
+
+
 def run(quick: bool = False) -> dict:
     data = R.identification_data()
     seeds = (0,) if quick else (0, 1, 2)
@@ -124,6 +152,7 @@ def run(quick: bool = False) -> dict:
             "final_loss_median": float(np.median([r["final_loss"] for r in rs])),
         }
     res["summary"] = summary
+    res["ensemble"] = ensemble_throughput(data, quick=quick)
     plot(res)
     return res
 
