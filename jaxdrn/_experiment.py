@@ -36,7 +36,7 @@ class PDServo(eqx.Module):
     - `ref_scale`: reference per command volt [rad/V].
     """
 
-    kp: Float[ArrayLike, "2"] = eqx.field(default=(12.0, 12.0), converter=_per_joint)
+    kp: Float[ArrayLike, "2"] = eqx.field(default=(8.0, 8.0), converter=_per_joint)
     kd: Float[ArrayLike, "2"] = eqx.field(default=(0.0, 0.0), converter=_per_joint)
     ref_scale: Float[ArrayLike, ""] = eqx.field(default=np.pi / 20, converter=jnp.asarray)
 
