@@ -8,6 +8,8 @@ Variants, per gradient of F (eq. 12):
   gives the explicit derivatives, the total sensitivities are carried forward);
 - ``rtrl_jvp``: jaxdrn's eq. (14) with ``jax.jvp`` tangents (``method="jvp"``);
 - ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
+- ``rtrl_blocked`` (K > 128 only): the same, vmapped over blocks of 128 networks that ``lax.map``
+  runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in cache;
 - ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``);
 - yardsticks, not jaxdrn: ``rtrl_ref`` (a 30-line eq. (14) scan over u, y, ``_reference.jax_rtrl``)
   and ``rtrl_ens_ref`` (closed-form eq. (14) with the ensemble axis last, in chunks of 128,
@@ -39,7 +41,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
-GRAD_VARIANTS = ("rtrl", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+GRAD_VARIANTS = ("rtrl", "rtrl_blocked", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+BLOCK = 128
 REFERENCE = ("rtrl_ref", "rtrl_ens_ref")
 JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
 BASE = {"Q": 1000, "m": 10, "K": 1}
@@ -114,6 +117,8 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
         return f"forward mode pushes P = {P} tangents through every step: K*Q*P*m = {K * Q * P * m:.1e}"
     if kind == "grad" and variant == "rtrl_jvp" and K * Q * P * m > 5e10:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
+    if variant == "rtrl_blocked" and (K <= BLOCK or K % BLOCK):
+        return f"blocks of {BLOCK}: only for K > {BLOCK}"
     if variant == "rtrl_ens_ref" and K == 1 and (Q != BASE["Q"] or m != BASE["m"]):
         return "ensemble yardstick: run along the K axis only"
     return None
@@ -127,6 +132,13 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
         f = lambda p, u, y: R.rtrl_ensemble(p, u, y, chunk=min(K, 128))
         compiled, rec = C.compile_stats(f, stacked, u, y)
         return compiled, (stacked, u, y), rec
+    if variant == "rtrl_blocked":
+        g = jax.vmap(grad_fn("rtrl"), in_axes=(0, None, None))
+        blocks = jax.tree.map(lambda a: a.reshape((K // BLOCK, BLOCK) + a.shape[1:]), models)
+        f = lambda mods, u, y: jax.tree.map(lambda a: a.reshape((K,) + a.shape[2:]),
+                                            jax.lax.map(lambda b: g(b, u, y), mods))
+        compiled, rec = C.compile_stats(f, blocks, u, y)
+        return compiled, (blocks, u, y), rec
     f = grad_fn(variant) if kind == "grad" else jac_fn(variant)
     args = (models, u, y) if kind == "grad" else (models, u)
     if K > 1:
@@ -176,10 +188,27 @@ def rss_case(kind, variant, Q, m, K) -> dict:
     return out
 
 
+def agreement(Q: int = 300, m: int = 10) -> dict:
+    """Max |gradient difference| of each variant against BPTT (and Jacobians against jacfwd)."""
+    models, u, y = make_case(Q, m, 1)
+    flat = lambda tree: ravel_pytree({k: getattr(tree, k) if hasattr(tree, k) else tree[k]
+                                      for k in R.FIELDS})[0]
+    ref = flat(grad_fn("bptt")(models, u, y)[1])
+    out = {f"grad_{v}_vs_bptt": float(jnp.max(jnp.abs(flat(grad_fn(v)(models, u, y)[1]) - ref)))
+           for v in ("rtrl", "rtrl_jvp", "fwd", "rtrl_ref")}
+    out["grad_scale"] = float(jnp.max(jnp.abs(ref)))
+    J = jac_fn("jacfwd")(models, u)
+    for v in ("rtrl", "jacrev"):
+        out[f"jac_{v}_vs_jacfwd"] = float(jnp.max(jnp.abs(jac_fn(v)(models, u) - J)))
+    return out
+
+
 def run(quick: bool = False) -> dict:
     axes = QUICK_AXES if quick else AXES
     repeats = 3 if quick else 7
     budget = 0.5 if quick else 3.0
+    check = agreement()
+    print("agreement:", check)
     cases = []
     seen = set()
     for axis, values in axes.items():
@@ -205,7 +234,7 @@ def run(quick: bool = False) -> dict:
             r.update(kind="grad", variant=variant, Q=Q, m=m, K=K)
             rss.append(r)
             print("rss", json.dumps(r))
-    res = {"quick": quick, "base": BASE, "axes": axes, "cases": cases, "rss": rss,
+    res = {"quick": quick, "base": BASE, "axes": axes, "agreement": check, "cases": cases, "rss": rss,
            "summary": summarize(cases)}
     plot(res)
     return res
@@ -239,6 +268,10 @@ def summarize(cases) -> dict:
     r4096 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=4096)
     if r4096:
         s["rtrl_throughput_K4096"] = r4096["network_steps_per_s"]
+    for v in ("rtrl_blocked", "rtrl_ens_ref"):
+        c = _find(cases, kind="grad", variant=v, Q=1000, m=10, K=4096)
+        if c:
+            s[f"{v}_throughput_K4096"] = c["network_steps_per_s"]
     b4096 = _find(cases, kind="grad", variant="bptt", Q=1000, m=10, K=4096)
     if b4096:
         s["bptt_throughput_K4096"] = b4096["network_steps_per_s"]

@@ -110,9 +110,14 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
                      f"{C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e5'))}), BPTT {x(gb, 0)}",
                      verdict(None if g is None else (g <= 2 and (gb or 0) > 2)), "rtrl_vs_bptt"))
         v = s.get("rtrl_throughput_K4096")
+        vb = s.get("rtrl_blocked_throughput_K4096")
+        vr = s.get("rtrl_ens_ref_throughput_K4096")
+        best = max([t for t in (v, vb) if t is not None], default=None)
         rows.append(("Ensemble RTRL gradient throughput ≥ 20 M network-steps/s at K = 4096",
-                     "—" if v is None else f"{v / 1e6:.2f} M/s", verdict(v and v >= 20e6),
-                     "rtrl_vs_bptt"))
+                     "—" if v is None else
+                     f"{v / 1e6:.2f} M/s vmapped, {(vb or 0) / 1e6:.2f} M/s in blocks of 128 "
+                     f"(yardstick `rtrl_ens_ref`: {(vr or 0) / 1e6:.2f} M/s)",
+                     verdict(best and best >= 20e6), "rtrl_vs_bptt"))
     if tr:
         v = tr["fit_first_call"]["lm"]["compile_s"]
         rows.append(("First-call compile of `fit` ≤ 5 s (LM, m = 10, Q = 1000)", C.fmt_s(v),
@@ -203,6 +208,13 @@ def section_rtrl(r: dict) -> str:
              "a time. Time = median per call; temp = XLA compiled memory analysis "
              "(`temp_size_in_bytes`); `rtrl_ref` and `rtrl_ens_ref` are benchmark-local yardsticks "
              "(not jaxdrn).", ""]
+    if "agreement" in r:
+        a = r["agreement"]
+        lines += ["All variants compute the same thing (Q = 300, m = 10, float64): max |gradient − "
+                  "BPTT's| " + ", ".join(f"{k[5:-8]} {v:.1e}" for k, v in a.items()
+                                           if k.startswith("grad_") and k != "grad_scale")
+                  + f" (gradient scale {a['grad_scale']:.2g}); max |Jacobian − jacfwd's| rtrl "
+                  f"{a['jac_rtrl_vs_jacfwd']:.1e}, jacrev {a['jac_jacrev_vs_jacfwd']:.1e}.", ""]
     for kind, title in (("grad", "Per gradient"), ("jac", "Per Jacobian (Q × P)")):
         rows = []
         for c in r["cases"]:
