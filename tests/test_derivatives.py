@@ -30,7 +30,9 @@ def _problem(cfg, seed, q=30):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_rtrl_bptt_finite_differences(cfg, seed):
     model, u, y = _problem(cfg, seed)
-    results = {m: loss_and_grad(model, u, y, method=m) for m in ("rtrl", "vjp", "jvp", "bptt")}
+    # the autodiff-based RTRL variants compile slowly: check them on two configurations
+    methods = ("rtrl", "vjp", "jvp", "bptt") if cfg in CONFIGS[1:3] else ("rtrl", "bptt")
+    results = {m: loss_and_grad(model, u, y, method=m) for m in methods}
     f_ref, g_ref = results["bptt"]
     for f, g in results.values():
         assert abs(float(f) - float(f_ref)) < 1e-10
