@@ -42,9 +42,13 @@ def test_lm_rejects_non_finite_trial_steps():
     assert np.isclose(float(mu), 1.0)  # raised 1e-3 -> 10 (accepted), then lowered by mu_dec
 
 
-def test_validation_stopping_returns_best():
+def test_validation_stopping_returns_best(capsys):
     noisy = Y + 0.05 * jax.random.normal(jax.random.PRNGKey(9), Y.shape)
-    res = fit(M0, U, noisy, epochs=200, validation=(UV, YV))
+    res = fit(M0, U, noisy, epochs=200, validation=(UV, YV), progress=True, chunk=5)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert (
+        len(lines) >= 2 and lines[-1].startswith(f"epoch {res.epochs}/200") and "val" in lines[-1]
+    )
     val = np.asarray(res.history["val_loss"])
     assert res.stop_reason == "validation"
     assert res.best_epoch == int(np.argmin(val)) and res.epochs - res.best_epoch == 6
@@ -110,6 +114,8 @@ def test_metrics_values():
     assert np.allclose(one["sse"], 0.0, atol=1e-20)
     with pytest.raises(ValueError, match="mode"):
         evaluate(TRUE, U, Y, mode="open")
+    with pytest.raises(ValueError, match="y_hat"):
+        metrics(Y, Y[:-1])
 
 
 def test_bad_input():
