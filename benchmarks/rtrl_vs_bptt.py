@@ -8,6 +8,9 @@ Variants, per gradient of F (eq. 12):
   gives the explicit derivatives, the total sensitivities are carried forward);
 - ``rtrl_jvp``: jaxdrn's eq. (14) with ``jax.jvp`` tangents (``method="jvp"``);
 - ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
+- ``rtrl_scan`` (K = 1): jaxdrn's RTRL scan alone (``jaxdrn._rtrl.rtrl_scan``) on data prepared
+  beforehand (``jaxdrn._loss.as_dataset``), to separate the recursion's memory from that of the
+  data preparation that ``loss_and_grad`` does inside its compiled function;
 - ``rtrl_blocked`` (K > 128 only): the same, vmapped over blocks of 128 networks that ``lax.map``
   runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in cache;
 - ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``);
@@ -41,7 +44,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
-GRAD_VARIANTS = ("rtrl", "rtrl_blocked", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+GRAD_VARIANTS = ("rtrl", "rtrl_scan", "rtrl_blocked", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
 BLOCK = 128
 REFERENCE = ("rtrl_ref", "rtrl_ens_ref")
 JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
@@ -117,6 +120,8 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
         return f"forward mode pushes P = {P} tangents through every step: K*Q*P*m = {K * Q * P * m:.1e}"
     if kind == "grad" and variant == "rtrl_jvp" and K * Q * P * m > 5e10:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
+    if variant == "rtrl_scan" and (K > 1 or m != BASE["m"]):
+        return "memory diagnosis: run along the Q axis only"
     if variant == "rtrl_blocked" and (K <= BLOCK or K % BLOCK):
         return f"blocks of {BLOCK}: only for K > {BLOCK}"
     if variant == "rtrl_ens_ref" and K == 1 and (Q != BASE["Q"] or m != BASE["m"]):
@@ -132,6 +137,14 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
         f = lambda p, u, y: R.rtrl_ensemble(p, u, y, chunk=min(K, 128))
         compiled, rec = C.compile_stats(f, stacked, u, y)
         return compiled, (stacked, u, y), rec
+    if variant == "rtrl_scan":
+        from jaxdrn._loss import as_dataset
+        from jaxdrn._rtrl import rtrl_scan
+
+        data = jax.tree.map(lambda a: a[0], as_dataset(models, u, y))
+        f = lambda mod, d: rtrl_scan(mod, d, want="grad")
+        compiled, rec = C.compile_stats(f, models, data)
+        return compiled, (models, data), rec
     if variant == "rtrl_blocked":
         g = jax.vmap(grad_fn("rtrl"), in_axes=(0, None, None))
         blocks = jax.tree.map(lambda a: a.reshape((K // BLOCK, BLOCK) + a.shape[1:]), models)
@@ -258,7 +271,7 @@ def summarize(cases) -> dict:
     b256 = _find(cases, kind="grad", variant="bptt", Q=1000, m=10, K=256)
     if r256 and b256:
         s["rtrl_over_bptt_K256"] = r256["median_s"] / b256["median_s"]
-    for variant in ("rtrl", "bptt", "fwd"):
+    for variant in ("rtrl", "rtrl_scan", "rtrl_ref", "bptt", "fwd"):
         a = _find(cases, kind="grad", variant=variant, Q=1000, m=10, K=1)
         b = _find(cases, kind="grad", variant=variant, Q=100_000, m=10, K=1)
         if a and b and a.get("temp_bytes") and b.get("temp_bytes") is not None:

@@ -105,10 +105,18 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("RTRL gradient ≤ 1.0× BPTT's time, 256 vmapped networks", x(v, 2),
                      verdict(None if v is None else v <= 1.0), "rtrl_vs_bptt"))
         g, gb = s.get("rtrl_temp_growth_Q1e3_to_1e5"), s.get("bptt_temp_growth_Q1e3_to_1e5")
+        gs = s.get("rtrl_scan_temp_growth_Q1e3_to_1e5")
         rows.append(("RTRL temp memory flat in Q (≤ 2× from Q = 1e3 to 1e5) while BPTT's grows",
-                     f"RTRL {x(g)} ({C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e3'))} → "
-                     f"{C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e5'))}), BPTT {x(gb, 0)}",
+                     f"`loss_and_grad(method='rtrl')` {x(g)} "
+                     f"({C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e3'))} → "
+                     f"{C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e5'))}); BPTT {x(gb, 0)} "
+                     f"({C.fmt_bytes(s.get('bptt_temp_bytes_Q1e3'))} → "
+                     f"{C.fmt_bytes(s.get('bptt_temp_bytes_Q1e5'))})",
                      verdict(None if g is None else (g <= 2 and (gb or 0) > 2)), "rtrl_vs_bptt"))
+        rows.append(("(diagnosis) jaxdrn's RTRL scan alone, on data prepared outside",
+                     f"{x(gs)} ({C.fmt_bytes(s.get('rtrl_scan_temp_bytes_Q1e3'))} → "
+                     f"{C.fmt_bytes(s.get('rtrl_scan_temp_bytes_Q1e5'))})",
+                     verdict(None if gs is None else gs <= 2), "rtrl_vs_bptt"))
         v = s.get("rtrl_throughput_K4096")
         vb = s.get("rtrl_blocked_throughput_K4096")
         vr = s.get("rtrl_ens_ref_throughput_K4096")
