@@ -82,12 +82,11 @@ class DRN(eqx.Module):
         - `hidden`: number m of tanh hidden neurons.
         - `key`: PRNG key for the initial weights.
         - `n_in`, `n_out`: number of input and output channels (one MIMO DRN for both joints: 2, 2).
-        - `input_delays`: delays d >= 0 of the inputs p(t - d) fed to the hidden layer (paper: (0,
-          1)).
+        - `input_delays`: delays d >= 0 of the inputs p(t - d) fed to the hidden layer
+          (paper: (0, 1)).
         - `feedback_delays`: delays d >= 1 of the fed-back outputs c(t - d) (paper: (1, 2)).
         - `input_scaling`, `output_scaling`: optional `(offset, scale)` per channel, not trained:
-          the
-          network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
+          the network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
         - `dtype`: floating dtype of the weights (default: JAX's default float).
 
         **Returns:** the network.
@@ -163,8 +162,7 @@ class DRN(eqx.Module):
         return self.b2.reshape(self.n_out)
 
     def _prepare(self, u, u_init):
-        """Normalised inputs (Q, n_in) and the delayed-input regressor z_in(t) for every t (Q,
-        di)."""
+        """The delayed-input regressors z_in(t) of every t, (Q, di), from normalised inputs."""
         u = _as_signal("u", u, self.n_in)
         u = self._scale_in(u.astype(self.w1.dtype))
         hist = self.max_input_delay
@@ -183,11 +181,6 @@ class DRN(eqx.Module):
         if y_init is None:
             return jnp.zeros((hist, self.n_out), dtype)
         return self._unscale_out(_as_init("y_init", y_init, hist, self.n_out).astype(dtype))
-
-    def _fb(self, chist):
-        """The fed-back regressor z_fb(t) = [c(t - d) for d in feedback_delays] from the history
-        buffer."""
-        return chist[jnp.asarray(self.feedback_delays) - 1].reshape(-1)
 
     def cell(self, z_in, z_fb):
         """One step of eqs. (9)-(11) in normalised units: c(t) from z_in(t) and z_fb(t).
@@ -216,9 +209,8 @@ class DRN(eqx.Module):
         - `u`: inputs, (Q,) or (Q, 1) for one input, (Q, n_in) otherwise.
         - `u_init`: inputs before t = 0, shape (max input delay, n_in) with `u_init[k-1] = p(-k)`;
           default zeros.
-        - `y_init`: outputs before t = 0, shape (max feedback delay, n_out) with `y_init[k-1] =
-          c(-k)`;
-          default zeros (the paper's p(-1) = c(-1) = c(-2) = 0).
+        - `y_init`: outputs before t = 0, shape (max feedback delay, n_out) with
+          `y_init[k-1] = c(-k)`; default zeros (the paper's p(-1) = c(-1) = c(-2) = 0).
         - `y`: measured outputs; required for `mode="series-parallel"`.
         - `mode`: `"parallel"` (closed loop: the network's own outputs are fed back, a free-run
           simulation) or `"series-parallel"` (teacher forcing: measured outputs are fed back, giving
@@ -261,13 +253,15 @@ class DRN(eqx.Module):
         # scan carries only the output history and does m * (df + n_out) work per step.
         a = z_in @ self.w1.T + self.b1
         w3, w2, b2 = self.w3, self._w2(), self._b2()
-        idx = jnp.asarray(self.feedback_delays) - 1
+        delays = self.feedback_delays
 
         def step(chist, a_t):
-            c = w2 @ jnp.tanh(a_t + w3 @ chist[idx].reshape(-1)) + b2
-            return jnp.concatenate([c[None], chist[:-1]], axis=0), c
+            # chist is a tuple (row k-1 = c(t-k)), so the shift below copies nothing
+            z_fb = jnp.concatenate([chist[d - 1] for d in delays])
+            c = w2 @ jnp.tanh(a_t + w3 @ z_fb) + b2
+            return (c,) + chist[:-1], c
 
-        _, c = jax.lax.scan(step, c0, a)
+        _, c = jax.lax.scan(step, tuple(c0[k] for k in range(c0.shape[0])), a)
         return c
 
 

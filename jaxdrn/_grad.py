@@ -48,8 +48,7 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
     **Arguments:**
     - `model`: the DRN.
     - `u`, `y`: inputs and targets; one array each, or lists/tuples of arrays for several
-      experiments
-      (F is then summed over them).
+      experiments (F is then summed over them).
     - `method`: `"rtrl"` (eqs. 13-14 forward in time with hand-derived explicit derivatives),
       `"vjp"` (RTRL, explicit derivatives by one reverse pass per step), `"jvp"` (RTRL with
       `jax.jvp` forward tangents) or `"bptt"` (reverse mode through the scan).

@@ -91,10 +91,10 @@ def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
 def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
     """Prepare one sequence or several and stack them on a leading experiment axis.
 
-    The convention used throughout jaxdrn: an array `u` is one experiment; a list or tuple of arrays
-    is several experiments (e.g. payload variants), then `y` must be a list/tuple of the same
-    length and
-    each pair (u[i], y[i]) is rolled out from its own initial conditions. Lengths may differ.
+    The convention used throughout jaxdrn: an array `u` is one experiment; a list or tuple of
+    arrays is several experiments (e.g. payload variants), then `y` must be a list/tuple of the
+    same length and each pair (u[i], y[i]) is rolled out from its own initial conditions.
+    Lengths may differ.
 
     **Arguments:**
     - `model`: the DRN.
