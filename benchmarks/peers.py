@@ -342,6 +342,12 @@ def run(quick: bool = False) -> dict:
     for method, (fn, rec, impl) in jaxdrn_grad_fns(p, u, y).items():
         grads[method] = {"impl": impl, "compile": rec, "time": C.time_median(fn, repeats=repeats * 5)}
     res["jaxdrn_grad"] = grads
+    if "loss_and_grad" in R.jaxdrn_api():  # as a user calls it, without a jit of their own
+        model, uj, yj = R.jaxdrn_model(p), jnp.asarray(u), jnp.asarray(y)
+        lg = R.jaxdrn_api()["loss_and_grad"]
+        res["jaxdrn_grad_direct_call"] = {
+            m: C.time_median(lambda m=m: lg(model, uj, yj, method=m), repeats=repeats * 5, warmup=2)
+            for m in ("rtrl", "bptt")}
     print("jaxdrn grad:", {k: v["time"]["median_s"] for k, v in grads.items()})
     try:
         res["torch"] = time_torch(p, u, y, repeats=repeats, adam_steps=3 if quick else 10,

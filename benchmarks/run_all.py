@@ -192,6 +192,10 @@ def section_peers(r: dict) -> str:
              x(v["time"]["median_s"] / r["jaxdrn_grad"]["rtrl"]["time"]["median_s"], 2)]
             for k, v in r["jaxdrn_grad"].items()]
     base = r["jaxdrn_grad"]["rtrl"]["time"]["median_s"]
+    for k, v in r.get("jaxdrn_grad_direct_call", {}).items():
+        rows.append([f"jaxdrn `loss_and_grad(method='{k}')` called directly (host-side input "
+                     "checks and dispatch each call)", C.fmt_s(v["median_s"]), "—",
+                     x(v["median_s"] / base, 2)])
     if "eager_grad" in t:
         rows.append(["PyTorch eager BPTT (Python loop over Q, `backward()`)",
                      C.fmt_s(t["eager_grad"]["median_s"]), "—", x(t["eager_grad"]["median_s"] / base, 0)])
@@ -205,7 +209,9 @@ def section_peers(r: dict) -> str:
     if "adam" in t:
         rows.append([f"PyTorch eager Adam step ({t['adam']['steps']} steps)",
                      C.fmt_s(t["adam"]["per_step_s"]), "—", x(t["adam"]["per_step_s"] / base, 0)])
-    lines += ["One gradient (F and dF/dx), one network:", "",
+    lines += ["One gradient (F and dF/dx), one network; jaxdrn's rows are the compiled function "
+              "(`jax.jit` around `loss_and_grad`, the way a training loop calls it) unless stated:",
+              "",
               table(["", "median", "compile / first call", "vs jaxdrn RTRL"], rows), "",
               "![peers](peers.png)" if not r["quick"] else "", ""]
     return "\n".join(lines)
