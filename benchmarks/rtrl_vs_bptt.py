@@ -169,6 +169,10 @@ def time_case(kind, variant, Q, m, K, *, repeats: int, budget_s: float) -> dict:
     try:
         compiled, args, comp = build(kind, variant, Q, m, K)
         rec.update(comp)
+        if comp.get("temp_bytes", 0) > MAX_BYTES:
+            rec["skipped"] = (f"compiled, not run: XLA temp {comp['temp_bytes'] / 2**30:.1f} GiB > "
+                              f"{MAX_BYTES / 2**30:.0f} GiB")
+            return rec
         t = C.time_median(lambda: compiled(*args), repeats=repeats, warmup=1, max_seconds=budget_s)
         rec.update(t)
         rec["network_steps_per_s"] = K * Q / t["median_s"]
@@ -218,8 +222,8 @@ def agreement(Q: int = 300, m: int = 10) -> dict:
 
 def run(quick: bool = False) -> dict:
     axes = QUICK_AXES if quick else AXES
-    repeats = 3 if quick else 7
-    budget = 0.5 if quick else 3.0
+    repeats = 3 if quick else 5
+    budget = 0.5 if quick else 2.0
     check = agreement()
     print("agreement:", check)
     cases = []
@@ -242,7 +246,7 @@ def run(quick: bool = False) -> dict:
     rss = []
     rss_points = [(Q, 10, 1) for Q in axes["Q"]] + ([] if quick else [(1000, 10, 4096)])
     for Q, m, K in rss_points:
-        for variant in ("rtrl", "bptt") if quick else ("rtrl", "fwd", "bptt"):
+        for variant in ("rtrl", "bptt") if quick or K > 1 else ("rtrl", "fwd", "bptt"):
             r = rss_case("grad", variant, Q, m, K)
             r.update(kind="grad", variant=variant, Q=Q, m=m, K=K)
             rss.append(r)

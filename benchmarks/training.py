@@ -28,9 +28,9 @@ NAME = "training"
 # label: (method, gradient, epochs, quick epochs, learning rate)
 CONFIGS = {
     "LM (RTRL Jacobians)": ("lm", "rtrl", 300, 10, 1e-3),
-    "Adam (BPTT)": ("adam", "bptt", 3000, 20, 1e-2),
-    "Adam (RTRL)": ("adam", "rtrl", 3000, 20, 1e-2),
-    "GD (BPTT)": ("gd", "bptt", 3000, 20, 1e-5),
+    "Adam (BPTT)": ("adam", "bptt", 2000, 20, 1e-2),
+    "Adam (RTRL)": ("adam", "rtrl", 2000, 20, 1e-2),
+    "GD (BPTT)": ("gd", "bptt", 2000, 20, 1e-5),
 }
 THRESHOLDS = (50.0, 80.0, 95.0)
 
