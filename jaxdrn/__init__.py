@@ -41,6 +41,7 @@ from ._uncertainty import UserTerm as UserTerm
 # --- model and derivatives: DRN, RTRL, BPTT (issue 3) ---
 from ._drn import DRN as DRN
 from ._drn import paper_drn as paper_drn
+from ._grad import ensemble_loss_and_grad as ensemble_loss_and_grad
 from ._grad import jacobian as jacobian
 from ._grad import loss_and_grad as loss_and_grad
 

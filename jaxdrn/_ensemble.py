@@ -17,6 +17,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
+from ._grad import blocked_vmap
 from ._loss import SeqData
 from ._train import (
     STOP_REASONS,
@@ -70,30 +71,12 @@ def _pad_variants(seqs: list[SeqData]) -> SeqData:
     )
 
 
-def _block_size(k: int, block: int) -> int:
-    """The largest divisor of k that is <= block (0: no blocking worth doing)."""
-    if k <= block:
-        return 0
-    b = max(d for d in range(1, block + 1) if k % d == 0)
-    return b if 4 * b >= block else 0
-
-
 def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants, block):
     split = lambda a: a.reshape((n_variants, -1) + a.shape[1:])
     s = jax.tree_util.tree_map(split, state)
     one = lambda st, d, v: run_chunk(st, template, d, v, opts, hp, n)
-    members = jax.vmap(one, in_axes=(0, None, None))  # K initialisations share a dataset
-    k = s.x.shape[1]
-    b = _block_size(k, block)
-    if b:
-        # Blocks of b members one after another (lax.map), each block vmapped: a block's scan
-        # state stays in cache, where one vmap over thousands of members is memory-bound.
-        def inner(st, d, v):
-            st = jax.tree_util.tree_map(lambda a: a.reshape((k // b, b) + a.shape[1:]), st)
-            out = jax.lax.map(lambda sb: members(sb, d, v), st)
-            return jax.tree_util.tree_map(lambda a: a.reshape((k,) + a.shape[2:]), out)
-    else:
-        inner = members
+    # K initialisations share a dataset; large K runs block by block (see blocked_vmap)
+    inner = lambda st, d, v: blocked_vmap(lambda m: one(m, d, v), st.x.shape[0], block)(st)
     outer = jax.vmap(inner, in_axes=(0, 0, 0 if val is not None else None))
     s = outer(s, data, val)
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)

@@ -4,13 +4,14 @@ BPTT)."""
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
 from ._drn import DRN
 from ._loss import as_dataset, check_data
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
-from ._validate import check_choice
+from ._validate import check_choice, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
 # RTRL variants by the way they get the per-step derivatives (see jaxdrn._rtrl).
@@ -40,6 +41,79 @@ def _loss_and_grad(model, u, y, u_init, y_init, method):
     data = as_dataset(model, u, y, u_init=u_init, y_init=y_init)
     f, g = flat_loss_and_grad(model, data, method)
     return f, ravel_pytree(model)[1](g)
+
+
+def block_size(k: int, block: int) -> int:
+    """The largest divisor of k that is <= block, or 0 when blocking is not worth doing.
+
+    **Arguments:**
+    - `k`: number of members.
+    - `block`: wanted block size.
+
+    **Returns:** the block size to use (0: one vmap over all k).
+    """
+    if k <= block:
+        return 0
+    b = max(d for d in range(1, block + 1) if k % d == 0)
+    return b if 4 * b >= block else 0
+
+
+def blocked_vmap(fn, k: int, block: int):
+    """`vmap(fn)` over a leading axis of size k, run as `lax.map` over blocks of vmapped members.
+
+    One vmap over thousands of networks makes every scan step stream the whole batched state
+    through memory; blocks of a few hundred keep it in cache (several times faster on a CPU).
+
+    **Arguments:**
+    - `fn`: function of one member's arguments (all arguments carry the member axis).
+    - `k`: number of members.
+    - `block`: wanted block size (see `block_size`).
+
+    **Returns:** a function of the batched arguments.
+    """
+    members = jax.vmap(fn)
+    b = block_size(k, block)
+    if not b:
+        return members
+
+    def run(*args):
+        split = lambda a: a.reshape((k // b, b) + a.shape[1:])
+        out = jax.lax.map(lambda xs: members(*xs), jax.tree_util.tree_map(split, args))
+        return jax.tree_util.tree_map(lambda a: a.reshape((k,) + a.shape[2:]), out)
+
+    return run
+
+
+@eqx.filter_jit
+def _ensemble_loss_and_grad(models, u, y, method, block):
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    data = as_dataset(template, u, y)
+    unravel = ravel_pytree(template)[1]
+    xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
+    one = lambda x: flat_loss_and_grad(unravel(x), data, method)
+    f, g = blocked_vmap(one, xs.shape[0], block)(xs)
+    return f, jax.vmap(unravel)(g)
+
+
+def ensemble_loss_and_grad(models: DRN, u, y, *, method: str = "rtrl", block: int = 256):
+    """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
+
+    Equal to `vmap(loss_and_grad)` over the members, and faster for large K on a CPU.
+
+    **Arguments:**
+    - `models`: DRNs stacked on a leading axis (`jaxdrn.init_ensemble`).
+    - `u`, `y`: inputs and targets as for `loss_and_grad`.
+    - `method`: as for `loss_and_grad`.
+    - `block`: members vmapped together.
+
+    **Returns:** (F of shape (K,), gradients as a DRN with a leading axis K).
+    """
+    check_choice("method", method, GRADIENT_METHODS)
+    check_positive_int("block", block)
+    if not isinstance(models, DRN) or models.w1.ndim != 3:
+        raise TypeError("`models` must be a DRN with a leading member axis (see init_ensemble).")
+    check_data(u, y)
+    return _ensemble_loss_and_grad(models, u, y, method, block)
 
 
 def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init=None):

@@ -114,3 +114,20 @@ def test_bad_input():
         loss_and_grad(model, [u, u], [y])
     with pytest.raises(ValueError, match="sensitivity"):
         jacobian(model, u, sensitivity="fd")
+
+
+def test_ensemble_loss_and_grad_blocked_equals_vmap():
+    from jaxdrn import ensemble_loss_and_grad, init_ensemble
+
+    models = init_ensemble(jax.random.split(jax.random.PRNGKey(3), 6), 4)
+    u = jnp.sin(jnp.arange(25) * 0.3)
+    y = jnp.cos(jnp.arange(25) * 0.2)
+    f_ref, g_ref = eqx.filter_vmap(lambda m: loss_and_grad(m, u, y))(models)
+    for block in (2, 256):
+        f, g = ensemble_loss_and_grad(models, u, y, block=block)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-12)
+        assert tree_allclose(g, g_ref, rtol=1e-10, atol=1e-12)
+    with pytest.raises(TypeError, match="leading member axis"):
+        ensemble_loss_and_grad(DRN(4, key=jax.random.PRNGKey(0)), u, y)
+    with pytest.raises(ValueError, match="block"):
+        ensemble_loss_and_grad(models, u, y, block=0)
