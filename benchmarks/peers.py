@@ -306,6 +306,14 @@ def time_torch(p, u, y, *, repeats: int, adam_steps: int, try_compile: bool) -> 
     out["adam"] = {"steps": adam_steps, "total_s": time.perf_counter() - t0,
                    "per_step_s": (time.perf_counter() - t0) / adam_steps}
     if try_compile:
+        import getpass
+        import os
+        import tempfile
+
+        # Inductor keeps compiled kernels on disk: a warm cache makes the first call much cheaper.
+        cache = os.environ.get("TORCHINDUCTOR_CACHE_DIR") or os.path.join(
+            tempfile.gettempdir(), f"torchinductor_{getpass.getuser()}")
+        out["inductor_cache_existed"] = os.path.isdir(cache)
         try:
             ccell = torch.compile(cell, dynamic=False)
             t0 = time.perf_counter()

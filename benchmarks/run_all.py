@@ -200,7 +200,9 @@ def section_peers(r: dict) -> str:
         rows.append(["PyTorch eager BPTT (Python loop over Q, `backward()`)",
                      C.fmt_s(t["eager_grad"]["median_s"]), "—", x(t["eager_grad"]["median_s"] / base, 0)])
     if "compiled_cell_grad" in t:
-        rows.append(["PyTorch, `torch.compile` of the step cell",
+        rows.append(["PyTorch, `torch.compile` of the step cell (Python loop over Q kept; "
+                     "inductor's disk cache " + ("warm" if t.get("inductor_cache_existed") else "cold")
+                     + " at the first call)",
                      C.fmt_s(t["compiled_cell_grad"]["median_s"]),
                      C.fmt_s(t.get("compiled_cell_first_call_s")),
                      x(t["compiled_cell_grad"]["median_s"] / base, 0)])
