@@ -128,8 +128,13 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
                      verdict(best and best >= 20e6), "rtrl_vs_bptt"))
     if tr:
         v = tr["fit_first_call"]["lm"]["compile_s"]
-        rows.append(("First-call compile of `fit` ≤ 5 s (LM, m = 10, Q = 1000)", C.fmt_s(v),
-                     verdict(v <= 5), "training"))
+        text, worst = f"{C.fmt_s(v)} in the benchmark process", v
+        if pe and "first_call_s" in pe["jaxdrn_lm"].get("fresh_process", {}):
+            cold = pe["jaxdrn_lm"]["fresh_process"]["first_call_s"] - pe["jaxdrn_lm"]["run"]["median_s"]
+            text += f"; {C.fmt_s(cold)} in a fresh process (first call minus a compiled call)"
+            worst = max(worst, cold)
+        rows.append(("First-call compile of `fit` ≤ 5 s (LM, m = 10, Q = 1000)", text,
+                     verdict(worst <= 5), "training, peers"))
         s = tr["summary"].get("LM (RTRL Jacobians)", {})
         rows.append(("(issue: time to validation FIT 95%, LM)",
                      C.fmt_s(s.get("median_time_to_val_fit_95")) + f" (best validation FIT "
