@@ -153,13 +153,13 @@ def make_dataset(
     mode: str = "servo",
     n_train: int = 1000,
     n_val: int = 1000,
-    dt: float = 0.01,
+    dt: float = 0.05,
     key=0,
     train_signal="aprbs",
     val_signal="aprbs",
     amplitude: float = 9.0,
-    hold_min: int = 10,
-    hold_max: int = 40,
+    hold_min: int = 5,
+    hold_max: int = 20,
     servo: PDServo | None = None,
     payloads: Float[ArrayLike, " P"] | None = None,
     settle: int = 100,
@@ -179,7 +179,8 @@ def make_dataset(
     - `mode`: `"servo"` (PD joint servo, the default: it keeps the outputs within +-1.57 rad for
         +-10 V commands) or `"open_loop"` (the commands are armature voltages; the arm falls).
     - `n_train`, `n_val`: samples in the training block and validation record.
-    - `dt`: sample time [s].
+    - `dt`: sample time [s]. 50 ms by default: the servoed arm's dominant pole is ~1.3 1/s, so
+        1000 samples then span 50 s of motion (at 10 ms they span only ~6 full-range moves).
     - `key`: a `jax.random` key or int seed for the signals.
     - `train_signal`, `val_signal`: a signal name (see `make_signal`) or commands, shape (Q, 2).
     - `amplitude`: peak command [V], at most 10.
@@ -188,7 +189,7 @@ def make_dataset(
     - `payloads`: optional nominal payloads [kg], shape (P,): all variants are simulated at once
         under `jax.vmap` and the arrays gain a leading P axis.
     - `settle`: samples simulated and dropped before each record.
-    - `substeps`: RK4 steps per sample.
+    - `substeps`: RK4 steps per sample (5 ms at the default dt; 2e-5 rad from a 0.5 ms run).
     - `on_violation`: `"clip"` (clip outputs to +-1.57 rad, report) or `"raise"` (ValueError).
 
     **Returns:**

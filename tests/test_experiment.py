@@ -49,7 +49,7 @@ def test_default_dataset():
     d = make_dataset()
     assert d.u_train.shape == d.y_train.shape == (1000, 2)
     assert d.u_val.shape == d.y_val.shape == (1000, 2)
-    assert d.mode == "servo" and d.dt == 0.01
+    assert d.mode == "servo" and d.dt == 0.05
     assert float(jnp.max(jnp.abs(d.y_train))) <= 1.57
     assert float(jnp.max(jnp.abs(d.u_train))) <= 10.0
     assert float(jnp.max(jnp.abs(d.v_train))) <= 10.0 + 1e-9
@@ -60,7 +60,7 @@ def test_default_dataset():
     assert not tree_allclose(d.u_train, d.u_val)
     # The arm follows its reference (correlated with the command, with a lag of the servo's order).
     for j in range(2):
-        u, y = np.asarray(d.u_train[:-20, j]), np.asarray(d.y_train[20:, j])
+        u, y = np.asarray(d.u_train[:-5, j]), np.asarray(d.y_train[5:, j])
         assert np.corrcoef(u, y)[0, 1] > 0.5
 
 

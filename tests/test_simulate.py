@@ -111,7 +111,14 @@ def test_jvp_matches_grad():
     _, tangent = jax.jit(lambda m: jax.jvp(f, (m,), (jnp.ones_like(m),)))(jnp.array(1.0))
     grad = jax.jit(jax.grad(f))
     assert np.isclose(float(tangent), float(grad(jnp.array(1.0))), rtol=1e-10)
-    # vmap(grad) equals grad per member.
+
+
+@pytest.mark.slow
+def test_vmap_grad_matches_grad_per_member():
+    robot = jaxdrn.default_robot()
+    u = jaxdrn.aprbs(2, 30, amplitude=5.0, hold_min=5, hold_max=10, channels=2)
+    f = lambda m: _loss(with_payload(robot, m), u, jaxdrn.PDServo())
+    grad = jax.jit(jax.grad(f))
     ms = jnp.array([0.0, 1.0, 2.0])
     assert tree_allclose(jax.jit(jax.vmap(jax.grad(f)))(ms), jnp.stack([grad(m) for m in ms]))
 
