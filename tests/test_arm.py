@@ -169,3 +169,22 @@ def test_params_construct_under_vmap_and_jit():
     out = f(jnp.array([0.0, 1.0, 2.0]))
     assert out.shape == (3, 2)
     assert tree_allclose(out[2], gravity(ArmParams(mT=2.0), jnp.zeros(2)))
+
+
+def test_user_term_and_sum_of_terms():
+    # A user callable gives the same M_u as the built-in term it re-implements, also under jit.
+    fn = lambda arm, q, dq, ddq, t: 0.3 * jnp.tanh(dq / 0.05)
+    builtin = jaxdrn.default_robot(uncertainty=False)
+    builtin = jaxdrn.Robot(
+        arm=builtin.arm, motors=builtin.motors, uncertainty=jaxdrn.CoulombFriction()
+    )
+    user = jaxdrn.Robot(uncertainty=jaxdrn.UserTerm(fn))
+    q, dq, ddq = jnp.array([0.1, 0.2]), jnp.array([0.3, -0.4]), jnp.array([1.0, 2.0])
+    f = jax.jit(lambda r: jaxdrn.inverse_dynamics(r, q, dq, ddq, 0.5))
+    assert tree_allclose(f(user), f(builtin))
+    total = jaxdrn.CoulombFriction() + jaxdrn.DisturbanceTorque() + jaxdrn.UserTerm(fn)
+    parts = [jaxdrn.CoulombFriction(), jaxdrn.DisturbanceTorque(), jaxdrn.UserTerm(fn)]
+    arm = ArmParams()
+    assert tree_allclose(total(arm, q, dq, ddq, 0.5), sum(p(arm, q, dq, ddq, 0.5) for p in parts))
+    with pytest.raises(ValueError, match="uncertainty"):
+        jaxdrn.Robot(uncertainty=fn)
