@@ -151,3 +151,19 @@ def test_bad_input():
         yb = np.array(YV)
         yb[3] = np.inf
         fit(M0, [U, UV], [Y, yb])
+
+
+def test_mimo_with_scaling_lm():
+    true = DRN(3, key=jax.random.PRNGKey(5), n_in=2, n_out=2)
+    u = jax.random.uniform(jax.random.PRNGKey(2), (80, 2), minval=-1, maxval=1)
+    y = true(u)
+    model = DRN(
+        3, key=jax.random.PRNGKey(1), n_in=2, n_out=2,
+        input_scaling=(0.0, 1.5), output_scaling=([0.1, -0.2], [2.0, 3.0]),
+    )  # fmt: skip
+    res = fit(model, u, y, epochs=30)
+    assert res.history["loss"][-1] < 0.05 * res.history["loss"][0]
+    f, _ = loss_and_grad(res.model, u, y)  # F in physical units, as eq. (12)
+    assert np.isclose(f, res.history["loss"][-1], rtol=1e-10)
+    assert res.model.output_scaling == model.output_scaling
+    assert evaluate(res.model, u, y)["fit"].shape == (2,)
