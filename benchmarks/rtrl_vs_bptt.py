@@ -110,7 +110,7 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
     if kind == "jac" and K * Q * P * 8 > MAX_BYTES / 4:
         return f"Jacobian output alone is K*Q*P*8 = {K * Q * P * 8 / 2**30:.1f} GiB"
     if kind == "jac" and variant == "jacrev" and Q * Q * m * K > 1e8:
-        return (f"jacrev does Q reverse passes of Q steps: Q^2*m = {Q * Q * m * K:.1e} > 1e8 "
+        return (f"jacrev does Q reverse passes of Q steps: Q^2*m*K = {Q * Q * m * K:.1e} > 1e8 "
                 "(measured 0.15 s and 160 MiB temp at Q = 1e3, m = 10; both grow as Q^2 m)")
     if kind == "jac" and variant == "jacrev" and K > 1:
         return "jacrev of an ensemble: measured 8.9 s and 2.5 GiB temp at K = 16, Q = 1000"
