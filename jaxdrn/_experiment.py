@@ -12,7 +12,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._arm import with_payload
 from ._motor import _per_joint
 from ._robot import Robot, default_robot
-from ._signals import aprbs, chirp, multisine, random_steps
+from ._signals import _key, aprbs, chirp, multisine, random_steps
 from ._simulate import simulate
 from ._validate import check_choice, check_finite, check_positive, check_positive_int, check_shape
 
@@ -131,9 +131,7 @@ def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
         return multisine(
             key, n_samples, dt=dt, amplitude=amplitude, f_min=f_lo, f_max=f_hi, channels=2
         )
-    phase = jax.random.uniform(
-        jax.random.key(key) if isinstance(key, int) else key, (2,), maxval=6.28
-    )
+    phase = jax.random.uniform(_key(key), (2,), maxval=6.28)
     return jnp.stack(
         [chirp(n_samples, dt=dt, amplitude=amplitude, f0=f_lo, f1=f_hi, phase=p) for p in phase], 1
     )
@@ -210,7 +208,7 @@ def make_dataset(
         servo = PDServo() if servo is None else servo
     else:
         servo = None
-    k_train, k_val = jax.random.split(jax.random.key(key) if isinstance(key, int) else key)
+    k_train, k_val = jax.random.split(_key(key))
     kw = dict(dt=dt, amplitude=amplitude, hold_min=hold_min, hold_max=hold_max)
     u_tr = _signal(train_signal, "train_signal", k_train, n_train, **kw)
     u_va = _signal(val_signal, "val_signal", k_val, n_val, **kw)
