@@ -160,7 +160,11 @@ def _epoch(state: TrainState, template: DRN, data, val, opts: Options, hp: Hyper
     best_x = jnp.where(improved, x, state.best_x)
     best_val = jnp.where(improved, vf, state.best_val)
     best_epoch = jnp.where(improved, k, state.best_epoch)
-    fail = jnp.where(improved, 0, state.fail + 1) if opts.has_val else state.fail
+    # trainlm: a new best resets the count, a worse validation loss (or a non-finite one) adds
+    # one, an equal one leaves it.
+    worse = ~(vf <= state.best_val)
+    fail = jnp.where(improved, 0, jnp.where(worse, state.fail + 1, state.fail))
+    fail = fail if opts.has_val else state.fail
     gnorm = jnp.sqrt(jnp.sum(g * g))
     # trainlm's order of checks, with a non-finite loss (gd/adam) first.
     checks = [
