@@ -6,7 +6,9 @@ m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped
 Variants, per gradient of F (eq. 12):
 - ``rtrl``: jaxdrn's eq. (14) recursion (``loss_and_grad(method="rtrl")``: one reverse pass per step
   gives the explicit derivatives, the total sensitivities are carried forward);
-- ``rtrl_jvp``: jaxdrn's eq. (14) with ``jax.jvp`` tangents (``method="jvp"``);
+- ``rtrl_vjp``: the same recursion with the explicit derivatives from one reverse pass per step
+  (``method="vjp"``); ``rtrl_jvp``: with ``jax.jvp`` tangents (``method="jvp"``);
+- ``rtrl_ensemble`` (K > 1): jaxdrn's ``ensemble_loss_and_grad(models, u, y)`` (blocked vmap);
 - ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
 - ``rtrl_scan`` (K = 1): jaxdrn's RTRL scan alone (``jaxdrn._rtrl.rtrl_scan``) on data prepared
   beforehand (``jaxdrn._loss.as_dataset``), to separate the recursion's memory from that of the
@@ -44,7 +46,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
-GRAD_VARIANTS = ("rtrl", "rtrl_scan", "rtrl_blocked", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+GRAD_VARIANTS = ("rtrl", "rtrl_vjp", "rtrl_scan", "rtrl_blocked", "rtrl_ensemble", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
 BLOCK = 128
 REFERENCE = ("rtrl_ref", "rtrl_ens_ref")
 JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
@@ -73,8 +75,8 @@ def grad_fn(variant: str):
     """f(model, u, y) -> (F, gradient) for one network."""
     import jaxdrn
 
-    if variant in ("rtrl", "rtrl_jvp", "bptt"):
-        method = {"rtrl": "rtrl", "rtrl_jvp": "jvp", "bptt": "bptt"}[variant]
+    if variant in ("rtrl", "rtrl_vjp", "rtrl_jvp", "bptt"):
+        method = {"rtrl": "rtrl", "rtrl_vjp": "vjp", "rtrl_jvp": "jvp", "bptt": "bptt"}[variant]
         return lambda mod, u, y: jaxdrn.loss_and_grad(mod, u, y, method=method)
     if variant == "rtrl_ref":
         return lambda mod, u, y: R.jax_rtrl({k: getattr(mod, k) for k in R.FIELDS}, u, y)
@@ -122,6 +124,10 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
     if variant == "rtrl_scan" and (K > 1 or m != BASE["m"]):
         return "memory diagnosis: run along the Q axis only"
+    if variant == "rtrl_ensemble" and K == 1:
+        return "ensemble API: K > 1 only"
+    if variant == "rtrl_vjp" and K * Q * m > 2e8:
+        return "the vjp variant is timed up to K*Q*m = 2e8 (it is not jaxdrn's default)"
     if variant == "rtrl_blocked" and (K <= BLOCK or K % BLOCK):
         return f"blocks of {BLOCK}: only for K > {BLOCK}"
     if variant == "rtrl_ens_ref" and K == 1 and (Q != BASE["Q"] or m != BASE["m"]):
@@ -145,6 +151,12 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
         f = lambda mod, d: rtrl_scan(mod, d, want="grad")
         compiled, rec = C.compile_stats(f, models, data)
         return compiled, (models, data), rec
+    if variant == "rtrl_ensemble":
+        import jaxdrn
+
+        f = lambda mods, u, y: jaxdrn.ensemble_loss_and_grad(mods, u, y, method="rtrl")
+        compiled, rec = C.compile_stats(f, models, u, y)
+        return compiled, (models, u, y), rec
     if variant == "rtrl_blocked":
         g = jax.vmap(grad_fn("rtrl"), in_axes=(0, None, None))
         blocks = jax.tree.map(lambda a: a.reshape((K // BLOCK, BLOCK) + a.shape[1:]), models)
@@ -212,7 +224,7 @@ def agreement(Q: int = 300, m: int = 10) -> dict:
                                       for k in R.FIELDS})[0]
     ref = flat(grad_fn("bptt")(models, u, y)[1])
     out = {f"grad_{v}_vs_bptt": float(jnp.max(jnp.abs(flat(grad_fn(v)(models, u, y)[1]) - ref)))
-           for v in ("rtrl", "rtrl_jvp", "fwd", "rtrl_ref")}
+           for v in ("rtrl", "rtrl_vjp", "rtrl_jvp", "fwd", "rtrl_ref")}
     out["grad_scale"] = float(jnp.max(jnp.abs(ref)))
     J = jac_fn("jacfwd")(models, u)
     for v in ("rtrl", "jacrev"):
@@ -285,7 +297,7 @@ def summarize(cases) -> dict:
     r4096 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=4096)
     if r4096:
         s["rtrl_throughput_K4096"] = r4096["network_steps_per_s"]
-    for v in ("rtrl_blocked", "rtrl_ens_ref"):
+    for v in ("rtrl_blocked", "rtrl_ensemble", "rtrl_ens_ref"):
         c = _find(cases, kind="grad", variant=v, Q=1000, m=10, K=4096)
         if c:
             s[f"{v}_throughput_K4096"] = c["network_steps_per_s"]

@@ -119,11 +119,13 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
                      verdict(None if gs is None else gs <= 2), "rtrl_vs_bptt"))
         v = s.get("rtrl_throughput_K4096")
         vb = s.get("rtrl_blocked_throughput_K4096")
+        ve = s.get("rtrl_ensemble_throughput_K4096")
         vr = s.get("rtrl_ens_ref_throughput_K4096")
-        best = max([t for t in (v, vb) if t is not None], default=None)
+        best = max([t for t in (v, vb, ve) if t is not None], default=None)
         rows.append(("Ensemble RTRL gradient throughput ≥ 20 M network-steps/s at K = 4096",
                      "—" if v is None else
-                     f"{v / 1e6:.2f} M/s vmapped, {(vb or 0) / 1e6:.2f} M/s in blocks of 128 "
+                     f"`ensemble_loss_and_grad` {(ve or 0) / 1e6:.2f} M/s; plain vmap "
+                     f"{v / 1e6:.2f} M/s; vmap in blocks of 128 {(vb or 0) / 1e6:.2f} M/s "
                      f"(yardstick `rtrl_ens_ref`: {(vr or 0) / 1e6:.2f} M/s)",
                      verdict(best and best >= 20e6), "rtrl_vs_bptt"))
     if tr:
