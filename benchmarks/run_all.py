@@ -349,8 +349,12 @@ def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
         table(["target", "measured", "verdict", "script"], headline(res)),
         "",
     ]
+    ran = {Path(r["script"]).stem for r in runs}
     for name, r in res.items():
         parts += [f"## {TITLES.get(name, name)}", ""]
+        if r and runs and name not in ran:
+            parts += [f"_Not re-run by this invocation: results of an earlier run of `{name}.py` "
+                      f"({r['environment']['date_utc']})._", ""]
         parts.append(section(name, r) if r else "_No result file: the script did not run or failed "
                      "(see results/logs)._\n")
     if runs:
@@ -373,7 +377,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     names = scripts(args.extra, args.only, args.skip)
     runs = [] if args.report_only else [run_script(s, args.quick) for s in names]
-    report(scripts(args.extra, skip=args.skip), args.quick, runs)
+    report(scripts(args.extra), args.quick, runs)
 
 
 if __name__ == "__main__":
