@@ -23,16 +23,15 @@ from ._train import (
     STOP_REASONS,
     FitResult,
     Hyper,
-    Options,
     _static,
-    check_options,
     drive,
     history_of,
     init_state,
+    make_options,
     prepare_data,
     run_chunk,
 )
-from ._validate import check_positive, check_positive_int
+from ._validate import check_positive_int
 
 
 def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
@@ -183,13 +182,10 @@ def fit_ensemble(
     if not isinstance(models, DRN) or models.w1.ndim != 3:
         raise TypeError("`models` must be a DRN with a leading member axis (see init_ensemble).")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
-    check_options(template, method, gradient, epochs, learning_rate, mu, goal, min_grad, max_fail)
-    for name, v in (("mu_dec", mu_dec), ("mu_inc", mu_inc), ("mu_max", mu_max)):
-        check_positive(name, v)
-    every = check_positive_int("checkpoint_every", checkpoint_every)
-    chunk = (
-        check_positive_int("chunk", chunk) if chunk is not None else (every if checkpoint else 20)
-    )
+    opts, every, chunk = make_options(
+        method, gradient, epochs, learning_rate, mu, mu_dec, mu_inc, mu_max, min_grad, max_fail,
+        goal, chunk, checkpoint, checkpoint_every,
+    )  # fmt: skip
     if variants:
         if not isinstance(u, (list, tuple)) or not isinstance(y, (list, tuple)) or len(u) != len(y):
             raise TypeError("with `variants=True`, `u` and `y` must be equally long lists.")
@@ -207,10 +203,7 @@ def fit_ensemble(
         val = None if v is None else jax.tree_util.tree_map(lambda a: a[None], v)
     n_var = data.z_in.shape[0]
     k = models.w1.shape[0]
-    opts = Options(
-        method, gradient, int(epochs), float(learning_rate), float(goal), float(min_grad),
-        float(mu_dec), float(mu_inc), float(mu_max), int(max_fail), val is not None,
-    )  # fmt: skip
+    opts = dataclasses.replace(opts, has_val=val is not None)
     state = eqx.filter_vmap(lambda m: init_state(m, opts, mu))(models)
     state = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * n_var), state)
     times: list = []

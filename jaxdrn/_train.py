@@ -261,16 +261,30 @@ class FitResult:
     best_epoch: int
 
 
-def check_options(model, method, gradient, epochs, learning_rate, mu, goal, min_grad, max_fail):
-    """Validate `fit`/`fit_ensemble` options at the API boundary (named errors)."""
+def make_options(
+    method, gradient, epochs, learning_rate, mu, mu_dec, mu_inc, mu_max, min_grad, max_fail, goal,
+    chunk, checkpoint, checkpoint_every,
+):  # fmt: skip
+    """Validate the `fit`/`fit_ensemble` options at the API boundary (errors name the argument).
+
+    **Returns:** (Options without validation, checkpoint interval, epochs per chunk).
+    """
     check_choice("method", method, METHODS)
     check_choice("gradient", gradient, GRADIENT_METHODS)
     check_positive_int("epochs", epochs)
-    check_positive("learning_rate", learning_rate)
-    check_positive("mu", mu)
+    check_positive_int("max_fail", max_fail)
+    for name, v in (("learning_rate", learning_rate), ("mu", mu), ("mu_dec", mu_dec),
+                    ("mu_inc", mu_inc), ("mu_max", mu_max)):  # fmt: skip
+        check_positive(name, v)
     check_positive("goal", goal, allow_zero=True)
     check_positive("min_grad", min_grad, allow_zero=True)
-    check_positive_int("max_fail", max_fail)
+    every = check_positive_int("checkpoint_every", checkpoint_every)
+    chunk = check_positive_int("chunk", chunk) if chunk is not None else None
+    opts = Options(
+        method, gradient, int(epochs), float(learning_rate), float(goal), float(min_grad),
+        float(mu_dec), float(mu_inc), float(mu_max), int(max_fail),
+    )  # fmt: skip
+    return opts, every, chunk or (every if checkpoint else 20)
 
 
 def prepare_data(model, u, y, validation):
@@ -393,18 +407,12 @@ def fit(
 
     if not isinstance(model, DRN):
         raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")
-    check_options(model, method, gradient, epochs, learning_rate, mu, goal, min_grad, max_fail)
-    for name, v in (("mu_dec", mu_dec), ("mu_inc", mu_inc), ("mu_max", mu_max)):
-        check_positive(name, v)
-    every = check_positive_int("checkpoint_every", checkpoint_every)
-    chunk = (
-        check_positive_int("chunk", chunk) if chunk is not None else (every if checkpoint else 20)
-    )
-    data, val = prepare_data(model, u, y, validation)
-    opts = Options(
-        method, gradient, int(epochs), float(learning_rate), float(goal), float(min_grad),
-        float(mu_dec), float(mu_inc), float(mu_max), int(max_fail), val is not None,
+    opts, every, chunk = make_options(
+        method, gradient, epochs, learning_rate, mu, mu_dec, mu_inc, mu_max, min_grad, max_fail,
+        goal, chunk, checkpoint, checkpoint_every,
     )  # fmt: skip
+    data, val = prepare_data(model, u, y, validation)
+    opts = dataclasses.replace(opts, has_val=val is not None)
     state = init_state(model, opts, mu)
     times: list = []
     if resume is not None:
