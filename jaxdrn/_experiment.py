@@ -11,7 +11,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import with_payload
 from ._motor import _per_joint
-from ._robot import Robot, default_robot
+from ._robot import Robot, default_robot, inverse_dynamics
 from ._signals import _key, aprbs, chirp, multisine, random_steps
 from ._simulate import simulate
 from ._validate import check_choice, check_finite, check_positive, check_positive_int, check_shape
@@ -101,6 +101,26 @@ class Dataset(eqx.Module):
     report: DataReport = eqx.field(static=True)
 
 
+def home_command(robot: Robot, servo: PDServo | None):
+    """The command that holds the arm at rest at theta = 0 (gravity only, no M_u).
+
+    **Arguments:**
+
+    - `robot`: the robot.
+    - `servo`: the `PDServo`, or `None` for open-loop voltages.
+
+    **Returns:**
+
+    The command, shape (2,): armature volts (open loop), or servo command volts.
+    """
+    bare = eqx.tree_at(lambda r: r.uncertainty, robot, None, is_leaf=lambda x: x is None)
+    zero = jnp.zeros(2, dtype=jnp.result_type(robot.arm.m1))
+    volts = inverse_dynamics(bare, zero, zero, zero, 0.0)
+    if servo is None:
+        return volts
+    return volts / (servo.kp * servo.ref_scale)
+
+
 def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
     """One of the named excitation signals for both joints (independent channels), shape (Q, 2).
 
@@ -167,9 +187,10 @@ def make_dataset(
     """Run the identification experiment of Section 4 and return training and validation data.
 
     The validation record is driven by a different signal (another seed, and optionally another
-    kind) than the training block. Each record starts from rest: `settle` samples holding its first
-    command are simulated first and dropped. Outputs are kept in [-1.57, 1.57] rad and commands in
-    [-10, 10] V; a violation is clipped and reported (with a warning) or raises, per `on_violation`.
+    kind) than the training block. Each record starts at rest at theta = 0: `settle` samples
+    holding `home_command` are simulated first and dropped. Outputs are kept in [-1.57, 1.57] rad
+    and commands in [-10, 10] V; a violation is clipped and reported (with a warning) or raises,
+    per `on_violation`.
 
     **Arguments:**
 
@@ -186,7 +207,7 @@ def make_dataset(
     - `servo`: the servo of `"servo"` mode; default `PDServo()`.
     - `payloads`: optional nominal payloads [kg], shape (P,): all variants are simulated at once
         under `jax.vmap` and the arrays gain a leading P axis.
-    - `settle`: samples simulated and dropped before each record.
+    - `settle`: samples simulated at `home_command` and dropped before each record.
     - `substeps`: RK4 steps per sample (5 ms at the default dt; 2e-5 rad from a 0.5 ms run).
     - `on_violation`: `"clip"` (clip outputs to +-1.57 rad, report) or `"raise"` (ValueError).
 
@@ -224,7 +245,11 @@ def make_dataset(
         raise ValueError("`val_signal` must differ from `train_signal`.")
 
     def run(rob, u, t0):
-        full = jnp.concatenate([jnp.broadcast_to(u[:1], (settle, 2)), u], axis=0)
+        # Settle at the home position theta = 0 (the state a DRN rolled out from zero initial
+        # conditions assumes): hold the command whose voltage balances gravity there, eq. (8) at
+        # rest without M_u (which only adds a small offset).
+        home = jnp.broadcast_to(home_command(rob, servo), (settle, 2)).astype(u.dtype)
+        full = jnp.concatenate([home, u], axis=0)
         tr = simulate(rob, full, dt=dt, servo=servo, substeps=substeps, t0=t0 - settle * dt)
         return tr.theta[settle:], tr.voltage[settle:]
 
