@@ -16,6 +16,7 @@ from ._arm import mass_matrix as mass_matrix
 from ._arm import with_payload as with_payload
 from ._experiment import Dataset as Dataset
 from ._experiment import DataReport as DataReport
+from ._experiment import home_command as home_command
 from ._experiment import make_dataset as make_dataset
 from ._experiment import make_signal as make_signal
 from ._experiment import PDServo as PDServo
