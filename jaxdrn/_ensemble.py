@@ -84,6 +84,18 @@ def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants, block):
 _run_ensemble_chunk = eqx.filter_jit(_ensemble_chunk)
 
 
+@eqx.filter_jit
+def _init_states(models, opts, mu, n_variants):
+    state = eqx.filter_vmap(lambda m: init_state(m, opts, mu))(models)
+    return jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * n_variants), state)
+
+
+@eqx.filter_jit
+def _unravel_members(template, *xs):
+    unravel = jax.vmap(ravel_pytree(template)[1])
+    return tuple(unravel(x) for x in xs)
+
+
 @dataclasses.dataclass
 class EnsembleResult:
     """Outcome of `fit_ensemble`, per member (index `v * K + k`).
@@ -204,8 +216,7 @@ def fit_ensemble(
     n_var = data.z_in.shape[0]
     k = models.w1.shape[0]
     opts = dataclasses.replace(opts, has_val=val is not None)
-    state = eqx.filter_vmap(lambda m: init_state(m, opts, mu))(models)
-    state = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * n_var), state)
+    state = _init_states(models, _static(opts), np.asarray(mu, np.dtype(template.w1.dtype)), n_var)
     times: list = []
     if resume is not None:
         state, times = read_checkpoint(resume, state, opts, template)
@@ -214,7 +225,7 @@ def fit_ensemble(
     run = lambda s, n: _run_ensemble_chunk(
         s, template, data, val, _static(opts), hp, n, n_var, block
     )
-    n_rec = lambda s: int(jnp.max(s.epoch + s.done.astype(jnp.int32)))
+    n_rec = lambda s: int(np.max(np.asarray(s.epoch) + np.asarray(s.done)))
 
     def describe(s):
         best = float(jnp.min(s.best_val))
@@ -228,21 +239,21 @@ def fit_ensemble(
         run, state, n_recorded=n_rec, chunk=chunk, times=times, progress=progress,
         describe=describe, save=save, every=every,
     )  # fmt: skip
-    unravel = jax.vmap(ravel_pytree(template)[1])
     stop = np.asarray(state.stop)
     best_val = np.asarray(state.best_val)
     n = n_rec(state)
     mask = np.arange(n)[None, :] < (np.asarray(state.epoch) + np.asarray(state.done))[:, None]
-    hist = {"loss": np.where(mask, np.asarray(state.loss[:, :n]), np.nan), "time": times[:n]}
+    cut = lambda a: np.where(mask, np.asarray(a)[:, :n], np.nan)
+    hist = {"loss": cut(state.loss), "time": times[:n]}
     if opts.has_val:
-        hist["val_loss"] = np.where(mask, np.asarray(state.val_loss[:, :n]), np.nan)
+        hist["val_loss"] = cut(state.val_loss)
     if opts.method == "lm":
-        hist["mu"] = np.where(mask, np.asarray(state.mu_hist[:, :n]), np.nan)
-    best_models = unravel(state.best_x)
+        hist["mu"] = cut(state.mu_hist)
+    best_models, final_models = _unravel_members(template, state.best_x, state.x)
     best = int(np.argmin(np.where(np.isfinite(best_val), best_val, np.inf)))
     return EnsembleResult(
         models=best_models,
-        final_models=unravel(state.x),
+        final_models=final_models,
         history=hist,
         stop_reasons=[STOP_REASONS[int(c)] for c in stop],
         best_val=best_val,

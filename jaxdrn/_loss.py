@@ -12,10 +12,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._drn import DRN, _as_signal
-from ._validate import check_finite
+from ._validate import check_finite, is_concrete
 
 
 class SeqData(NamedTuple):
@@ -141,7 +142,7 @@ def check_data(u, y=None, *, name: str = "") -> None:
             continue
         if isinstance(x, (list, tuple)):
             for i, a in enumerate(x):
-                check_finite(f"{pre}{label}[{i}]", jnp.asarray(a))
-        else:
-            a = jnp.asarray(x)
+                check_finite(f"{pre}{label}[{i}]", a)
+        elif is_concrete(x):  # NumPy view: no device round trip for the check
+            a = np.asarray(x)
             check_finite(f"{pre}{label}", a[:, None] if a.ndim == 1 else a)

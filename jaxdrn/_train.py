@@ -67,12 +67,13 @@ class Hyper(NamedTuple):
 
     @classmethod
     def of(cls, opts: "Options", dtype) -> "Hyper":
-        """Hyperparameters of `opts` as arrays of `dtype` (max_fail as int32)."""
-        f = lambda v: jnp.asarray(v, dtype)
+        """Hyperparameters of `opts` as arrays of `dtype` (max_fail, epochs as int32)."""
+        # NumPy scalars: traced by the jitted runner like JAX arrays, but free to create.
+        f = lambda v: np.asarray(v, np.dtype(dtype))
         return cls(
             f(opts.learning_rate), f(opts.goal), f(opts.min_grad), f(opts.mu_dec),
-            f(opts.mu_inc), f(opts.mu_max), jnp.asarray(opts.max_fail, jnp.int32),
-            jnp.asarray(opts.epochs, jnp.int32),
+            f(opts.mu_inc), f(opts.mu_max), np.asarray(opts.max_fail, np.int32),
+            np.asarray(opts.epochs, np.int32),
         )  # fmt: skip
 
 
@@ -85,7 +86,9 @@ def history_length(epochs: int) -> int:
 def _static(opts: "Options") -> "Options":
     # The part of the settings that keys compilation (numbers reset to their defaults; epochs
     # only through the bucketed history length).
-    return Options(opts.method, opts.gradient, history_length(opts.epochs), has_val=opts.has_val)
+    # epochs = length - 1, so that history_length(_static(o).epochs) == history_length(o.epochs)
+    length = history_length(opts.epochs)
+    return Options(opts.method, opts.gradient, length - 1, has_val=opts.has_val)
 
 
 class TrainState(eqx.Module):
@@ -287,27 +290,34 @@ def make_options(
     return opts, every, chunk or (every if checkpoint else 20)
 
 
+# Host-side helpers compiled once per configuration: a `fit` call then costs a few dispatches
+# beyond its epochs, instead of dozens of small eager operations.
+_as_dataset = eqx.filter_jit(as_dataset)
+_init_state = eqx.filter_jit(init_state)
+_unravel = eqx.filter_jit(lambda template, *xs: tuple(ravel_pytree(template)[1](x) for x in xs))
+
+
 def prepare_data(model, u, y, validation):
     """Check and stack training and validation data (see `jaxdrn._loss.as_dataset`)."""
     check_data(u, y)
-    data = as_dataset(model, u, y)
+    data = _as_dataset(model, u, y)
     val = None
     if validation is not None:
         if not isinstance(validation, (tuple, list)) or len(validation) != 2:
             raise TypeError("`validation` must be a pair (u_val, y_val).")
         check_data(*validation, name="validation")
-        val = as_dataset(model, *validation, name="validation")
+        val = _as_dataset(model, *validation, name="validation")
     return data, val
 
 
 def history_of(state: TrainState, opts: Options, times: list) -> dict:
     """Per-epoch history lists from the state's buffers (host side, one member)."""
     n = int(state.epoch) + int(bool(state.done))
-    hist = {"loss": np.asarray(state.loss[:n]).tolist(), "time": list(times[:n])}
+    hist = {"loss": np.asarray(state.loss)[:n].tolist(), "time": list(times[:n])}
     if opts.has_val:
-        hist["val_loss"] = np.asarray(state.val_loss[:n]).tolist()
+        hist["val_loss"] = np.asarray(state.val_loss)[:n].tolist()
     if opts.method == "lm":
-        hist["mu"] = np.asarray(state.mu_hist[:n]).tolist()
+        hist["mu"] = np.asarray(state.mu_hist)[:n].tolist()
     return hist
 
 
@@ -336,7 +346,7 @@ def drive(run, state, *, n_recorded, chunk, times, progress, describe, save=None
     t0 = time.perf_counter() - (times[-1] if times else 0.0)
     last_saved = n_recorded(state)
     n = jnp.asarray(chunk, jnp.int32)
-    while not bool(jnp.all(state.done)):
+    while not np.all(np.asarray(state.done)):
         t_start = times[-1] if times else 0.0
         state = run(state, n)
         jax.block_until_ready(state)
@@ -345,7 +355,7 @@ def drive(run, state, *, n_recorded, chunk, times, progress, describe, save=None
             print(describe(state) + f"  {times[-1]:.2f}s", file=sys.stderr, flush=True)
         if save is not None:
             rec = n_recorded(state)
-            if rec - last_saved >= every or bool(jnp.all(state.done)):
+            if rec - last_saved >= every or np.all(np.asarray(state.done)):
                 save(state, times)
                 last_saved = rec
     return state
@@ -413,7 +423,7 @@ def fit(
     )  # fmt: skip
     data, val = prepare_data(model, u, y, validation)
     opts = dataclasses.replace(opts, has_val=val is not None)
-    state = init_state(model, opts, mu)
+    state = _init_state(model, _static(opts), np.asarray(mu, np.dtype(model.w1.dtype)))
     times: list = []
     if resume is not None:
         state, times = read_checkpoint(resume, state, opts, model)
@@ -436,10 +446,10 @@ def fit(
         run, state, n_recorded=lambda s: int(s.epoch) + int(bool(s.done)), chunk=chunk,
         times=times, progress=progress, describe=describe, save=save, every=every,
     )  # fmt: skip
-    unravel = ravel_pytree(model)[1]
+    best, final = _unravel(model, state.best_x, state.x)
     return FitResult(
-        model=unravel(state.best_x),
-        final_model=unravel(state.x),
+        model=best,
+        final_model=final,
         history=history_of(state, opts, times),
         stop_reason=STOP_REASONS[int(state.stop)],
         epochs=int(state.epoch),
