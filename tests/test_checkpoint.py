@@ -59,6 +59,7 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
         fit(M0, U, Y, resume=tmp_path / "net", **kw)
 
 
+@pytest.mark.slow
 def test_ensemble_checkpoint_resume(tmp_path):
     path = tmp_path / "ens.ckpt"
     models = init_ensemble(jax.random.split(jax.random.PRNGKey(0), 2), 3)

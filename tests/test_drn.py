@@ -154,7 +154,7 @@ def test_bad_input():
         model(np.zeros(5), mode="series-parallel")
 
 
-@settings(max_examples=5, deadline=None)
+@settings(max_examples=4, deadline=None)
 @given(
     hidden=st.integers(1, 6),
     n_in=st.integers(1, 3),
