@@ -139,7 +139,11 @@ def simulate(
     if not isinstance(robot, Robot):
         raise ValueError(f"`robot` must be a Robot; got {type(robot).__name__}.")
     check_shape("u", u, (None, 2))
+    if jnp.shape(u)[0] == 0:
+        raise ValueError("`u` is empty; it needs at least one sample.")
     check_finite("u", u)
+    if servo is not None and not callable(servo):
+        raise TypeError(f"`servo` must be callable (e.g. jaxdrn.PDServo()); got {servo!r}.")
     check_positive("dt", dt)
     check_finite("t0", t0)
     substeps = check_positive_int("substeps", substeps)
@@ -164,4 +168,7 @@ def simulate(
         x0 = jnp.reshape(jnp.concatenate([x0, pad]), (rows, 2))
     if is_concrete(dt):
         dt = float(dt)
+    # t0 as an array, not a Python float: filter_jit would treat a float as static and compile
+    # once per start time (every record of an experiment starts at another t0).
+    t0 = jnp.asarray(t0, dtype=dtype)
     return _simulate(robot, u, dt, x0, servo, substeps, t0)
