@@ -60,8 +60,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--n-train", type=int, default=1000, help="training observations (paper: 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of signals and initialisations")
     p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
-    p.add_argument("--val-signal", default="aprbs", choices=SIGNALS,
-                   help="kind of the validation input (its own seed), never used in training")  # fmt: skip
+    p.add_argument(
+        "--val-signal",
+        default="aprbs",
+        choices=SIGNALS,
+        help="kind of the validation input (its own seed), never used in training",
+    )
     p.add_argument("--float32", action="store_true", help="train in float32 (default float64)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     args = p.parse_args(argv)
@@ -161,7 +165,7 @@ def table_markdown(model, title: str) -> str:
 
 
 def plot_figure(path, t, u, y, c, title):
-    """Fig. 4/5 layout: (a) input, (b) DRN response (plant dashed), (c) error, (d) plant response."""
+    """Fig. 4/5 layout: (a) input, (b) DRN response (plant dashed), (c) error, (d) the plant."""
     import matplotlib
 
     matplotlib.use("Agg")
