@@ -38,6 +38,7 @@ from ._uncertainty import PayloadVariation as PayloadVariation
 from ._uncertainty import SumOf as SumOf
 from ._uncertainty import Uncertainty as Uncertainty
 from ._uncertainty import UserTerm as UserTerm
+from ._validate import first_out_of_range as first_out_of_range
 
 # --- model and derivatives: DRN, RTRL, BPTT (issue 3) ---
 from ._drn import DRN as DRN

@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import check_positive
+from ._validate import check_finite, check_positive, check_shape
 
 Scalar = Float[ArrayLike, ""]
 Vec2 = Float[Array, "2"]
@@ -67,6 +67,16 @@ class ArmParams(eqx.Module):
         return a, b, c, d, e
 
 
+def _check_state(arm, **vectors) -> None:
+    # Public entry points only (the simulator calls the lumped forms): a wrong shape would
+    # otherwise broadcast silently or fail deep inside jnp.stack. Finiteness is skipped for tracers.
+    if not isinstance(arm, ArmParams):
+        raise TypeError(f"`arm` must be an ArmParams; got {type(arm).__name__}.")
+    for name, x in vectors.items():
+        check_shape(name, x, (2,))
+        check_finite(name, x)
+
+
 def with_payload(tree, mT):
     """Replace the payload mass of an `ArmParams` or of a `Robot` holding one.
 
@@ -79,8 +89,12 @@ def with_payload(tree, mT):
 
     A copy of `tree` with the payload replaced.
     """
+    check_positive("mT", mT, allow_zero=True)
     if isinstance(tree, ArmParams):
         return eqx.tree_at(lambda t: t.mT, tree, _as_array(mT))
+    if not isinstance(getattr(tree, "arm", None), ArmParams):
+        kind = type(tree).__name__
+        raise TypeError(f"`tree` must be an ArmParams or hold one as `.arm`; got {kind}.")
     return eqx.tree_at(lambda t: t.arm.mT, tree, _as_array(mT))
 
 
@@ -96,6 +110,7 @@ def mass_matrix(arm: ArmParams, theta: Vec2) -> Mat2:
 
     H, shape (2, 2), symmetric positive definite.
     """
+    _check_state(arm, theta=theta)
     a, b, c, _, _ = arm.lumped()
     return lumped_mass_matrix(a, b, c, theta)
 
@@ -121,6 +136,7 @@ def coriolis(arm: ArmParams, theta: Vec2, dtheta: Vec2) -> Vec2:
 
     C, shape (2,) [N m].
     """
+    _check_state(arm, theta=theta, dtheta=dtheta)
     return lumped_coriolis(arm.lumped()[2], theta, dtheta)
 
 
@@ -144,6 +160,7 @@ def gravity(arm: ArmParams, theta: Vec2) -> Vec2:
 
     G, shape (2,) [N m].
     """
+    _check_state(arm, theta=theta)
     _, _, _, d, e = arm.lumped()
     return lumped_gravity(d, e, arm.g, theta)
 
@@ -167,6 +184,7 @@ def forward_dynamics(arm: ArmParams, theta: Vec2, dtheta: Vec2, M: Vec2) -> Vec2
 
     The joint accelerations, shape (2,) [rad/s^2].
     """
+    _check_state(arm, theta=theta, dtheta=dtheta, M=M)
     H = mass_matrix(arm, theta)
     return solve2(H, M - coriolis(arm, theta, dtheta) - gravity(arm, theta))
 

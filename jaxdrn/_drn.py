@@ -24,9 +24,13 @@ Scaling = tuple[tuple[float, ...], tuple[float, ...]]
 
 def _as_delays(name: str, delays, minimum: int) -> tuple[int, ...]:
     try:
-        out = tuple(int(d) for d in delays)
+        items = tuple(delays)
     except TypeError:
         raise TypeError(f"`{name}` must be a sequence of integers; got {delays!r}.") from None
+    # int(0.5) or int("1") would silently make a different network
+    if any(isinstance(d, bool) or not isinstance(d, (int, np.integer)) for d in items):
+        raise TypeError(f"`{name}` must be a sequence of integers; got {delays!r}.")
+    out = tuple(int(d) for d in items)
     if not out or any(d < minimum for d in out) or len(set(out)) != len(out):
         raise ValueError(
             f"`{name}` must be a non-empty set of distinct integers >= {minimum}; got {delays!r}."
@@ -37,7 +41,13 @@ def _as_delays(name: str, delays, minimum: int) -> tuple[int, ...]:
 def _as_scaling(name: str, scaling, n: int) -> Scaling | None:
     if scaling is None:
         return None
-    offset, scale = (np.broadcast_to(np.asarray(s, dtype=np.float64), (n,)) for s in scaling)
+    try:
+        offset, scale = (np.broadcast_to(np.asarray(s, dtype=np.float64), (n,)) for s in scaling)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`{name}` must be a pair (offset, scale) of scalars or length-{n} sequences; "
+            f"got {scaling!r}."
+        ) from None
     check_finite(f"{name}[0]", offset)
     if np.any(scale <= 0) or not np.all(np.isfinite(scale)):
         raise ValueError(f"`{name}[1]` (the scale) must be finite and positive; got {scale}.")
@@ -91,6 +101,8 @@ class DRN(eqx.Module):
 
         **Returns:** the network.
         """
+        if not hasattr(key, "dtype"):
+            raise TypeError(f"`key` must be a jax.random key; got {type(key).__name__}.")
         self.hidden = check_positive_int("hidden", hidden)
         self.n_in = check_positive_int("n_in", n_in)
         self.n_out = check_positive_int("n_out", n_out)
@@ -98,7 +110,12 @@ class DRN(eqx.Module):
         self.feedback_delays = _as_delays("feedback_delays", feedback_delays, 1)
         self.input_scaling = _as_scaling("input_scaling", input_scaling, self.n_in)
         self.output_scaling = _as_scaling("output_scaling", output_scaling, self.n_out)
-        dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+        try:
+            dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+        except TypeError:
+            raise TypeError(f"`dtype` must be a floating dtype; got {dtype!r}.") from None
+        if not jnp.issubdtype(dtype, jnp.floating):
+            raise ValueError(f"`dtype` must be a floating dtype; got {dtype}.")
         m, di, df = (
             self.hidden,
             self.n_in * len(self.input_delays),
@@ -267,7 +284,12 @@ class DRN(eqx.Module):
 
 def _as_signal(name: str, x, n: int):
     """A (Q, n) array from (Q,) / (Q, n) input, with a named error otherwise."""
-    x = jnp.asarray(x)
+    try:
+        x = jnp.asarray(x)
+    except (TypeError, ValueError):  # None, strings, ragged lists
+        raise TypeError(f"`{name}` must be an array of numbers; got {type(x).__name__}.") from None
+    if not (jnp.issubdtype(x.dtype, jnp.number) or x.dtype == bool):
+        raise TypeError(f"`{name}` must be an array of numbers; got dtype {x.dtype}.")
     if x.ndim == 1 and n == 1:
         x = x[:, None]
     if x.ndim != 2 or x.shape[1] != n:

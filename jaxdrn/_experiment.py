@@ -12,9 +12,17 @@ from jaxtyping import Array, ArrayLike, Float
 from ._arm import with_payload
 from ._motor import _per_joint
 from ._robot import Robot, default_robot, inverse_dynamics
+from ._sharding import gather_members, member_sharding, resolve_mesh, shard_members
 from ._signals import _key, aprbs, chirp, multisine, random_steps
 from ._simulate import simulate
-from ._validate import check_choice, check_finite, check_positive, check_positive_int, check_shape
+from ._validate import (
+    check_choice,
+    check_finite,
+    check_positive,
+    check_positive_int,
+    check_shape,
+    first_out_of_range,
+)
 
 THETA_LIMIT = 1.57
 COMMAND_LIMIT = 10.0
@@ -44,6 +52,11 @@ class PDServo(eqx.Module):
         check_positive("kp", self.kp)
         check_positive("kd", self.kd, allow_zero=True)
         check_positive("ref_scale", self.ref_scale)
+        for name in ("kp", "kd"):  # leading axes allowed (batched servos), as in MotorParams
+            if np.shape(getattr(self, name))[-1:] != (2,):
+                shape = np.shape(getattr(self, name))
+                msg = f"`{name}` must be a scalar or have shape (2,); got shape {shape}."
+                raise ValueError(msg)
 
     def __call__(self, theta, dtheta, command):
         """Armature voltage demanded for `command` at state (`theta`, `dtheta`), shape (2,)."""
@@ -61,6 +74,8 @@ class DataReport:
     - `max_abs_theta`: the largest |theta| before clipping [rad].
     - `saturated_fraction`: fraction of samples with the armature voltage at its limit.
     - `messages`: human-readable notes.
+    - `first_clipped_train`, `first_clipped_val`: the first sample index at which an output
+      left the range (see `first_out_of_range`), or `None`.
     """
 
     theta_limit: float
@@ -70,6 +85,8 @@ class DataReport:
     max_abs_theta: float
     saturated_fraction: float
     messages: tuple[str, ...] = ()
+    first_clipped_train: int | None = None
+    first_clipped_val: int | None = None
 
 
 class Dataset(eqx.Module):
@@ -101,6 +118,13 @@ class Dataset(eqx.Module):
     report: DataReport = eqx.field(static=True)
 
 
+def _check_robot_servo(robot, servo) -> None:
+    if not isinstance(robot, Robot):
+        raise TypeError(f"`robot` must be a jaxdrn.Robot; got {type(robot).__name__}.")
+    if servo is not None and not isinstance(servo, PDServo):
+        raise TypeError(f"`servo` must be a jaxdrn.PDServo or None; got {type(servo).__name__}.")
+
+
 def home_command(robot: Robot, servo: PDServo | None):
     """The command that holds the arm at rest at theta = 0 (gravity only, no M_u).
 
@@ -113,6 +137,7 @@ def home_command(robot: Robot, servo: PDServo | None):
 
     The command, shape (2,): armature volts (open loop), or servo command volts.
     """
+    _check_robot_servo(robot, servo)
     bare = eqx.tree_at(lambda r: r.uncertainty, robot, None, is_leaf=lambda x: x is None)
     zero = jnp.zeros(2, dtype=jnp.result_type(robot.arm.m1))
     volts = inverse_dynamics(bare, zero, zero, zero, 0.0)
@@ -139,6 +164,10 @@ def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
     The signal, shape (Q, 2).
     """
     check_choice("signal", name, SIGNALS)
+    # checked here because the frequency band below divides by them
+    check_positive("dt", dt)
+    hold_min = check_positive_int("hold_min", hold_min)
+    hold_max = check_positive_int("hold_max", hold_max, minimum=hold_min)
     f_lo, f_hi = 0.5 / (hold_max * dt), 1.0 / (hold_min * dt)
     if name == "aprbs":
         return aprbs(
@@ -165,6 +194,20 @@ def _signal(arg, name, key, n, **kw):
     return jnp.asarray(arg)
 
 
+def _payload_runs(run, payloads, mesh):
+    # vmap over the payloads; with a mesh, jit over the sharded (padded) payload axis, so that
+    # XLA's SPMD partitioner gives each device its own variants (they never interact).
+    runs = jax.vmap(run)
+    if mesh is None:
+        return runs(payloads)
+    n = payloads.shape[0]
+    sharding = member_sharding(mesh)
+    out = jax.jit(runs, out_shardings=sharding)(shard_members(payloads, mesh))
+    if out[0].shape[0] == n and jax.process_count() == 1:
+        return out
+    return gather_members(out, n, mesh)  # replicated: readable on the host, on every process
+
+
 def make_dataset(
     robot: Robot | None = None,
     *,
@@ -183,6 +226,7 @@ def make_dataset(
     settle: int = 100,
     substeps: int = 10,
     on_violation: str = "clip",
+    mesh=None,
 ) -> Dataset:
     """Run the identification experiment of Section 4 and return training and validation data.
 
@@ -210,12 +254,18 @@ def make_dataset(
     - `settle`: samples simulated at `home_command` and dropped before each record.
     - `substeps`: RK4 steps per sample (5 ms at the default dt; 2e-5 rad from a 0.5 ms run).
     - `on_violation`: `"clip"` (clip outputs to +-1.57 rad, report) or `"raise"` (ValueError).
+    - `mesh`: with `payloads`, None, `"auto"` or a `jax.sharding.Mesh` (as for `fit_ensemble`):
+        the payload variants are split over the mesh's devices (padded with copies of the last
+        payload to a multiple of the device count). The arrays stay sharded over the payload
+        axis when no padding was needed (and one process runs); otherwise they are gathered.
 
     **Returns:**
 
     A `Dataset`.
     """
     robot = default_robot() if robot is None else robot
+    mesh = resolve_mesh(mesh)
+    _check_robot_servo(robot, servo)
     check_choice("mode", mode, ("servo", "open_loop"))
     check_choice("on_violation", on_violation, ("clip", "raise"))
     n_train = check_positive_int("n_train", n_train)
@@ -264,8 +314,10 @@ def make_dataset(
     else:
         pl = jnp.asarray(payloads)
         check_shape("payloads", pl, (None,))
+        if pl.shape[0] == 0:
+            raise ValueError("`payloads` is empty; give at least one payload, or None.")
         check_positive("payloads", pl, allow_zero=True)
-        y_tr, v_tr, y_va, v_va = jax.vmap(lambda m: both(with_payload(robot, m)))(pl)
+        y_tr, v_tr, y_va, v_va = _payload_runs(lambda m: both(with_payload(robot, m)), pl, mesh)
         u_tr = jnp.broadcast_to(u_tr, (pl.shape[0], n_train, 2))
         u_va = jnp.broadcast_to(u_va, (pl.shape[0], n_val, 2))
 
@@ -285,11 +337,20 @@ def make_dataset(
             )
         )
     )
+    # time is axis 1 when a leading payload axis is present
+    time_axis = 0 if pl is None else 1
+    first_tr = first_out_of_range(y_tr, THETA_LIMIT, axis=time_axis)
+    first_va = first_out_of_range(y_va, THETA_LIMIT, axis=time_axis)
     messages = []
     if n_tr or n_va:
+        where = ", ".join(
+            f"first at {rec} sample {k}"
+            for rec, k in (("training", first_tr), ("validation", first_va))
+            if k is not None
+        )
         msg = (
             f"outputs left [-{THETA_LIMIT}, {THETA_LIMIT}] rad (peak {peak:.3f} rad) in "
-            f"{n_tr} training and {n_va} validation samples"
+            f"{n_tr} training and {n_va} validation samples ({where})"
         )
         if on_violation == "raise":
             raise ValueError(f"{msg}; lower `amplitude`, or use on_violation='clip'.")
@@ -297,5 +358,7 @@ def make_dataset(
         warnings.warn(msg + "; clipped to the limit (see Dataset.report).", stacklevel=2)
         y_tr = jnp.clip(y_tr, -THETA_LIMIT, THETA_LIMIT)
         y_va = jnp.clip(y_va, -THETA_LIMIT, THETA_LIMIT)
-    report = DataReport(THETA_LIMIT, COMMAND_LIMIT, n_tr, n_va, peak, sat, tuple(messages))
+    report = DataReport(
+        THETA_LIMIT, COMMAND_LIMIT, n_tr, n_va, peak, sat, tuple(messages), first_tr, first_va
+    )
     return Dataset(u_tr, y_tr, u_va, y_va, v_tr, v_va, float(dt), mode, pl, report)

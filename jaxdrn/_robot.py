@@ -3,6 +3,7 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import ArmParams, coriolis, gravity, mass_matrix, solve2
@@ -42,6 +43,9 @@ class Robot(eqx.Module):
                 "`uncertainty` must be an Uncertainty term (see jaxdrn.UserTerm) or None."
             )
         check_positive("B_d", self.B_d, allow_zero=True)
+        if np.shape(self.B_d)[-1:] != (2,):  # leading axes allowed, as in MotorParams
+            shape = np.shape(self.B_d)
+            raise ValueError(f"`B_d` must be a scalar or have shape (2,); got shape {shape}.")
         if self.inductance:
             # The exponential current update divides by L (see _simulate.py).
             check_positive("L", self.motors.L)
@@ -69,6 +73,18 @@ def default_robot(*, mT: float = 0.0, uncertainty: bool = True, inductance: bool
     )
 
 
+def _check_robot(robot) -> None:
+    if not isinstance(robot, Robot):
+        raise TypeError(f"`robot` must be a jaxdrn.Robot; got {type(robot).__name__}.")
+
+
+def _check_m_u(m_u):
+    # a UserTerm returning the wrong shape would otherwise fail as a broadcasting error in the scan
+    if jnp.shape(m_u) != (2,):
+        raise ValueError(f"`uncertainty` must return torques of shape (2,); got {jnp.shape(m_u)}.")
+    return m_u
+
+
 def _uncertainty_split(robot: Robot, theta, dtheta, t):
     # M_u is affine in ddtheta: M_u = dH ddtheta + f0. Forward mode gives dH exactly, so the
     # implicit eq. (8) becomes an explicit 2x2 solve (no fixed-point iteration).
@@ -77,7 +93,7 @@ def _uncertainty_split(robot: Robot, theta, dtheta, t):
         return jnp.zeros((2, 2), dtype=zero.dtype), zero
     fn = lambda dd: robot.uncertainty(robot.arm, theta, dtheta, dd, t)
     zero = jnp.zeros_like(dtheta)
-    f0 = fn(zero)
+    f0 = _check_m_u(fn(zero))
     dH = jax.jacfwd(fn)(zero)
     return dH, f0
 
@@ -96,6 +112,10 @@ def joint_acceleration(robot: Robot, theta: Vec2, dtheta: Vec2, current: Vec2, t
 
     ddtheta, shape (2,) [rad/s^2].
     """
+    _check_robot(robot)
+    for name, x in (("theta", theta), ("dtheta", dtheta), ("current", current)):
+        check_shape(name, x, (2,))
+        check_finite(name, x)
     mo = robot.motors
     # eqs. (1), (2), (5): the joint torque is M = n K_t i - n^2 (J_a ddtheta + B_m dtheta), because
     # theta_m = n theta and an ideal gearbox gives the load torque at the motor M_L = M / n.
@@ -145,6 +165,7 @@ def inverse_dynamics(robot: Robot, theta: Vec2, dtheta: Vec2, ddtheta: Vec2, t=0
 
     Armature voltages u, shape (2,) [V].
     """
+    _check_robot(robot)
     for name, x in (("theta", theta), ("dtheta", dtheta), ("ddtheta", ddtheta)):
         check_shape(name, x, (2,))
         check_finite(name, x)
@@ -154,7 +175,7 @@ def inverse_dynamics(robot: Robot, theta: Vec2, dtheta: Vec2, ddtheta: Vec2, t=0
     m_u = (
         jnp.zeros_like(dtheta)
         if robot.uncertainty is None
-        else robot.uncertainty(arm, theta, dtheta, ddtheta, t)
+        else _check_m_u(robot.uncertainty(arm, theta, dtheta, ddtheta, t))
     )
     # eq. (8), consistent form: R n / K_t -> R / (n K_t), J_a -> n^2 J_a, B_m -> n^2 B_m,
     # K_b -> n^2 K_t K_b / R (the back-EMF term of eq. 4 moved inside the braces).

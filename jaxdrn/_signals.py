@@ -9,12 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validate import check_positive, check_positive_int
+from ._validate import check_finite, check_positive, check_positive_int
 
 
 def _key(key):
     if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
         return jax.random.key(int(key))
+    if not hasattr(key, "dtype") or isinstance(key, np.floating):
+        # a str, float or None would otherwise meet JAX's "invalid PRNG key data" error
+        raise TypeError(f"`key` must be a jax.random key or an int seed; got {key!r}.")
     return key
 
 
@@ -161,6 +164,7 @@ def chirp(
     n = check_positive_int("n_samples", n_samples)
     for name, v in (("dt", dt), ("amplitude", amplitude), ("f0", f0), ("f1", f1)):
         check_positive(name, v)
+    check_finite("phase", phase)
     t = jnp.arange(n) * dt
     duration = n * dt
     return amplitude * jnp.sin(2 * jnp.pi * (f0 * t + 0.5 * (f1 - f0) / duration * t**2) + phase)

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import ArmParams, lumped_coriolis, lumped_gravity, lumped_mass_matrix
+from ._validate import check_finite, check_positive
 
 Vec2 = Float[Array, "2"]
 
@@ -43,10 +44,22 @@ class Uncertainty(eqx.Module):
         return SumOf((self, other))
 
 
+def _check_terms(terms) -> None:
+    for i, term in enumerate(terms):
+        if not isinstance(term, Uncertainty):
+            raise TypeError(
+                f"`terms[{i}]` must be an Uncertainty term (see jaxdrn.UserTerm); "
+                f"got {type(term).__name__}."
+            )
+
+
 class SumOf(Uncertainty):
     """The sum of several M_u terms."""
 
     terms: tuple[Uncertainty, ...]
+
+    def __check_init__(self):
+        _check_terms(self.terms)
 
     def __call__(self, arm, theta, dtheta, ddtheta, t):
         total = jnp.zeros_like(theta)
@@ -75,6 +88,11 @@ class PayloadVariation(Uncertainty):
     delta_mass: Float[ArrayLike, ""] = eqx.field(default=0.5, converter=_arr)
     period: Float[ArrayLike, ""] = eqx.field(default=7.0, converter=_arr)
     phase: Float[ArrayLike, ""] = eqx.field(default=0.0, converter=_arr)
+
+    def __check_init__(self):
+        check_positive("delta_mass", self.delta_mass, allow_zero=True)
+        check_positive("period", self.period)
+        check_finite("phase", self.phase)
 
     def extra_mass(self, t):
         """The extra payload [kg] at time `t` [s]."""
@@ -105,6 +123,12 @@ class CoulombFriction(Uncertainty):
     Fc: Float[ArrayLike, "2"] = eqx.field(default=0.3, converter=_arr)
     v_eps: Float[ArrayLike, ""] = eqx.field(default=0.05, converter=_arr)
 
+    def __check_init__(self):
+        check_positive("Fc", self.Fc, allow_zero=True)
+        check_positive("v_eps", self.v_eps)  # divides the velocity
+        if jnp.ndim(self.Fc) and jnp.shape(self.Fc)[-1] != 2:
+            raise ValueError(f"`Fc` must be a scalar or have shape (2,); got {jnp.shape(self.Fc)}.")
+
     def __call__(self, arm, theta, dtheta, ddtheta, t):
         return self.Fc * jnp.tanh(dtheta / self.v_eps)
 
@@ -122,6 +146,17 @@ class DisturbanceTorque(Uncertainty):
     amplitude: Float[ArrayLike, "K 2"] = eqx.field(default=(0.5, 0.2), converter=_arr)
     frequency: Float[ArrayLike, "K 2"] = eqx.field(default=(0.13, 0.21), converter=_arr)
     phase: Float[ArrayLike, "K 2"] = eqx.field(default=(0.0, 1.0), converter=_arr)
+
+    def __check_init__(self):
+        shapes = {n: jnp.shape(getattr(self, n)) for n in ("amplitude", "frequency", "phase")}
+        if shapes["amplitude"][-1:] != (2,) or len(set(shapes.values())) != 1:
+            raise ValueError(
+                "`amplitude`, `frequency` and `phase` must have one shape, (K, 2) or (2,); got "
+                + ", ".join(f"{n} {s}" for n, s in shapes.items())
+                + "."
+            )
+        for name in shapes:
+            check_finite(name, getattr(self, name))
 
     def __call__(self, arm, theta, dtheta, ddtheta, t):
         w = self.amplitude * jnp.sin(2 * jnp.pi * self.frequency * t + self.phase)
@@ -143,6 +178,10 @@ class UserTerm(Uncertainty):
 
     fn: Callable = eqx.field(static=True)
     params: object = None
+
+    def __check_init__(self):
+        if not callable(self.fn):
+            raise TypeError(f"`fn` must be callable; got {type(self.fn).__name__}.")
 
     def __call__(self, arm, theta, dtheta, ddtheta, t):
         if self.params is None:

@@ -1,8 +1,8 @@
 """Input checks at the public API boundary, shared by every module.
 
 Checks run only on concrete values: under `jit`/`vmap` the arguments are tracers and the checks are
-skipped (runtime faults there are caught with `eqx.error_if` where it matters). Every message names the
-argument, and non-finite values are located ("u[17, 1] is NaN").
+skipped (runtime faults there are caught with `eqx.error_if` where it matters). Every message names
+the argument, and non-finite values are located ("u[17, 1] is NaN").
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def _first_bad(name: str, arr: np.ndarray, bad: np.ndarray) -> str:
 
 
 def check_finite(name: str, x: Any) -> None:
-    """Raise ValueError naming `name` and the first non-finite entry of `x` (skipped for tracers)."""
+    """Raise ValueError naming `name` and the first non-finite entry of `x` (skip tracers)."""
     if not is_concrete(x):
         return
     arr = np.asarray(x)
@@ -40,12 +40,49 @@ def check_finite(name: str, x: Any) -> None:
         raise ValueError(f"{_first_bad(name, arr, bad)}; `{name}` must be finite.")
 
 
+def first_out_of_range(x: Any, limit: float, *, axis: int = 0) -> int | None:
+    """The first index along `axis` where `x` is non-finite or exceeds `limit` in magnitude.
+
+    For long free runs (a DRN rolled out over 1e5 steps, a robot simulated over 1e5 samples): it
+    says where a record left the valid range, or `None` when it never did. Host-side (NumPy);
+    not for use under `jit`.
+
+    **Arguments:**
+
+    - `x`: an array (for example `Trajectory.theta`, shape (Q, 2), or DRN outputs (Q,)), or a
+        PyTree of arrays with the same length along `axis` (for example a whole `Trajectory`).
+    - `limit`: the largest valid magnitude, > 0 (`inf` to look for non-finite values only).
+    - `axis`: the time axis.
+
+    **Returns:**
+
+    The index (an int), or `None`.
+    """
+    if not is_concrete(x):
+        raise TypeError("`x` must be concrete: first_out_of_range runs on the host, not under jit.")
+    limit = float(limit)
+    if not limit > 0:
+        raise ValueError(f"`limit` must be positive; got {limit!r}.")
+    first = None
+    for leaf in jax.tree_util.tree_leaves(x):
+        arr = np.moveaxis(np.asarray(leaf), axis, 0)
+        if arr.ndim == 0 or arr.shape[0] == 0 or arr.dtype.kind not in "fciu":
+            continue
+        bad = ~(np.abs(arr) <= limit)  # NaN compares False: caught here too
+        rows = np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))
+        if rows.size and (first is None or rows[0] < first):
+            first = int(rows[0])
+    return first
+
+
 def check_positive(name: str, x: Any, *, allow_zero: bool = False) -> None:
     """Raise ValueError unless every entry of `x` is finite and > 0 (>= 0 with `allow_zero`)."""
     if not is_concrete(x):
         return
-    check_finite(name, x)
     arr = np.asarray(x)
+    if arr.dtype.kind not in "biuf":  # str, None, objects: say so instead of a NumPy ufunc error
+        raise TypeError(f"`{name}` must be a real number (or array of them); got {x!r}.")
+    check_finite(name, arr)
     bad = arr < 0 if allow_zero else arr <= 0
     if bad.any():
         index = np.unravel_index(int(np.flatnonzero(bad)[0]), arr.shape) if arr.ndim else ()
@@ -75,6 +112,8 @@ def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
 def check_shape(name: str, x: Any, shape: tuple[int | None, ...]) -> None:
     """Raise ValueError unless `x` has `shape`; `None` entries match any size."""
     actual = tuple(np.shape(x))
-    if len(actual) != len(shape) or any(s is not None and s != a for s, a in zip(shape, actual)):
+    if len(actual) != len(shape) or any(
+        s is not None and s != a for s, a in zip(shape, actual, strict=True)
+    ):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"`{name}` must have shape {want}; got shape {actual}.")
