@@ -11,7 +11,7 @@ from ._bptt import bptt_loss_and_grad
 from ._drn import DRN
 from ._loss import as_dataset, check_data
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
-from ._validate import check_choice, check_positive_int
+from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
 # RTRL variants by the way they get the per-step derivatives (see jaxdrn._rtrl).
@@ -116,6 +116,12 @@ def ensemble_loss_and_grad(models: DRN, u, y, *, method: str = "rtrl", block: in
     return _ensemble_loss_and_grad(models, u, y, method, block)
 
 
+def _check_model(model) -> None:
+    if not isinstance(model, DRN) or model.w1.ndim != 2:
+        what = "a batched DRN" if isinstance(model, DRN) else type(model).__name__
+        raise TypeError(f"`model` must be a single jaxdrn.DRN; got {what}.")
+
+
 def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init=None):
     """F of eq. (12) (closed-loop sum of squared errors) and its gradient, shaped like the model.
 
@@ -131,7 +137,10 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
     **Returns:** (F, gradient as a `DRN` whose arrays are dF/d(weight)).
     """
     check_choice("method", method, GRADIENT_METHODS)
+    _check_model(model)
     check_data(u, y)
+    check_finite("u_init", u_init)  # traced inside the jit below, so checked here
+    check_finite("y_init", y_init)
     return _loss_and_grad(model, u, y, u_init, y_init, method)
 
 
@@ -173,7 +182,10 @@ def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "str
     the columns follow `jax.flatten_util.ravel_pytree(model)[0]`.
     """
     check_choice("sensitivity", sensitivity, SENSITIVITIES)
+    _check_model(model)
     check_data(u)
+    check_finite("u_init", u_init)
+    check_finite("y_init", y_init)
     rows = _jacobian(model, u, u_init, y_init, sensitivity)
     if model.n_out == 1:
         rows = [r[:, 0, :] for r in rows]
