@@ -417,6 +417,8 @@ def fit(
 
     if not isinstance(model, DRN):
         raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")
+    if model.w1.ndim != 2:
+        raise TypeError("`model` is a batched DRN; train several networks with fit_ensemble.")
     opts, every, chunk = make_options(
         method, gradient, epochs, learning_rate, mu, mu_dec, mu_inc, mu_max, min_grad, max_fail,
         goal, chunk, checkpoint, checkpoint_every,
