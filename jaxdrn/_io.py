@@ -53,8 +53,17 @@ def _fsync(fd: int) -> None:
     os.fsync(fd)
 
 
-def _atomic_write(path, blob: bytes) -> None:
+def _fspath(path) -> str:
+    if not isinstance(path, (str, bytes, os.PathLike)):
+        raise TypeError(f"`path` must be a str or os.PathLike; got {type(path).__name__}.")
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"`path`: {path!r} is a folder; give a file name.")
+    return path
+
+
+def _atomic_write(path, blob: bytes) -> None:
+    path = _fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"`path`: folder {folder!r} does not exist.")
@@ -98,7 +107,7 @@ def _pack(header: dict, sections: dict) -> bytes:
 
 
 def _unpack(path) -> tuple[dict, dict]:
-    path = os.fspath(path)
+    path = _fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"`path`: no such file {path!r}.")
     with open(path, "rb") as f:
@@ -110,7 +119,12 @@ def _unpack(path) -> tuple[dict, dict]:
         header = json.loads(blob[len(MAGIC) : end].decode()) if end > 0 else None
     except (UnicodeDecodeError, json.JSONDecodeError):
         header = None
-    if not isinstance(header, dict) or "sections" not in header:
+    sections_ok = isinstance(header, dict) and isinstance(header.get("sections"), list)
+    if sections_ok:  # every entry must be readable below (a hand-edited header may not be)
+        keys = ("name", "length", "sha256")
+        sections_ok = all(isinstance(sec, dict) and all(k in sec for k in keys)
+                          for sec in header["sections"])  # fmt: skip
+    if not sections_ok:
         raise ValueError(f"{path!r}: corrupt or truncated jaxdrn header.")
     sections, pos = {}, end + 1
     for sec in header["sections"]:
