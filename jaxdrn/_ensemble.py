@@ -4,8 +4,9 @@ The ensemble's state is the `TrainState` of `fit` with a leading member axis (me
 `v * K + k` for variant v and initialisation k), advanced by the same chunk runner under `vmap`:
 one compiled call per chunk for all members. Members that are done (stopped, or diverged with a
 non-finite loss) are frozen by the loop's `done` flag while the others train on. Because every
-leaf of the state has the member axis first, the state can be placed on several devices by
-`jax.device_put` with a `NamedSharding` over that axis without changing this module.
+leaf of the state has the member axis first, `mesh=` shards it over devices (see `_sharding`): the
+members are padded to a multiple of the device count, split evenly, and each device runs its own
+members block by block.
 """
 
 import dataclasses
@@ -19,6 +20,14 @@ from jax.flatten_util import ravel_pytree
 from ._drn import DRN
 from ._grad import blocked_vmap
 from ._loss import SeqData
+from ._sharding import (
+    constrain_members,
+    gather_members,
+    put,
+    replicated,
+    resolve_mesh,
+    shard_members,
+)
 from ._train import (
     STOP_REASONS,
     FitResult,
@@ -84,6 +93,45 @@ def _ensemble_chunk(state, template, data, val, opts, hp, n, n_variants, block):
 _run_ensemble_chunk = eqx.filter_jit(_ensemble_chunk)
 
 
+def _sharded_chunk(state, variant, template, data, val, opts, hp, n, mesh, block):
+    # Members of every variant lie mixed on the devices, so each member picks its dataset by its
+    # variant index (a local gather: the data is replicated). Without variants nothing is picked
+    # and the data stays shared, as in `_ensemble_chunk`.
+    if data.z_in.shape[0] == 1:
+        pick = lambda t, v: None if t is None else jax.tree_util.tree_map(lambda a: a[0], t)
+    else:
+        pick = lambda t, v: None if t is None else jax.tree_util.tree_map(lambda a: a[v], t)
+    one = lambda st, v: run_chunk(st, template, pick(data, v), pick(val, v), opts, hp, n)
+    # (devices, members per device) with the first axis sharded: `block`'s lax.map then walks
+    # the blocks of each device's own share, so no block spans two devices.
+    d = mesh.devices.size
+    per_device = lambda a: a.reshape((d, -1) + a.shape[1:])
+    s, var = constrain_members(jax.tree_util.tree_map(per_device, (state, variant)), mesh)
+    local = lambda st, v: blocked_vmap(one, v.shape[0], block)(st, v)
+    s = jax.vmap(local)(s, var)
+    s = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
+    return constrain_members(s, mesh)
+
+
+_run_sharded_chunk = eqx.filter_jit(_sharded_chunk)
+
+
+def _sharded_runner(state, template, data, val, opts, hp, n_var, mesh, block):
+    """Shard the state (padded with copies of the last member) and bind the sharded runner.
+
+    **Returns:** (sharded state, runner state, n -> state, state -> first M members replicated).
+    """
+    m = state.done.shape[0]
+    variant = np.repeat(np.arange(n_var, dtype=np.int32), m // n_var)
+    state, variant = shard_members((state, variant), mesh)
+    # Everything else replicated and global, as jit over a multi-process mesh wants its inputs.
+    template, data, val = put((template, data, val), replicated(mesh))
+    run = lambda s, n: _run_sharded_chunk(
+        s, variant, template, data, val, opts, hp, np.asarray(n), mesh, block
+    )
+    return state, run, lambda s: gather_members(s, m, mesh)
+
+
 @eqx.filter_jit
 def _init_states(models, opts, mu, n_variants):
     state = eqx.filter_vmap(lambda m: init_state(m, opts, mu))(models)
@@ -105,8 +153,9 @@ class EnsembleResult:
     "time", one list for all), `stop_reasons` (list of str), `best_val` (each member's selection
     criterion: best validation loss, or training loss without validation), `best_epoch`,
     `variant` and `init` (the dataset-variant and initialisation index of each member),
-    `diverged` (members stopped by a non-finite loss), `best` (index of the best member) and
-    `best_model`.
+    `diverged` (members stopped by a non-finite loss), `best` (index of the best member),
+    `best_model`, and `sharded_state` (with `mesh=`: the final `TrainState` as it lies on the
+    devices, padded members included; else None).
     """
 
     models: DRN
@@ -120,6 +169,7 @@ class EnsembleResult:
     diverged: np.ndarray
     best: int
     best_model: DRN
+    sharded_state: object = None
     _states: object = dataclasses.field(repr=False, default=None)
     _opts: object = dataclasses.field(repr=False, default=None)
     _times: list = dataclasses.field(repr=False, default_factory=list)
@@ -168,6 +218,7 @@ def fit_ensemble(
     checkpoint_every: int = 10,
     resume=None,
     block: int = 256,
+    mesh=None,
 ) -> EnsembleResult:
     """Train K initialisations (x V dataset variants) at once; each member as `fit` would.
 
@@ -180,13 +231,22 @@ def fit_ensemble(
     - `variants`: whether `u`, `y` (and `validation`) hold V dataset variants (e.g. payloads).
     - `validation`: `(u_val, y_val)` as for `fit`; with `variants=True`, a list of V such pairs.
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
-      K near `block` is used), which keeps each block's state in cache.
+      K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
+      formed within each device's share of the members.
+    - `mesh`: None (one device), `"auto"` (a 1-D mesh over all `jax.devices()`; nothing changes
+      with one device) or a `jax.sharding.Mesh`: the members are split evenly over all its
+      devices (over all its axes at once) and trained there with JAX's SPMD partitioning; results
+      equal the unsharded call's to rounding. If the member count does not divide by the device
+      count, copies of the last member fill the gap and are dropped from the results. The
+      returned arrays are gathered (replicated); `sharded_state` holds the final state as it lay
+      on the mesh. A mesh's axis types do not matter (jaxdrn uses only its devices).
     - the other options: as for `fit`.
 
     **Returns:** an `EnsembleResult`.
     """
     from ._io import read_checkpoint, write_checkpoint
 
+    mesh = resolve_mesh(mesh)
     if isinstance(models, (list, tuple)):
         if not models or not all(isinstance(m, DRN) for m in models):
             raise TypeError("`models` must be a non-empty list of jaxdrn.DRN or a batched DRN.")
@@ -222,23 +282,33 @@ def fit_ensemble(
         state, times = read_checkpoint(resume, state, opts, template)
     hp = Hyper.of(opts, state.x.dtype)
     block = check_positive_int("block", block)
-    run = lambda s, n: _run_ensemble_chunk(
-        s, template, data, val, _static(opts), hp, n, n_var, block
-    )
+    members = state.done.shape[0]
+    if mesh is None:
+        run = lambda s, n: _run_ensemble_chunk(
+            s, template, data, val, _static(opts), hp, n, n_var, block
+        )
+        full = lambda s: s
+    else:
+        state, run, full = _sharded_runner(
+            state, template, data, val, _static(opts), hp, n_var, mesh, block
+        )
     n_rec = lambda s: int(np.max(np.asarray(s.epoch) + np.asarray(s.done)))
 
     def describe(s):
-        best = float(jnp.min(s.best_val))
-        live = int(jnp.sum(~s.done))
-        return f"epoch {n_rec(s) - 1}/{opts.epochs}  best {best:.6g}  running {live}/{s.done.size}"
+        best = float(np.min(np.asarray(s.best_val)[:members]))
+        live = int(np.sum(~np.asarray(s.done)[:members]))
+        return f"epoch {n_rec(s) - 1}/{opts.epochs}  best {best:.6g}  running {live}/{members}"
 
     save = None
     if checkpoint is not None:
-        save = lambda s, t: write_checkpoint(checkpoint, s, t, opts, template)
+        # written unpadded, so a sharded run and an unsharded one can resume each other's
+        save = lambda s, t: write_checkpoint(checkpoint, full(s), t, opts, template)
     state = drive(
         run, state, n_recorded=n_rec, chunk=chunk, times=times, progress=progress,
         describe=describe, save=save, every=every,
     )  # fmt: skip
+    sharded_state = None if mesh is None else state
+    state = full(state)
     stop = np.asarray(state.stop)
     best_val = np.asarray(state.best_val)
     n = n_rec(state)
@@ -263,6 +333,7 @@ def fit_ensemble(
         diverged=stop == STOP_REASONS.index("non-finite loss"),
         best=best,
         best_model=jax.tree_util.tree_map(lambda a: a[best], best_models),
+        sharded_state=sharded_state,
         _states=state,
         _opts=opts,
         _times=times,
