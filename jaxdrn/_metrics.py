@@ -54,6 +54,8 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     **Returns:** the metrics dict, arrays of shape (n_out,).
     """
     check_choice("mode", mode, ("free-run", "one-step"))
+    if not isinstance(model, DRN) or model.w1.ndim != 2:
+        raise TypeError(f"`model` must be a single jaxdrn.DRN; got {type(model).__name__}.")
     check_data(u, y)
     us, ys = (u, y) if isinstance(u, (list, tuple)) else ([u], [y])
     if not isinstance(ys, (list, tuple)) or len(us) != len(ys):
@@ -61,6 +63,8 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     preds, meas = [], []
     for a, b in zip(us, ys, strict=True):
         b = _as_signal("y", b, model.n_out)
+        if jnp.shape(a)[0] != b.shape[0]:
+            raise ValueError(f"`u` has {jnp.shape(a)[0]} samples but `y` has {b.shape[0]}.")
         kw = {"y": b, "mode": "series-parallel"} if mode == "one-step" else {}
         c = model(a, **kw)
         preds.append(jnp.reshape(c, b.shape))
