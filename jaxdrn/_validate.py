@@ -115,5 +115,6 @@ def check_shape(name: str, x: Any, shape: tuple[int | None, ...]) -> None:
     if len(actual) != len(shape) or any(
         s is not None and s != a for s, a in zip(shape, actual, strict=True)
     ):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape)
+        want += ",)" if len(shape) == 1 else ")"
         raise ValueError(f"`{name}` must have shape {want}; got shape {actual}.")
