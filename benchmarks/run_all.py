@@ -355,8 +355,8 @@ def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
         if r and runs and name not in ran:
             parts += [f"_Not re-run by this invocation: results of an earlier run of `{name}.py` "
                       f"({r['environment']['date_utc']})._", ""]
-        parts.append(section(name, r) if r else "_No result file: the script did not run or failed "
-                     "(see results/logs)._\n")
+        parts.append((section(name, r).rstrip() + "\n") if r else
+                     "_No result file: the script did not run or failed (see results/logs)._\n")
     if runs:
         parts += ["## Script runs", "",
                   table(["script", "exit", "wall"], [[r["script"], r["rc"], f"{r['wall_s']:.0f} s"]
@@ -376,7 +376,11 @@ def main(argv=None):
     ap.add_argument("--report-only", action="store_true", help="only regenerate RESULTS.md")
     args = ap.parse_args(argv)
     names = scripts(args.extra, args.only, args.skip)
-    runs = [] if args.report_only else [run_script(s, args.quick) for s in names]
+    if args.report_only:  # keep the record of the last real run
+        runs = (load("run_all", args.quick) or {}).get("runs", [])
+    else:
+        runs = [run_script(s, args.quick) for s in names]
+        C.write_json("run_all", {"quick": args.quick, "runs": runs})
     report(scripts(args.extra), args.quick, runs)
 
 

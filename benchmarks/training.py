@@ -69,7 +69,7 @@ def run_one(label, seed, data, *, quick):
            "learning_rate": lr, "epochs": int(res.epochs), "stop_reason": res.stop_reason,
            "first_call_s": first, "second_call_s": second, "compile_overhead_s": first - second,
            "per_epoch_s": second / max(len(times), 1),
-           "time": times.tolist(), "loss": h["loss"], "val_fit": fit_val.tolist(),
+           **thin_curves(times, h["loss"], fit_val),
            "best_val_fit": float(np.max(fit_val)), "final_loss": float(h["loss"][-1]),
            "time_to_val_fit": {str(t): first_time(times, fit_val, t) for t in THRESHOLDS},
            "time_to_train_fit": {str(t): first_time(times, fit_train, t) for t in THRESHOLDS}}
@@ -77,6 +77,14 @@ def run_one(label, seed, data, *, quick):
           f"{res.epochs} epochs, {res.stop_reason}, final F {rec['final_loss']:.4g}, "
           f"best val FIT {rec['best_val_fit']:.1f}%")
     return rec
+
+
+def thin_curves(times, loss, val_fit, n: int = 300) -> dict:
+    """The per-epoch curves at about `n` log-spaced epochs (and the last), to keep the JSON small."""
+    k = len(times)
+    idx = np.unique(np.concatenate([np.geomspace(1, k, n).astype(int) - 1, [k - 1]]))
+    return {"epoch_index": idx.tolist(), "time": np.asarray(times)[idx].tolist(),
+            "loss": np.asarray(loss)[idx].tolist(), "val_fit": np.asarray(val_fit)[idx].tolist()}
 
 
 def fit_first_call(data) -> dict:
