@@ -68,7 +68,7 @@ def first_out_of_range(x: Any, limit: float, *, axis: int = 0) -> int | None:
         arr = np.moveaxis(np.asarray(leaf), axis, 0)
         if arr.ndim == 0 or arr.shape[0] == 0 or arr.dtype.kind not in "fciu":
             continue
-        bad = ~(np.abs(arr) <= limit)  # NaN compares False: caught here too
+        bad = ~(np.abs(arr) <= limit) | ~np.isfinite(arr)  # also NaN, and inf when limit = inf
         rows = np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))
         if rows.size and (first is None or rows[0] < first):
             first = int(rows[0])
