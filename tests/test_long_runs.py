@@ -64,17 +64,14 @@ def test_robot_servo_run_1e5():
 
 
 def test_open_loop_run_reports_where_it_left_the_range():
-    u = jaxdrn.aprbs(1, 500, amplitude=9.0, hold_min=5, hold_max=20, channels=2)
-    theta = np.asarray(jaxdrn.simulate(jaxdrn.default_robot(), u, dt=0.05).theta)
-    k = first_out_of_range(theta, THETA_LIMIT)
-    assert k is not None and k > 0
-    assert np.abs(theta[k]).max() > THETA_LIMIT and np.abs(theta[:k]).max() <= THETA_LIMIT
+    # Open loop the arm falls: the report says where the record first left +-1.57 rad.
     with pytest.warns(UserWarning, match="first at training sample"):
         d = jaxdrn.make_dataset(mode="open_loop", n_train=200, n_val=200)
-    assert d.report.first_clipped_train is not None and d.report.clipped_train > 0
-    assert d.report.first_clipped_train == first_out_of_range(
-        np.asarray(d.y_train), THETA_LIMIT - 1e-12
-    )
+    k = d.report.first_clipped_train
+    assert k is not None and d.report.clipped_train > 0
+    y = np.abs(np.asarray(d.y_train))  # clipped to the limit from sample k on
+    assert y[k].max() == THETA_LIMIT and y[:k].max() < THETA_LIMIT
+    assert k == first_out_of_range(y, THETA_LIMIT - 1e-12)
 
 
 def test_first_out_of_range():
