@@ -1,7 +1,13 @@
 import numpy as np
 import pytest
 
-from jaxdrn._validate import check_choice, check_finite, check_positive, check_positive_int, check_shape
+from jaxdrn._validate import (
+    check_choice,
+    check_finite,
+    check_positive,
+    check_positive_int,
+    check_shape,
+)
 
 
 def test_check_finite_locates_first_bad_entry():
