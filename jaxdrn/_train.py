@@ -11,6 +11,7 @@ takes the step to x_{k+1}: so history index k is "after k epochs" and index 0 th
 """
 
 import dataclasses
+import os
 import sys
 import time
 from typing import Any, NamedTuple
@@ -282,6 +283,10 @@ def make_options(
     check_positive("goal", goal, allow_zero=True)
     check_positive("min_grad", min_grad, allow_zero=True)
     every = check_positive_int("checkpoint_every", checkpoint_every)
+    if checkpoint is not None:  # fail now, not after the first chunk of epochs
+        folder = os.path.dirname(os.path.abspath(os.fspath(checkpoint)))
+        if not os.path.isdir(folder):
+            raise FileNotFoundError(f"`checkpoint`: folder {folder!r} does not exist.")
     chunk = check_positive_int("chunk", chunk) if chunk is not None else None
     opts = Options(
         method, gradient, int(epochs), float(learning_rate), float(goal), float(min_grad),
