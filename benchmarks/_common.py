@@ -17,8 +17,9 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 
@@ -34,7 +35,9 @@ def parse_args(description: str, argv=None) -> argparse.Namespace:
     """The command line every benchmark script shares: `--quick` for a smoke run."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--quick", action="store_true", help="tiny sizes and few repeats")
-    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<name>.json)")
+    parser.add_argument(
+        "--out", default=None, help="JSON path (default benchmarks/results/<name>.json)"
+    )
     return parser.parse_args(argv)
 
 
@@ -51,10 +54,12 @@ def environment() -> dict[str, Any]:
     import jaxlib
 
     env = {
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "cpu_model": cpu,
         "cpu_cores": os.cpu_count(),
-        "affinity_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "affinity_cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else None,
         "python": platform.python_version(),
         "platform": platform.platform(),
         "jax": jax.__version__,
@@ -63,8 +68,10 @@ def environment() -> dict[str, Any]:
         "jax_devices": [str(d) for d in jax.devices()],
         "numpy": np.__version__,
         "precision": "float64" if jax.config.jax_enable_x64 else "float32",
-        "env": {k: os.environ.get(k) for k in
-                ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "XLA_FLAGS")},
+        "env": {
+            k: os.environ.get(k)
+            for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "XLA_FLAGS")
+        },
     }
     for mod in ("equinox", "optax", "torch", "pyrenn", "mujoco"):
         try:
@@ -79,8 +86,9 @@ def block(x):
     return jax.block_until_ready(x)
 
 
-def time_median(fn: Callable[[], Any], *, repeats: int = 5, warmup: int = 1,
-                max_seconds: float | None = None) -> dict[str, Any]:
+def time_median(
+    fn: Callable[[], Any], *, repeats: int = 5, warmup: int = 1, max_seconds: float | None = None
+) -> dict[str, Any]:
     """Median wall time of `fn()` (each call blocked until ready) after `warmup` discarded calls.
 
     `max_seconds` stops early once that much time has been spent (at least one timed call).
@@ -95,8 +103,12 @@ def time_median(fn: Callable[[], Any], *, repeats: int = 5, warmup: int = 1,
         times.append(time.perf_counter() - t0)
         if max_seconds is not None and time.perf_counter() - start > max_seconds:
             break
-    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": len(times),
-            "times_s": times}
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "repeats": len(times),
+        "times_s": times,
+    }
 
 
 def compile_stats(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dict[str, Any]]:
@@ -114,9 +126,11 @@ def compile_stats(fn: Callable, *args, static_argnums=()) -> tuple[Callable, dic
     rec: dict[str, Any] = {"lower_s": t1 - t0, "compile_s": t2 - t1}
     try:
         mem = compiled.memory_analysis()
-        rec.update(temp_bytes=int(mem.temp_size_in_bytes),
-                   argument_bytes=int(mem.argument_size_in_bytes),
-                   output_bytes=int(mem.output_size_in_bytes))
+        rec.update(
+            temp_bytes=int(mem.temp_size_in_bytes),
+            argument_bytes=int(mem.argument_size_in_bytes),
+            output_bytes=int(mem.output_size_in_bytes),
+        )
     except Exception as err:  # noqa: BLE001 - memory analysis is backend-dependent
         rec["memory_analysis_error"] = repr(err)
     return compiled, rec
@@ -139,7 +153,9 @@ def peak_rss_bytes() -> int:
     fork+exec, so a child of a big benchmark process would report the parent's peak.
     """
     hwm = _proc_status("VmHWM")
-    return hwm if hwm is not None else int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    return (
+        hwm if hwm is not None else int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    )
 
 
 def current_rss_bytes() -> int | None:
@@ -153,8 +169,14 @@ def run_child(code: str, *, timeout: float = 600, env: dict | None = None) -> di
     Used for what needs a process of its own: peak RSS per case, first calls with nothing
     compiled. `env` adds environment variables.
     """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=timeout, cwd=str(HERE), env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=str(HERE),
+        env={**os.environ, **(env or {})},
+    )
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1:] or [f"exit {proc.returncode}"]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -173,7 +195,7 @@ def plot_path(name: str, quick: bool) -> Path:
 
 
 def write_json(name: str, data: dict[str, Any], out: str | None = None) -> Path:
-    """Write `data` plus the environment record to `results/<name>.json` (`results/quick/` if quick)."""
+    """Write `data` and the environment record to `results[/quick]/<name>.json`."""
     path = Path(out) if out else out_dir(bool(data.get("quick"))) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"benchmark": name, "environment": environment(), **data}

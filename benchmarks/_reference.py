@@ -23,7 +23,7 @@ FIELDS = ("w1", "w3", "b1", "w2", "b2")
 
 
 def synthetic_data(Q: int = 1000, *, seed: int = 0) -> dict[str, Any]:
-    """A SISO record from a stable linear 2nd-order system driven by random steps (fallback data)."""
+    """A SISO record of a stable 2nd-order linear system under random steps (fallback)."""
     rng = np.random.default_rng(seed)
     n_steps = max(Q // 50, 2)
     levels = rng.uniform(-1.0, 1.0, n_steps)
@@ -38,7 +38,8 @@ def synthetic_data(Q: int = 1000, *, seed: int = 0) -> dict[str, Any]:
 
 
 def identification_data(Q: int | None = None, *, seed: int = 0, joint: int = 0) -> dict[str, Any]:
-    """The paper's identification data (``jaxdrn.make_dataset()`` defaults, joint 1), else synthetic.
+    """The paper's identification data (``jaxdrn.make_dataset()`` defaults, joint 1), else
+    synthetic.
 
     Returns float64 NumPy arrays ``{"u", "y", "u_val", "y_val"}`` and ``"source"``; with ``Q`` the
     records are cut (or tiled) to ``Q`` samples.
@@ -53,8 +54,10 @@ def identification_data(Q: int | None = None, *, seed: int = 0, joint: int = 0) 
 
             where = "jaxdrn._experiment.make_dataset()"
         ds = make_dataset()
-        out = {k: np.asarray(getattr(ds, f), dtype=np.float64)[:, joint]
-               for k, f in (("u", "u_train"), ("y", "y_train"), ("u_val", "u_val"), ("y_val", "y_val"))}
+        out = {
+            k: np.asarray(getattr(ds, f), dtype=np.float64)[:, joint]
+            for k, f in (("u", "u_train"), ("y", "y_train"), ("u_val", "u_val"), ("y_val", "y_val"))
+        }
         out["source"] = f"{where}, joint {joint + 1}"
     except Exception as err:  # noqa: BLE001 - fall back, and say why
         out = synthetic_data(Q or 1000, seed=seed)
@@ -73,9 +76,13 @@ def identification_data(Q: int | None = None, *, seed: int = 0, joint: int = 0) 
 def random_params(m: int, *, seed: int = 0, scale: float = 0.5) -> dict[str, np.ndarray]:
     """Random DRN weights in [-scale, scale] (pyrenn's initialisation for scale 0.5)."""
     rng = np.random.default_rng(seed)
-    return {"w1": rng.uniform(-scale, scale, (m, 2)), "w3": rng.uniform(-scale, scale, (m, 2)),
-            "b1": rng.uniform(-scale, scale, m), "w2": rng.uniform(-scale, scale, m),
-            "b2": np.float64(rng.uniform(-scale, scale))}
+    return {
+        "w1": rng.uniform(-scale, scale, (m, 2)),
+        "w3": rng.uniform(-scale, scale, (m, 2)),
+        "b1": rng.uniform(-scale, scale, m),
+        "w2": rng.uniform(-scale, scale, m),
+        "b2": np.float64(rng.uniform(-scale, scale)),
+    }
 
 
 def drn_numpy(p: dict[str, np.ndarray], u: np.ndarray) -> np.ndarray:
@@ -97,16 +104,30 @@ def params_to_pyrenn_w(p: dict[str, np.ndarray]) -> np.ndarray:
     LW[1,2,d] (output -> layer 1) for d in dOut, then b[1]; then LW[2,1,0] and b[2]. Each matrix is
     flattened column-major; all of them here are vectors of length m (or 1).
     """
-    return np.concatenate([p["w1"][:, 0], p["w1"][:, 1], p["w3"][:, 0], p["w3"][:, 1],
-                           p["b1"], p["w2"], np.atleast_1d(p["b2"])]).astype(np.float64)
+    return np.concatenate(
+        [
+            p["w1"][:, 0],
+            p["w1"][:, 1],
+            p["w3"][:, 0],
+            p["w3"][:, 1],
+            p["b1"],
+            p["w2"],
+            np.atleast_1d(p["b2"]),
+        ]
+    ).astype(np.float64)
 
 
 def pyrenn_w_to_params(w: np.ndarray, m: int) -> dict[str, np.ndarray]:
     """Inverse of :func:`params_to_pyrenn_w`."""
     w = np.asarray(w, dtype=np.float64)
-    s = [w[i * m:(i + 1) * m] for i in range(6)]
-    return {"w1": np.stack([s[0], s[1]], 1), "w3": np.stack([s[2], s[3]], 1), "b1": s[4],
-            "w2": s[5], "b2": np.float64(w[6 * m])}
+    s = [w[i * m : (i + 1) * m] for i in range(6)]
+    return {
+        "w1": np.stack([s[0], s[1]], 1),
+        "w3": np.stack([s[2], s[3]], 1),
+        "b1": s[4],
+        "w2": s[5],
+        "b2": np.float64(w[6 * m]),
+    }
 
 
 def pyrenn_layout_from_net(net) -> dict[str, np.ndarray]:
@@ -114,9 +135,13 @@ def pyrenn_layout_from_net(net) -> dict[str, np.ndarray]:
     import pyrenn
 
     IW, LW, b = pyrenn.w2Wb(net)
-    return {"w1": np.concatenate([IW[1, 1, 0], IW[1, 1, 1]], 1),
-            "w3": np.concatenate([LW[1, 2, 1], LW[1, 2, 2]], 1),
-            "b1": np.asarray(b[1]), "w2": np.asarray(LW[2, 1, 0])[0], "b2": np.float64(b[2][0])}
+    return {
+        "w1": np.concatenate([IW[1, 1, 0], IW[1, 1, 1]], 1),
+        "w3": np.concatenate([LW[1, 2, 1], LW[1, 2, 2]], 1),
+        "b1": np.asarray(b[1]),
+        "w2": np.asarray(LW[2, 1, 0])[0],
+        "b2": np.float64(b[2][0]),
+    }
 
 
 # ---------------------------------------------------------------- JAX reference implementation
@@ -194,7 +219,9 @@ def rtrl_ensemble(p, u, y, *, chunk: int = 128):
             h = jnp.tanh(w1[:, 0] * ut + w1[:, 1] * p1 + w3[:, 0] * c1 + w3[:, 1] * c2 + b1)
             c = jnp.sum(w2 * h, 0) + b2
             dn = w2 * (1 - h * h)  # dc/dn_j
-            ex = jnp.concatenate([dn * ut, dn * p1, dn * c1, dn * c2, dn, h, jnp.ones_like(c)[None]])
+            ex = jnp.concatenate(
+                [dn * ut, dn * p1, dn * c1, dn * c2, dn, h, jnp.ones_like(c)[None]]
+            )
             s = ex + jnp.sum(dn * w3[:, 0], 0) * s1 + jnp.sum(dn * w3[:, 1], 0) * s2  # eq. (14)
             e = c - yt
             return (jnp.full_like(c, ut), c, c1, s, s1, F + e * e, g + 2 * e * s), None
@@ -236,13 +263,15 @@ def lm_reference(p, u, y, iterations: int, *, mu0=1e-3, mu_dec=0.1, mu_inc=10.0,
             mu, _, Fnew = state
             return (Fnew >= F) & (mu < mu_max)
 
-        mu, xn, Fnew = jax.lax.while_loop(rejected, lambda s: trial((s[0] * mu_inc, s[1], s[2])),
-                                          trial((mu, x, F)))
+        mu, xn, Fnew = jax.lax.while_loop(
+            rejected, lambda s: trial((s[0] * mu_inc, s[1], s[2])), trial((mu, x, F))
+        )
         ok = Fnew < F
         return (jnp.where(ok, xn, x), jnp.where(ok, mu * mu_dec, mu)), jnp.where(ok, Fnew, F)
 
-    (x, _), hist = jax.lax.scan(iteration, (flat, jnp.asarray(mu0, flat.dtype)), None,
-                                length=iterations)
+    (x, _), hist = jax.lax.scan(
+        iteration, (flat, jnp.asarray(mu0, flat.dtype)), None, length=iterations
+    )
     return unravel(x), hist
 
 
@@ -267,8 +296,11 @@ def jaxdrn_model(p: dict[str, np.ndarray]):
     m = p["w1"].shape[0]
     model = api["DRN"](m, key=jax.random.key(0))
     for k in FIELDS:
-        model = eqx.tree_at(lambda mod, k=k: getattr(mod, k), model,
-                            jnp.asarray(p[k], dtype=jnp.float64).reshape(getattr(model, k).shape))
+        model = eqx.tree_at(
+            lambda mod, k=k: getattr(mod, k),
+            model,
+            jnp.asarray(p[k], dtype=jnp.float64).reshape(getattr(model, k).shape),
+        )
     return model
 
 

@@ -1,13 +1,16 @@
 """jaxdrn against the tools a user would pick instead: pyrenn (LM, NumPy) and PyTorch (BPTT, Adam).
 
-Same network (the paper's m = 10 SISO DRN: p(t), p(t-1), c(t-1), c(t-2) -> tanh -> linear), same data
+Same network (the paper's m = 10 SISO DRN: p(t), p(t-1), c(t-1), c(t-2) -> tanh -> linear), same
+data
 (the paper's identification record, joint 1, Q = 1000; synthetic fallback), same run, float64.
 
 Measured:
 - the check that pyrenn's ``CreateNN([1, m, 1], dIn=[0, 1], dIntern=[], dOut=[1, 2])`` is the DRN of
-  eqs. (9)–(11): its weight layout mapped onto w1/w3/b1/w2/b2, its forward output against a plain NumPy
+  eqs. (9)–(11): its weight layout mapped onto w1/w3/b1/w2/b2, its forward output against a plain
+  NumPy
   implementation (and jaxdrn's model) with the same weights, its RTRL Jacobian against jaxdrn's;
-- Levenberg–Marquardt: pyrenn's ``train_LM`` and jaxdrn's ``fit(method="lm")`` for 50 iterations, per
+- Levenberg–Marquardt: pyrenn's ``train_LM`` and jaxdrn's ``fit(method="lm")`` for 50 iterations,
+  per
   iteration and end to end including compilation, and one Jacobian (RTRL) each;
 - one gradient: jaxdrn (RTRL and BPTT), PyTorch eager BPTT, ``torch.compile`` (of the step cell)
   where it works, and Adam steps per gradient.
@@ -63,8 +66,12 @@ def check_pyrenn_is_drn(m: int = 10, Q: int = 200, *, seed: int = 0, u=None, y=N
         d = R.synthetic_data(Q, seed=seed)
         u, y = d["u"], d["y"]
     net = pyrenn_net(p)
-    out: dict = {"m": m, "Q": int(len(u)), "n_weights_pyrenn": int(net["N"]),
-                 "n_weights_drn": int(sum(np.size(v) for v in p.values()))}
+    out: dict = {
+        "m": m,
+        "Q": int(len(u)),
+        "n_weights_pyrenn": int(net["N"]),
+        "n_weights_drn": int(sum(np.size(v) for v in p.values())),
+    }
     # 1. pyrenn's own matrices, read by name through w2Wb, equal the weights we put in.
     lay = R.pyrenn_layout_from_net(net)
     out["layout_max_abs_diff"] = max(float(np.max(np.abs(np.asarray(lay[k]) - p[k]))) for k in p)
@@ -86,7 +93,9 @@ def check_pyrenn_is_drn(m: int = 10, Q: int = 200, *, seed: int = 0, u=None, y=N
         order = _pyrenn_columns(m, lambda q: ravel_pytree(R.jaxdrn_model(q))[0])
         out["jacobian_compared_with"] = "jaxdrn.jacobian"
     else:
-        J = np.asarray(R.jax_rtrl(R.jax_params(p), jnp.asarray(u), jnp.asarray(y), jacobian=True)[2][1])
+        J = np.asarray(
+            R.jax_rtrl(R.jax_params(p), jnp.asarray(u), jnp.asarray(y), jacobian=True)[2][1]
+        )
         order = _pyrenn_columns(m, lambda q: ravel_pytree(R.jax_params(q))[0])
         out["jacobian_compared_with"] = "benchmark-local reference RTRL"
     out["jacobian_max_abs_diff"] = float(np.max(np.abs(-J_pyrenn - J[:, order])))
@@ -106,8 +115,10 @@ def _pyrenn_columns(m: int, ravel) -> np.ndarray:
 
     Found by tagging every weight with a distinct number, not by assuming either layout.
     """
-    tagged = {k: np.arange(np.size(v), dtype=np.float64).reshape(np.shape(v)) + 1000 * i
-              for i, (k, v) in enumerate(R.random_params(m).items())}
+    tagged = {
+        k: np.arange(np.size(v), dtype=np.float64).reshape(np.shape(v)) + 1000 * i
+        for i, (k, v) in enumerate(R.random_params(m).items())
+    }
     pos = {float(v): j for j, v in enumerate(np.asarray(ravel(tagged)))}
     return np.array([pos[float(v)] for v in R.params_to_pyrenn_w(tagged)])
 
@@ -152,17 +163,22 @@ def time_pyrenn(p, u, y, iterations: int, *, limit_s: float = 300) -> dict:
     total = time.perf_counter() - t0
     hist = np.asarray(net.get("ErrorHistory", []))
     c = np.asarray(pyrenn.NNOut(u, net))
-    return {"jacobian_s": t_jac, "train_s": total, "iterations": iterations,
-            "per_iteration_s": total / iterations, "status": status,
-            "sse_first": float(hist[0]) if hist.size else None,
-            "sse_final": float(np.sum((y - c) ** 2))}
+    return {
+        "jacobian_s": t_jac,
+        "train_s": total,
+        "iterations": iterations,
+        "per_iteration_s": total / iterations,
+        "status": status,
+        "sse_first": float(hist[0]) if hist.size else None,
+        "sse_final": float(np.sum((y - c) ** 2)),
+    }
 
 
 # ---------------------------------------------------------------- jaxdrn
 
 
 def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
-    """jaxdrn's ``fit(method="lm")``: first call (with compilation) and later calls, per iteration."""
+    """jaxdrn's ``fit(method="lm")``: first call (with compilation), later calls, per iteration."""
     api = R.jaxdrn_api()
     uj, yj = jnp.asarray(u), jnp.asarray(y)
     if "fit" in api:
@@ -184,8 +200,15 @@ def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
         stop = res.stop_reason
     else:
         done, final, stop = iterations, float(res[1][-1]), "iterations"
-    return {"impl": impl, "first_call_s": first, "run": t, "iterations_done": int(done),
-            "per_iteration_s": t["median_s"] / done, "sse_final": final, "stop": stop}
+    return {
+        "impl": impl,
+        "first_call_s": first,
+        "run": t,
+        "iterations_done": int(done),
+        "per_iteration_s": t["median_s"] / done,
+        "sse_final": final,
+        "stop": stop,
+    }
 
 
 FRESH = """
@@ -235,12 +258,20 @@ def jaxdrn_grad_fns(p, u, y) -> dict:
         for method in ("rtrl", "bptt"):
             fn = lambda mod, a, b, method=method: api["loss_and_grad"](mod, a, b, method=method)
             compiled, rec = C.compile_stats(fn, model, uj, yj)
-            out[method] = (lambda c=compiled, mod=model: c(mod, uj, yj), rec, "jaxdrn.loss_and_grad")
+            out[method] = (
+                lambda c=compiled, mod=model: c(mod, uj, yj),
+                rec,
+                "jaxdrn.loss_and_grad",
+            )
     else:
         jp = R.jax_params(p)
         for method, fn in (("rtrl", R.jax_rtrl), ("bptt", jax.value_and_grad(R.jax_loss))):
             compiled, rec = C.compile_stats(fn, jp, uj, yj)
-            out[method] = (lambda c=compiled: c(jp, uj, yj), rec, "reference (jaxdrn not there yet)")
+            out[method] = (
+                lambda c=compiled: c(jp, uj, yj),
+                rec,
+                "reference (jaxdrn not there yet)",
+            )
     return out
 
 
@@ -251,7 +282,9 @@ def torch_drn(p: dict[str, np.ndarray]):
     """The DRN as PyTorch float64 tensors with gradients, and an eager closed-loop forward."""
     import torch
 
-    params = {k: torch.tensor(np.asarray(v, dtype=np.float64), requires_grad=True) for k, v in p.items()}
+    params = {
+        k: torch.tensor(np.asarray(v, dtype=np.float64), requires_grad=True) for k, v in p.items()
+    }
 
     def cell(ut, p1, c1, c2, w1, w3, b1, w2, b2):
         n = w1[:, 0] * ut + w1[:, 1] * p1 + w3[:, 0] * c1 + w3[:, 1] * c2 + b1
@@ -262,8 +295,17 @@ def torch_drn(p: dict[str, np.ndarray]):
         p1 = c1 = c2 = zero
         outs = []
         for t in range(u.shape[0]):
-            c = cell_fn(u[t], p1, c1, c2, params["w1"], params["w3"], params["b1"], params["w2"],
-                        params["b2"])
+            c = cell_fn(
+                u[t],
+                p1,
+                c1,
+                c2,
+                params["w1"],
+                params["w3"],
+                params["b1"],
+                params["w2"],
+                params["b2"],
+            )
             outs.append(c)
             p1, c2, c1 = u[t], c1, c
         return torch.stack(outs)
@@ -303,8 +345,11 @@ def time_torch(p, u, y, *, repeats: int, adam_steps: int, try_compile: bool) -> 
 
     t0 = time.perf_counter()
     adam_run()
-    out["adam"] = {"steps": adam_steps, "total_s": time.perf_counter() - t0,
-                   "per_step_s": (time.perf_counter() - t0) / adam_steps}
+    out["adam"] = {
+        "steps": adam_steps,
+        "total_s": time.perf_counter() - t0,
+        "per_step_s": (time.perf_counter() - t0) / adam_steps,
+    }
     if try_compile:
         import getpass
         import os
@@ -312,14 +357,17 @@ def time_torch(p, u, y, *, repeats: int, adam_steps: int, try_compile: bool) -> 
 
         # Inductor keeps compiled kernels on disk: a warm cache makes the first call much cheaper.
         cache = os.environ.get("TORCHINDUCTOR_CACHE_DIR") or os.path.join(
-            tempfile.gettempdir(), f"torchinductor_{getpass.getuser()}")
+            tempfile.gettempdir(), f"torchinductor_{getpass.getuser()}"
+        )
         out["inductor_cache_existed"] = os.path.isdir(cache)
         try:
             ccell = torch.compile(cell, dynamic=False)
             t0 = time.perf_counter()
             grad(ccell)
             out["compiled_cell_first_call_s"] = time.perf_counter() - t0
-            out["compiled_cell_grad"] = C.time_median(lambda: grad(ccell), repeats=repeats, warmup=1)
+            out["compiled_cell_grad"] = C.time_median(
+                lambda: grad(ccell), repeats=repeats, warmup=1
+            )
         except Exception as err:  # noqa: BLE001 - torch.compile is optional and platform-dependent
             out["compile_error"] = f"{type(err).__name__}: {err}"[:400]
     return out
@@ -348,18 +396,24 @@ def run(quick: bool = False) -> dict:
 
     grads = {}
     for method, (fn, rec, impl) in jaxdrn_grad_fns(p, u, y).items():
-        grads[method] = {"impl": impl, "compile": rec, "time": C.time_median(fn, repeats=repeats * 5)}
+        grads[method] = {
+            "impl": impl,
+            "compile": rec,
+            "time": C.time_median(fn, repeats=repeats * 5),
+        }
     res["jaxdrn_grad"] = grads
     if "loss_and_grad" in R.jaxdrn_api():  # as a user calls it, without a jit of their own
         model, uj, yj = R.jaxdrn_model(p), jnp.asarray(u), jnp.asarray(y)
         lg = R.jaxdrn_api()["loss_and_grad"]
         res["jaxdrn_grad_direct_call"] = {
             m: C.time_median(lambda m=m: lg(model, uj, yj, method=m), repeats=repeats * 5, warmup=2)
-            for m in ("rtrl", "bptt")}
+            for m in ("rtrl", "bptt")
+        }
     print("jaxdrn grad:", {k: v["time"]["median_s"] for k, v in grads.items()})
     try:
-        res["torch"] = time_torch(p, u, y, repeats=repeats, adam_steps=3 if quick else 10,
-                                  try_compile=not quick)
+        res["torch"] = time_torch(
+            p, u, y, repeats=repeats, adam_steps=3 if quick else 10, try_compile=not quick
+        )
     except ImportError as err:
         res["torch"] = {"error": str(err)}
     print("torch:", {k: v for k, v in res["torch"].items() if not isinstance(v, dict)})
@@ -371,7 +425,9 @@ def run(quick: bool = False) -> dict:
         "lm_end_to_end_pyrenn_over_jaxdrn_first_call": pr["train_s"] / jl["first_call_s"],
         "lm_end_to_end_pyrenn_over_jaxdrn_fresh_process": (
             pr["train_s"] / jl["fresh_process"]["first_call_s"]
-            if "first_call_s" in jl["fresh_process"] else None),
+            if "first_call_s" in jl["fresh_process"]
+            else None
+        ),
         "jacobian_pyrenn_over_jaxdrn_lm_iteration": pr["jacobian_s"] / jl["per_iteration_s"],
         "grad_rtrl_s": grads["rtrl"]["time"]["median_s"],
         "grad_bptt_s": grads["bptt"]["time"]["median_s"],
@@ -379,10 +435,12 @@ def run(quick: bool = False) -> dict:
     if "eager_grad" in res["torch"]:
         ratios["torch_eager_over_jaxdrn_grad"] = res["torch"]["eager_grad"]["median_s"] / best_grad
         ratios["torch_eager_over_jaxdrn_rtrl_grad"] = (
-            res["torch"]["eager_grad"]["median_s"] / grads["rtrl"]["time"]["median_s"])
+            res["torch"]["eager_grad"]["median_s"] / grads["rtrl"]["time"]["median_s"]
+        )
     if "compiled_cell_grad" in res["torch"]:
         ratios["torch_compiled_cell_over_jaxdrn_grad"] = (
-            res["torch"]["compiled_cell_grad"]["median_s"] / best_grad)
+            res["torch"]["compiled_cell_grad"]["median_s"] / best_grad
+        )
     res["ratios"] = ratios
     print("ratios:", ratios)
     plot(res)
@@ -392,8 +450,10 @@ def run(quick: bool = False) -> dict:
 def plot(res) -> None:
     """Bars: one LM iteration (pyrenn, jaxdrn) and one gradient (PyTorch, jaxdrn), log scale."""
     fig, (a1, a2) = C.figure(2, (11, 3.8))
-    lm = {"pyrenn train_LM": res["pyrenn"]["per_iteration_s"],
-          "jaxdrn fit(lm)": res["jaxdrn_lm"]["per_iteration_s"]}
+    lm = {
+        "pyrenn train_LM": res["pyrenn"]["per_iteration_s"],
+        "jaxdrn fit(lm)": res["jaxdrn_lm"]["per_iteration_s"],
+    }
     a1.barh(list(lm), list(lm.values()), color=["C3", "C0"], label="median per iteration")
     a1.set(xscale="log", xlabel="seconds per LM iteration")
     g = {}
@@ -404,11 +464,16 @@ def plot(res) -> None:
         g["PyTorch compiled cell"] = t["compiled_cell_grad"]["median_s"]
     for k, v in res["jaxdrn_grad"].items():
         g[f"jaxdrn {k}"] = v["time"]["median_s"]
-    a2.barh(list(g), list(g.values()), color=["C3", "C1", "C0", "C2"][: len(g)],
-            label="median per gradient")
+    a2.barh(
+        list(g),
+        list(g.values()),
+        color=["C3", "C1", "C0", "C2"][: len(g)],
+        label="median per gradient",
+    )
     a2.set(xscale="log", xlabel="seconds per gradient (F and dF/dx)")
-    C.save_figure(fig, (a1, a2), NAME, res["quick"],
-                  f"Peers, m = {res['m']}, Q = {res['Q']}, float64")
+    C.save_figure(
+        fig, (a1, a2), NAME, res["quick"], f"Peers, m = {res['m']}, Q = {res['Q']}, float64"
+    )
 
 
 if __name__ == "__main__":

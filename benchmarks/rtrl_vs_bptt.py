@@ -1,7 +1,9 @@
 """RTRL against BPTT: time and memory per gradient and per full Jacobian (Q x P), and how they grow.
 
-One axis at a time around m = 10, Q = 1000, K = 1: sequence length Q in {1e2, 1e3, 1e4, 1e5}, hidden size
-m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped over the same data).
+One axis at a time around m = 10, Q = 1000, K = 1: sequence length Q in {1e2, 1e3, 1e4, 1e5},
+hidden size
+m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped over the same
+data).
 
 Variants, per gradient of F (eq. 12):
 - ``rtrl``: jaxdrn's eq. (14) recursion (``loss_and_grad(method="rtrl")``: one reverse pass per step
@@ -14,7 +16,8 @@ Variants, per gradient of F (eq. 12):
   beforehand (``jaxdrn._loss.as_dataset``), to separate the recursion's memory from that of the
   data preparation that ``loss_and_grad`` does inside its compiled function;
 - ``rtrl_blocked`` (K > 128 only): the same, vmapped over blocks of 128 networks that ``lax.map``
-  runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in cache;
+  runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in
+  cache;
 - ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``);
 - yardsticks, not jaxdrn: ``rtrl_ref`` (a 30-line eq. (14) scan over u, y, ``_reference.jax_rtrl``)
   and ``rtrl_ens_ref`` (closed-form eq. (14) with the ensemble axis last, in chunks of 128,
@@ -25,7 +28,8 @@ Per Jacobian dc(t)/dx (Q x P):
 - ``jacrev``: ``jax.jacrev`` through ``model(u)`` (Q reverse passes, vmapped).
 
 Each case is compiled first (compile seconds and XLA's ``temp_size_in_bytes`` recorded), then timed
-(median of repeats, ``block_until_ready``). Peak RSS comes from one fresh process per case along the Q
+(median of repeats, ``block_until_ready``). Peak RSS comes from one fresh process per case along
+the Q
 axis (and K = 4096). Cases that would blow up are recorded as skipped with the reason.
 
 Run: ``python benchmarks/rtrl_vs_bptt.py [--quick]``; writes ``results/rtrl_vs_bptt.json`` and
@@ -35,18 +39,27 @@ Run: ``python benchmarks/rtrl_vs_bptt.py [--quick]``; writes ``results/rtrl_vs_b
 from __future__ import annotations
 
 import json
-import time
 
 import _common as C
 import _reference as R
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
-GRAD_VARIANTS = ("rtrl", "rtrl_vjp", "rtrl_scan", "rtrl_blocked", "rtrl_ensemble", "rtrl_jvp", "fwd", "bptt", "rtrl_ref", "rtrl_ens_ref")
+GRAD_VARIANTS = (
+    "rtrl",
+    "rtrl_vjp",
+    "rtrl_scan",
+    "rtrl_blocked",
+    "rtrl_ensemble",
+    "rtrl_jvp",
+    "fwd",
+    "bptt",
+    "rtrl_ref",
+    "rtrl_ens_ref",
+)
 BLOCK = 128
 REFERENCE = ("rtrl_ref", "rtrl_ens_ref")
 JAC_VARIANTS = ("rtrl", "jacfwd", "jacrev")
@@ -112,14 +125,19 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
     if kind == "jac" and K * Q * P * 8 > MAX_BYTES / 4:
         return f"Jacobian output alone is K*Q*P*8 = {K * Q * P * 8 / 2**30:.1f} GiB"
     if kind == "jac" and variant == "jacrev" and Q * Q * m * K > 1e8:
-        return (f"jacrev does Q reverse passes of Q steps: Q^2*m*K = {Q * Q * m * K:.1e} > 1e8 "
-                "(measured 0.15 s and 160 MiB temp at Q = 1e3, m = 10; both grow as Q^2 m)")
+        return (
+            f"jacrev does Q reverse passes of Q steps: Q^2*m*K = {Q * Q * m * K:.1e} > 1e8 "
+            "(measured 0.15 s and 160 MiB temp at Q = 1e3, m = 10; both grow as Q^2 m)"
+        )
     if kind == "jac" and variant == "jacrev" and K > 1:
         return "jacrev of an ensemble: measured 8.9 s and 2.5 GiB temp at K = 16, Q = 1000"
     if kind == "jac" and K > 16:
         return "Jacobians of large ensembles are not a use case (LM uses J^T J); skipped for time"
     if kind == "grad" and variant == "fwd" and K * Q * P * m > 5e10:
-        return f"forward mode pushes P = {P} tangents through every step: K*Q*P*m = {K * Q * P * m:.1e}"
+        return (
+            f"forward mode pushes P = {P} tangents through every step: "
+            f"K*Q*P*m = {K * Q * P * m:.1e}"
+        )
     if kind == "grad" and variant == "rtrl_jvp" and K * Q * P * m > 5e10:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
     if variant == "rtrl_scan" and (K > 1 or m != BASE["m"]):
@@ -160,8 +178,9 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
     if variant == "rtrl_blocked":
         g = jax.vmap(grad_fn("rtrl"), in_axes=(0, None, None))
         blocks = jax.tree.map(lambda a: a.reshape((K // BLOCK, BLOCK) + a.shape[1:]), models)
-        f = lambda mods, u, y: jax.tree.map(lambda a: a.reshape((K,) + a.shape[2:]),
-                                            jax.lax.map(lambda b: g(b, u, y), mods))
+        f = lambda mods, u, y: jax.tree.map(
+            lambda a: a.reshape((K,) + a.shape[2:]), jax.lax.map(lambda b: g(b, u, y), mods)
+        )
         compiled, rec = C.compile_stats(f, blocks, u, y)
         return compiled, (blocks, u, y), rec
     f = grad_fn(variant) if kind == "grad" else jac_fn(variant)
@@ -182,8 +201,10 @@ def time_case(kind, variant, Q, m, K, *, repeats: int, budget_s: float) -> dict:
         compiled, args, comp = build(kind, variant, Q, m, K)
         rec.update(comp)
         if comp.get("temp_bytes", 0) > MAX_BYTES:
-            rec["skipped"] = (f"compiled, not run: XLA temp {comp['temp_bytes'] / 2**30:.1f} GiB > "
-                              f"{MAX_BYTES / 2**30:.0f} GiB")
+            rec["skipped"] = (
+                f"compiled, not run: XLA temp {comp['temp_bytes'] / 2**30:.1f} GiB > "
+                f"{MAX_BYTES / 2**30:.0f} GiB"
+            )
             return rec
         t = C.time_median(lambda: compiled(*args), repeats=repeats, warmup=1, max_seconds=budget_s)
         rec.update(t)
@@ -203,7 +224,8 @@ base = C.current_rss_bytes()
 compiled, args, comp = B.build({kind!r}, {variant!r}, {Q}, {m}, {K})
 jax.block_until_ready(compiled(*args))
 jax.block_until_ready(compiled(*args))
-print(json.dumps({{"baseline_rss": base, "peak_rss": C.peak_rss_bytes(), "temp_bytes": comp.get("temp_bytes")}}))
+out = {{"baseline_rss": base, "peak_rss": C.peak_rss_bytes(), "temp_bytes": comp.get("temp_bytes")}}
+print(json.dumps(out))
 """
 
 
@@ -220,11 +242,14 @@ def rss_case(kind, variant, Q, m, K) -> dict:
 def agreement(Q: int = 300, m: int = 10) -> dict:
     """Max |gradient difference| of each variant against BPTT (and Jacobians against jacfwd)."""
     models, u, y = make_case(Q, m, 1)
-    flat = lambda tree: ravel_pytree({k: getattr(tree, k) if hasattr(tree, k) else tree[k]
-                                      for k in R.FIELDS})[0]
+    flat = lambda tree: ravel_pytree(
+        {k: getattr(tree, k) if hasattr(tree, k) else tree[k] for k in R.FIELDS}
+    )[0]
     ref = flat(grad_fn("bptt")(models, u, y)[1])
-    out = {f"grad_{v}_vs_bptt": float(jnp.max(jnp.abs(flat(grad_fn(v)(models, u, y)[1]) - ref)))
-           for v in ("rtrl", "rtrl_vjp", "rtrl_jvp", "fwd", "rtrl_ref")}
+    out = {
+        f"grad_{v}_vs_bptt": float(jnp.max(jnp.abs(flat(grad_fn(v)(models, u, y)[1]) - ref)))
+        for v in ("rtrl", "rtrl_vjp", "rtrl_jvp", "fwd", "rtrl_ref")
+    }
     out["grad_scale"] = float(jnp.max(jnp.abs(ref)))
     J = jac_fn("jacfwd")(models, u)
     for v in ("rtrl", "jacrev"):
@@ -249,12 +274,35 @@ def run(quick: bool = False) -> dict:
                     if key in seen:
                         continue
                     seen.add(key)
-                    rec = time_case(kind, variant, point["Q"], point["m"], point["K"],
-                                    repeats=repeats, budget_s=budget)
+                    rec = time_case(
+                        kind,
+                        variant,
+                        point["Q"],
+                        point["m"],
+                        point["K"],
+                        repeats=repeats,
+                        budget_s=budget,
+                    )
                     cases.append(rec)
-                    print(json.dumps({k: rec.get(k) for k in
-                                      ("kind", "variant", "Q", "m", "K", "median_s", "compile_s",
-                                       "temp_bytes", "skipped", "error")}))
+                    print(
+                        json.dumps(
+                            {
+                                k: rec.get(k)
+                                for k in (
+                                    "kind",
+                                    "variant",
+                                    "Q",
+                                    "m",
+                                    "K",
+                                    "median_s",
+                                    "compile_s",
+                                    "temp_bytes",
+                                    "skipped",
+                                    "error",
+                                )
+                            }
+                        )
+                    )
     rss = []
     rss_points = [(Q, 10, 1) for Q in axes["Q"]] + ([] if quick else [(1000, 10, 4096)])
     for Q, m, K in rss_points:
@@ -263,8 +311,15 @@ def run(quick: bool = False) -> dict:
             r.update(kind="grad", variant=variant, Q=Q, m=m, K=K)
             rss.append(r)
             print("rss", json.dumps(r))
-    res = {"quick": quick, "base": BASE, "axes": axes, "agreement": check, "cases": cases, "rss": rss,
-           "summary": summarize(cases)}
+    res = {
+        "quick": quick,
+        "base": BASE,
+        "axes": axes,
+        "agreement": check,
+        "cases": cases,
+        "rss": rss,
+        "summary": summarize(cases),
+    }
     plot(res)
     return res
 
@@ -316,37 +371,77 @@ def plot(res) -> None:
     cases = res["cases"]
     fig, axs = C.figure(4, (18, 4))
     for variant in GRAD_VARIANTS:
-        pts = [(c["Q"], c["median_s"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
-               and c["m"] == 10 and c["K"] == 1 and "median_s" in c]
+        pts = [
+            (c["Q"], c["median_s"])
+            for c in cases
+            if c["kind"] == "grad"
+            and c["variant"] == variant
+            and c["m"] == 10
+            and c["K"] == 1
+            and "median_s" in c
+        ]
         if pts:
-            axs[0].loglog(*zip(*sorted(pts)), "o-", label=f"grad {variant}")
+            axs[0].loglog(*zip(*sorted(pts), strict=True), "o-", label=f"grad {variant}")
     for variant in JAC_VARIANTS:
-        pts = [(c["Q"], c["median_s"]) for c in cases if c["kind"] == "jac" and c["variant"] == variant
-               and c["m"] == 10 and c["K"] == 1 and "median_s" in c]
+        pts = [
+            (c["Q"], c["median_s"])
+            for c in cases
+            if c["kind"] == "jac"
+            and c["variant"] == variant
+            and c["m"] == 10
+            and c["K"] == 1
+            and "median_s" in c
+        ]
         if pts:
-            axs[0].loglog(*zip(*sorted(pts)), "s--", label=f"jac {variant}")
+            axs[0].loglog(*zip(*sorted(pts), strict=True), "s--", label=f"jac {variant}")
     axs[0].set(xlabel="Q (samples)", ylabel="time per call (s)", title="m = 10, K = 1")
     for variant in GRAD_VARIANTS:
-        pts = [(c["Q"], c["temp_bytes"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
-               and c["m"] == 10 and c["K"] == 1 and c.get("temp_bytes")]
+        pts = [
+            (c["Q"], c["temp_bytes"])
+            for c in cases
+            if c["kind"] == "grad"
+            and c["variant"] == variant
+            and c["m"] == 10
+            and c["K"] == 1
+            and c.get("temp_bytes")
+        ]
         if pts:
-            axs[1].loglog(*zip(*sorted(pts)), "o-", label=variant)
+            axs[1].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[1].set(xlabel="Q (samples)", ylabel="XLA temp bytes", title="gradient: temporary memory")
     for variant in GRAD_VARIANTS:
-        pts = [(c["m"], c["median_s"]) for c in cases if c["kind"] == "grad" and c["variant"] == variant
-               and c["Q"] == 1000 and c["K"] == 1 and "median_s" in c]
+        pts = [
+            (c["m"], c["median_s"])
+            for c in cases
+            if c["kind"] == "grad"
+            and c["variant"] == variant
+            and c["Q"] == 1000
+            and c["K"] == 1
+            and "median_s" in c
+        ]
         if pts:
-            axs[2].loglog(*zip(*sorted(pts)), "o-", label=variant)
+            axs[2].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[2].set(xlabel="hidden size m", ylabel="time per gradient (s)", title="Q = 1000, K = 1")
     for variant in GRAD_VARIANTS:
-        pts = [(c["K"], c["network_steps_per_s"]) for c in cases if c["kind"] == "grad"
-               and c["variant"] == variant and c["Q"] == 1000 and c["m"] == 10 and "median_s" in c]
+        pts = [
+            (c["K"], c["network_steps_per_s"])
+            for c in cases
+            if c["kind"] == "grad"
+            and c["variant"] == variant
+            and c["Q"] == 1000
+            and c["m"] == 10
+            and "median_s" in c
+        ]
         if pts:
-            axs[3].loglog(*zip(*sorted(pts)), "o-", label=variant)
+            axs[3].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[3].axhline(20e6, color="gray", ls=":", label="target 20 M/s")
     axs[3].set(xlabel="ensemble size K", ylabel="network-steps / s", title="gradient throughput")
-    C.save_figure(fig, axs, NAME, res["quick"],
-                  f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores)")
+    C.save_figure(
+        fig,
+        axs,
+        NAME,
+        res["quick"],
+        f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores)",
+    )
 
 
 if __name__ == "__main__":

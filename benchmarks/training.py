@@ -1,17 +1,23 @@
 """Training cost: loss against wall time for LM (RTRL Jacobians), Adam (BPTT), Adam (RTRL) and plain
-gradient descent, on the paper's identification data, several seeds; time to a validation FIT% of 95.
+gradient descent, on the paper's identification data, several seeds; time to a validation FIT% of
+95.
 
-Data: ``jaxdrn.make_dataset()`` defaults, joint 1 (Q = 1000 training samples, a validation record driven
-by another signal); m = 10, no scaling (the paper's network), float64. Validation stopping is relaxed
-(``max_fail`` = epochs) so every curve runs its full length; the best-by-validation model is still kept.
+Data: ``jaxdrn.make_dataset()`` defaults, joint 1 (Q = 1000 training samples, a validation record
+driven
+by another signal); m = 10, no scaling (the paper's network), float64. Validation stopping is
+relaxed
+(``max_fail`` = epochs) so every curve runs its full length; the best-by-validation model is still
+kept.
 
 Each configuration is run twice with identical arguments: the first call compiles, the second is the
-one timed (``history["time"]``: cumulative wall seconds per epoch). The difference of the two totals is
+one timed (``history["time"]``: cumulative wall seconds per epoch). The difference of the two
+totals is
 the first-call overhead (tracing and compilation) of ``fit``.
 
 FIT% = 100 (1 - RMSE / std(y)) on the validation record, computed from the recorded validation SSE.
 
-Run: ``python benchmarks/training.py [--quick]``; writes ``results/training.json`` and ``training.png``.
+Run: ``python benchmarks/training.py [--quick]``; writes ``results/training.json`` and
+``training.png``.
 """
 
 from __future__ import annotations
@@ -53,8 +59,14 @@ def run_one(label, seed, data, *, quick):
     epochs = q_epochs if quick else epochs
     u, y, uv, yv = (jnp.asarray(data[k]) for k in ("u", "y", "u_val", "y_val"))
     model = jaxdrn.DRN(10, key=jax.random.key(seed))
-    kw = dict(method=method, gradient=gradient, epochs=epochs, validation=(uv, yv),
-              learning_rate=lr, max_fail=epochs)
+    kw = dict(
+        method=method,
+        gradient=gradient,
+        epochs=epochs,
+        validation=(uv, yv),
+        learning_rate=lr,
+        max_fail=epochs,
+    )
     t0 = time.perf_counter()
     jaxdrn.fit(model, u, y, **kw)
     first = time.perf_counter() - t0
@@ -65,44 +77,62 @@ def run_one(label, seed, data, *, quick):
     times = np.asarray(h["time"])
     fit_val = fit_percent(h["val_loss"], data["y_val"])
     fit_train = fit_percent(h["loss"], data["y"])
-    rec = {"label": label, "method": method, "gradient": gradient, "seed": seed,
-           "learning_rate": lr, "epochs": int(res.epochs), "stop_reason": res.stop_reason,
-           "first_call_s": first, "second_call_s": second, "compile_overhead_s": first - second,
-           "per_epoch_s": second / max(len(times), 1),
-           **thin_curves(times, h["loss"], fit_val),
-           "best_val_fit": float(np.max(fit_val)), "final_loss": float(h["loss"][-1]),
-           "time_to_val_fit": {str(t): first_time(times, fit_val, t) for t in THRESHOLDS},
-           "time_to_train_fit": {str(t): first_time(times, fit_train, t) for t in THRESHOLDS}}
-    print(f"{label:22s} seed {seed}: {second:.2f} s ({first:.2f} s first call), "
-          f"{res.epochs} epochs, {res.stop_reason}, final F {rec['final_loss']:.4g}, "
-          f"best val FIT {rec['best_val_fit']:.1f}%")
+    rec = {
+        "label": label,
+        "method": method,
+        "gradient": gradient,
+        "seed": seed,
+        "learning_rate": lr,
+        "epochs": int(res.epochs),
+        "stop_reason": res.stop_reason,
+        "first_call_s": first,
+        "second_call_s": second,
+        "compile_overhead_s": first - second,
+        "per_epoch_s": second / max(len(times), 1),
+        **thin_curves(times, h["loss"], fit_val),
+        "best_val_fit": float(np.max(fit_val)),
+        "final_loss": float(h["loss"][-1]),
+        "time_to_val_fit": {str(t): first_time(times, fit_val, t) for t in THRESHOLDS},
+        "time_to_train_fit": {str(t): first_time(times, fit_train, t) for t in THRESHOLDS},
+    }
+    print(
+        f"{label:22s} seed {seed}: {second:.2f} s ({first:.2f} s first call), "
+        f"{res.epochs} epochs, {res.stop_reason}, final F {rec['final_loss']:.4g}, "
+        f"best val FIT {rec['best_val_fit']:.1f}%"
+    )
     return rec
 
 
 def thin_curves(times, loss, val_fit, n: int = 300) -> dict:
-    """The per-epoch curves at about `n` log-spaced epochs (and the last), to keep the JSON small."""
+    """The per-epoch curves at ~`n` log-spaced epochs (and the last): a small JSON."""
     k = len(times)
     idx = np.unique(np.concatenate([np.geomspace(1, k, n).astype(int) - 1, [k - 1]]))
-    return {"epoch_index": idx.tolist(), "time": np.asarray(times)[idx].tolist(),
-            "loss": np.asarray(loss)[idx].tolist(), "val_fit": np.asarray(val_fit)[idx].tolist()}
+    return {
+        "epoch_index": idx.tolist(),
+        "time": np.asarray(times)[idx].tolist(),
+        "loss": np.asarray(loss)[idx].tolist(),
+        "val_fit": np.asarray(val_fit)[idx].tolist(),
+    }
 
 
 def fit_first_call(data) -> dict:
-    """First-call cost of ``fit`` for LM, m = 10, Q = 1000, 1 epoch: total first call minus second."""
+    """First-call cost of ``fit`` (LM, m = 10, Q = 1000, 1 epoch): first call minus second."""
     import jaxdrn
 
     u, y = jnp.asarray(data["u"]), jnp.asarray(data["y"])
     model = jaxdrn.DRN(10, key=jax.random.key(123))
     out = {}
-    for label, kw in (("lm", dict(method="lm")), ("adam_bptt", dict(method="adam", gradient="bptt"))):
+    for label, kw in (
+        ("lm", dict(method="lm")),
+        ("adam_bptt", dict(method="adam", gradient="bptt")),
+    ):
         t0 = time.perf_counter()
         jaxdrn.fit(model, u, y, epochs=1, **kw)
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
         jaxdrn.fit(model, u, y, epochs=1, **kw)
         second = time.perf_counter() - t0
-        out[label] = {"first_call_s": first, "second_call_s": second,
-                      "compile_s": first - second}
+        out[label] = {"first_call_s": first, "second_call_s": second, "compile_s": first - second}
     return out
 
 
@@ -115,7 +145,7 @@ def ensemble_throughput(data, *, quick: bool) -> list[dict]:
 
     u, y = jnp.asarray(data["u"]), jnp.asarray(data["y"])
     out = []
-    for K in ((16,) if quick else (16, 256, 4096)):
+    for K in (16,) if quick else (16, 256, 4096):
         epochs = 3 if quick else (5 if K >= 4096 else 10)
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(7), K), 10)
         for gradient in ("rtrl", "bptt"):
@@ -126,9 +156,14 @@ def ensemble_throughput(data, *, quick: bool) -> list[dict]:
             t0 = time.perf_counter()
             jaxdrn.fit_ensemble(models, u, y, **kw)
             second = time.perf_counter() - t0
-            rec = {"K": K, "gradient": gradient, "epochs": epochs, "first_call_s": first,
-                   "second_call_s": second,
-                   "network_steps_per_s": K * len(data["u"]) * epochs / second}
+            rec = {
+                "K": K,
+                "gradient": gradient,
+                "epochs": epochs,
+                "first_call_s": first,
+                "second_call_s": second,
+                "network_steps_per_s": K * len(data["u"]) * epochs / second,
+            }
             print("fit_ensemble", rec)
             out.append(rec)
     return out
@@ -137,8 +172,15 @@ def ensemble_throughput(data, *, quick: bool) -> list[dict]:
 def run(quick: bool = False) -> dict:
     data = R.identification_data()
     seeds = (0,) if quick else (0, 1, 2)
-    res: dict = {"quick": quick, "m": 10, "Q": len(data["u"]), "Q_val": len(data["u_val"]),
-                 "data": data["source"], "seeds": list(seeds), "thresholds": THRESHOLDS}
+    res: dict = {
+        "quick": quick,
+        "m": 10,
+        "Q": len(data["u"]),
+        "Q_val": len(data["u_val"]),
+        "data": data["source"],
+        "seeds": list(seeds),
+        "thresholds": THRESHOLDS,
+    }
     res["fit_first_call"] = fit_first_call(data)
     print("fit first call:", res["fit_first_call"])
     runs = [run_one(label, s, data, quick=quick) for label in CONFIGS for s in seeds]
@@ -152,10 +194,15 @@ def run(quick: bool = False) -> dict:
             "best_val_fit_max": max(r["best_val_fit"] for r in rs),
             "best_val_fit_median": float(np.median([r["best_val_fit"] for r in rs])),
             "seeds_reaching_val_fit_95": sum(t is not None for t in t95),
-            "median_time_to_val_fit_95": (float(np.median([t for t in t95 if t is not None]))
-                                          if any(t is not None for t in t95) else None),
-            "time_to_val_fit": {str(t): _median_or_none([r["time_to_val_fit"][str(t)] for r in rs])
-                                for t in THRESHOLDS},
+            "median_time_to_val_fit_95": (
+                float(np.median([t for t in t95 if t is not None]))
+                if any(t is not None for t in t95)
+                else None
+            ),
+            "time_to_val_fit": {
+                str(t): _median_or_none([r["time_to_val_fit"][str(t)] for r in rs])
+                for t in THRESHOLDS
+            },
             "time_to_train_fit_95": _median_or_none([r["time_to_train_fit"]["95.0"] for r in rs]),
             "final_loss_median": float(np.median([r["final_loss"] for r in rs])),
         }
@@ -172,17 +219,26 @@ def _median_or_none(values):
 
 def plot(res) -> None:
     fig, (a1, a2) = C.figure(2, (12, 4.2))
-    colors = dict(zip(CONFIGS, ("C0", "C1", "C2", "C3")))
+    colors = dict(zip(CONFIGS, ("C0", "C1", "C2", "C3"), strict=True))
     for r in res["runs"]:
         lab = r["label"] if r["seed"] == res["seeds"][0] else None
         a1.semilogy(r["time"], r["loss"], color=colors[r["label"]], lw=1, label=lab)
         a2.plot(r["time"], np.maximum(r["val_fit"], -50), color=colors[r["label"]], lw=1, label=lab)
     a2.axhline(95, color="gray", ls=":", label="FIT 95%")
     a1.set(xscale="log", xlabel="wall time after compilation (s)", ylabel="F (SSE, training)")
-    a2.set(xscale="log", xlabel="wall time after compilation (s)", ylabel="validation FIT %",
-           ylim=(-50, 100))
-    C.save_figure(fig, (a1, a2), NAME, res["quick"],
-                  f"Training m = 10 on {res['data']} ({len(res['seeds'])} seeds, float64)")
+    a2.set(
+        xscale="log",
+        xlabel="wall time after compilation (s)",
+        ylabel="validation FIT %",
+        ylim=(-50, 100),
+    )
+    C.save_figure(
+        fig,
+        (a1, a2),
+        NAME,
+        res["quick"],
+        f"Training m = 10 on {res['data']} ({len(res['seeds'])} seeds, float64)",
+    )
 
 
 if __name__ == "__main__":
