@@ -367,81 +367,38 @@ def summarize(cases) -> dict:
     return s
 
 
+def _curve(ax, cases, kind, variant, axis, value, style, label):
+    """Plot `value` against `axis` for the cases of one variant on that axis through BASE."""
+    fixed = {k: v for k, v in BASE.items() if k != axis}
+    pts = sorted(
+        (c[axis], c[value])
+        for c in cases
+        if c["kind"] == kind
+        and c["variant"] == variant
+        and all(c[k] == v for k, v in fixed.items())
+        and c.get(value)
+    )
+    if pts:
+        ax.loglog(*zip(*pts, strict=True), style, label=label)
+
+
 def plot(res) -> None:
     cases = res["cases"]
     fig, axs = C.figure(4, (18, 4))
-    for variant in GRAD_VARIANTS:
-        pts = [
-            (c["Q"], c["median_s"])
-            for c in cases
-            if c["kind"] == "grad"
-            and c["variant"] == variant
-            and c["m"] == 10
-            and c["K"] == 1
-            and "median_s" in c
-        ]
-        if pts:
-            axs[0].loglog(*zip(*sorted(pts), strict=True), "o-", label=f"grad {variant}")
-    for variant in JAC_VARIANTS:
-        pts = [
-            (c["Q"], c["median_s"])
-            for c in cases
-            if c["kind"] == "jac"
-            and c["variant"] == variant
-            and c["m"] == 10
-            and c["K"] == 1
-            and "median_s" in c
-        ]
-        if pts:
-            axs[0].loglog(*zip(*sorted(pts), strict=True), "s--", label=f"jac {variant}")
+    for v in GRAD_VARIANTS:
+        _curve(axs[0], cases, "grad", v, "Q", "median_s", "o-", f"grad {v}")
+        _curve(axs[1], cases, "grad", v, "Q", "temp_bytes", "o-", v)
+        _curve(axs[2], cases, "grad", v, "m", "median_s", "o-", v)
+        _curve(axs[3], cases, "grad", v, "K", "network_steps_per_s", "o-", v)
+    for v in JAC_VARIANTS:
+        _curve(axs[0], cases, "jac", v, "Q", "median_s", "s--", f"jac {v}")
     axs[0].set(xlabel="Q (samples)", ylabel="time per call (s)", title="m = 10, K = 1")
-    for variant in GRAD_VARIANTS:
-        pts = [
-            (c["Q"], c["temp_bytes"])
-            for c in cases
-            if c["kind"] == "grad"
-            and c["variant"] == variant
-            and c["m"] == 10
-            and c["K"] == 1
-            and c.get("temp_bytes")
-        ]
-        if pts:
-            axs[1].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[1].set(xlabel="Q (samples)", ylabel="XLA temp bytes", title="gradient: temporary memory")
-    for variant in GRAD_VARIANTS:
-        pts = [
-            (c["m"], c["median_s"])
-            for c in cases
-            if c["kind"] == "grad"
-            and c["variant"] == variant
-            and c["Q"] == 1000
-            and c["K"] == 1
-            and "median_s" in c
-        ]
-        if pts:
-            axs[2].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[2].set(xlabel="hidden size m", ylabel="time per gradient (s)", title="Q = 1000, K = 1")
-    for variant in GRAD_VARIANTS:
-        pts = [
-            (c["K"], c["network_steps_per_s"])
-            for c in cases
-            if c["kind"] == "grad"
-            and c["variant"] == variant
-            and c["Q"] == 1000
-            and c["m"] == 10
-            and "median_s" in c
-        ]
-        if pts:
-            axs[3].loglog(*zip(*sorted(pts), strict=True), "o-", label=variant)
     axs[3].axhline(20e6, color="gray", ls=":", label="target 20 M/s")
     axs[3].set(xlabel="ensemble size K", ylabel="network-steps / s", title="gradient throughput")
-    C.save_figure(
-        fig,
-        axs,
-        NAME,
-        res["quick"],
-        f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores)",
-    )
+    title = f"RTRL vs BPTT (float64, {C.environment()['cpu_cores']} cores)"
+    C.save_figure(fig, axs, NAME, res["quick"], title)
 
 
 if __name__ == "__main__":
