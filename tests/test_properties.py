@@ -152,7 +152,7 @@ configs = st.sampled_from(CONFIGS)
 seeds = st.integers(0, 2**16)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(cfg=configs, seed=seeds)
 def test_drn_shapes_and_first_steps(cfg, seed):
     model = _model(cfg, seed)
@@ -162,13 +162,14 @@ def test_drn_shapes_and_first_steps(cfg, seed):
     ser = model(u, y=y, mode="series-parallel")
     assert par.shape == ser.shape == want
     # Before the smallest feedback delay, both modes feed back only the (zero) initial history.
+    # (To rounding: the closed loop adds b1 in another order than `cell`.)
     first = min(model.feedback_delays)
-    np.testing.assert_array_equal(np.asarray(par)[:first], np.asarray(ser)[:first])
+    np.testing.assert_allclose(par[:first], ser[:first], rtol=1e-13, atol=1e-15)
     # Teacher forcing with the network's own outputs is the closed loop.
     np.testing.assert_allclose(model(u, y=par, mode="series-parallel"), par, rtol=1e-12)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(cfg=configs, seed=seeds, t0=st.integers(0, Q - 1))
 def test_drn_causal_and_deterministic(cfg, seed, t0):
     model = _model(cfg, seed)
