@@ -218,6 +218,31 @@ def evaluate_paper_tables(data) -> dict:
     return paper
 
 
+def results_markdown(results: dict, nets) -> str:
+    """The metrics table (FIT%, NRMSE, RMSE per record) as markdown, as in the README."""
+    lines = [
+        "| network | record | FIT % | NRMSE | RMSE [rad] |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for name, cols in nets:
+        for record in ("train", "stopping", "validation"):
+            fit, nrmse, rmse = (
+                np.atleast_1d(results[name][record][k]) for k in ("fit", "nrmse", "rmse")
+            )
+            for c, j in enumerate(cols):
+                who = name.upper() if len(cols) == 1 else f"MIMO, {JOINTS[j]}"
+                lines.append(
+                    f"| {who} | {record} | {fit[c]:.2f} | {nrmse[c]:.4f} | {rmse[c]:.4f} |"
+                )
+    for k in ("drn1", "drn2"):
+        p = results["paper_tables"][k]
+        fit = "n/a" if p["fit"] is None else f"{p['fit']:.1f}"
+        rmse = "n/a" if p["rmse"] is None else f"{p['rmse']:.3f}"
+        nrmse = "n/a" if p["nrmse"] is None else f"{p['nrmse']:.3f}"
+        lines.append(f"| paper Table {k[-1]} as printed | validation | {fit} | {nrmse} | {rmse} |")
+    return "\n".join(lines) + "\n"
+
+
 def _robot_settings(robot) -> dict:
     """The robot's physical parameters as plain numbers (for metrics.json)."""
     out = {}
@@ -331,10 +356,12 @@ def main(argv=None) -> dict:
     }
     results["timings"] = timings
     (out / "metrics.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(results_markdown(results, nets))
     log(f"[{n_steps}/{n_steps}] wrote {out}/metrics.json, tables.md, figures and models "
         f"in {timings['total_s']:.1f} s")  # fmt: skip
     for name, _ in nets:
         log(f"      {name}: validation FIT% {results[name]['validation']['fit']}")
+    log(results_markdown(results, nets))
     return results
 
 

@@ -19,7 +19,8 @@ def _load():
 
 def test_quick_run_writes_finite_outputs(tmp_path):
     results = _load().main(["--quick", "--out", str(tmp_path)])
-    for name in ("fig4_drn1.png", "fig5_drn2.png", "metrics.json", "tables.md", "drn1.eqx"):
+    outputs = ("fig4_drn1.png", "fig5_drn2.png", "metrics.json", "tables.md", "results.md")
+    for name in outputs + ("drn1.eqx", "drn2.eqx"):
         assert (tmp_path / name).stat().st_size > 0, name
     written = json.loads((tmp_path / "metrics.json").read_text())
     assert written.keys() == results.keys()
