@@ -23,6 +23,7 @@ from ._loss import SeqData
 from ._sharding import (
     constrain_members,
     gather_members,
+    member_sharding,
     put,
     replicated,
     resolve_mesh,
@@ -102,14 +103,16 @@ def _sharded_chunk(state, variant, template, data, val, opts, hp, n, mesh, block
     else:
         pick = lambda t, v: None if t is None else jax.tree_util.tree_map(lambda a: a[v], t)
     one = lambda st, v: run_chunk(st, template, pick(data, v), pick(val, v), opts, hp, n)
-    # (devices, members per device) with the first axis sharded: `block`'s lax.map then walks
-    # the blocks of each device's own share, so no block spans two devices.
-    d = mesh.devices.size
-    per_device = lambda a: a.reshape((d, -1) + a.shape[1:])
-    s, var = constrain_members(jax.tree_util.tree_map(per_device, (state, variant)), mesh)
+    # shard_map, not a plain jit of the vmap: vmap turns the epochs' while_loop condition into
+    # "any member of the batch still running", which across devices is a collective in every
+    # epoch (and hung XLA's CPU runtime here). Per device, each runs its own members' loop, with
+    # `block`'s lax.map over blocks of its own share, and no device waits for another.
     local = lambda st, v: blocked_vmap(one, v.shape[0], block)(st, v)
-    s = jax.vmap(local)(s, var)
-    s = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
+    spec = member_sharding(mesh).spec
+    # check_vma=False: the body is ordinary single-device code (its scans start from replicated
+    # zeros), and nothing in it communicates, so there is no varying/invariant typing to check.
+    shard = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
+    s = shard(state, variant)
     return constrain_members(s, mesh)
 
 
