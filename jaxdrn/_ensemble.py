@@ -105,7 +105,7 @@ def _sharded_chunk(state, variant, template, data, val, opts, hp, n, mesh, block
     one = lambda st, v: run_chunk(st, template, pick(data, v), pick(val, v), opts, hp, n)
     # shard_map, not a plain jit of the vmap: vmap turns the epochs' while_loop condition into
     # "any member of the batch still running", which across devices is a collective in every
-    # epoch (and hung XLA's CPU runtime here). Per device, each runs its own members' loop, with
+    # epoch. Under shard_map each device runs its own members' loop, with
     # `block`'s lax.map over blocks of its own share, and no device waits for another.
     local = lambda st, v: blocked_vmap(one, v.shape[0], block)(st, v)
     spec = member_sharding(mesh).spec

@@ -1,9 +1,9 @@
 """Placing a member axis (ensemble members, payload variants) on several devices.
 
 jaxdrn shards only one thing: the leading member axis of a PyTree, split evenly over every device
-of a `jax.sharding.Mesh` (over all of its axes at once). Everything else is replicated. The
-computations themselves are ordinary `jit`s of `vmap`s: XLA's SPMD partitioner splits them along
-the sharded axis, and since members never interact, no device talks to another inside a chunk.
+of a `jax.sharding.Mesh` (over all of its axes at once). Everything else is replicated. Members
+never interact, so each device computes its own share: `make_dataset` is a `jit` of a `vmap` that
+XLA's SPMD partitioner splits along the sharded axis, `fit_ensemble` a `shard_map` per device.
 
 A member count that does not divide evenly is padded with copies of the last real member; the
 copies compute exactly what that member computes (so they cannot fail on their own) and are cut
