@@ -9,13 +9,17 @@ from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
 from ._drn import DRN
-from ._loss import as_dataset, check_data
+from ._loss import as_dataset, check_data, raw_sequences
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
+from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
 # RTRL variants by the way they get the per-step derivatives (see jaxdrn._rtrl).
 SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "structured"}
+# Members per chunk of the lane layout: (P, chunk) sensitivity arrays that stay in L1/L2 (tuned
+# on the 2-core benchmark machine, m = 10).
+LANE_CHUNK = 128
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -38,9 +42,18 @@ def flat_loss_and_grad(model: DRN, data, method: str):
 
 @eqx.filter_jit
 def _loss_and_grad(model, u, y, u_init, y_init, method):
-    data = as_dataset(model, u, y, u_init=u_init, y_init=y_init)
-    f, g = flat_loss_and_grad(model, data, method)
-    return f, ravel_pytree(model)[1](g)
+    unravel = ravel_pytree(model)[1]
+    if method == "bptt":  # reverse mode stores the rollout anyway: O(Q) memory is inherent
+        data = as_dataset(model, u, y, u_init=u_init, y_init=y_init)
+        f, g = flat_loss_and_grad(model, data, method)
+        return f, unravel(g)
+    # RTRL streams the raw data (delayed and scaled per step), one scan per experiment: no
+    # O(Q) temporaries, so the compiled gradient's memory does not grow with Q (eq. 14)
+    f, g = 0.0, 0.0
+    for seq in raw_sequences(model, u, y, u_init=u_init, y_init=y_init):
+        fs, gs = rtrl_scan(model, seq, want="grad", sensitivity=SENSITIVITY[method])
+        f, g = f + fs, g + gs
+    return f, unravel(g)
 
 
 def block_size(k: int, block: int) -> int:
@@ -85,8 +98,12 @@ def blocked_vmap(fn, k: int, block: int):
 
 
 @eqx.filter_jit
-def _ensemble_loss_and_grad(models, u, y, method, block):
+def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll):
     template = jax.tree_util.tree_map(lambda a: a[0], models)
+    if lanes:
+        seqs = raw_sequences(template, u, y)
+        f, g = lanes_loss_and_flat_grad(models, seqs, chunk=lanes, unroll=unroll)
+        return f, jax.vmap(ravel_pytree(template)[1])(g)
     data = as_dataset(template, u, y)
     unravel = ravel_pytree(template)[1]
     xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
@@ -95,25 +112,44 @@ def _ensemble_loss_and_grad(models, u, y, method, block):
     return f, jax.vmap(unravel)(g)
 
 
-def ensemble_loss_and_grad(models: DRN, u, y, *, method: str = "rtrl", block: int = 256):
+def ensemble_loss_and_grad(
+    models: DRN,
+    u,
+    y,
+    *,
+    method: str = "rtrl",
+    block: int = 256,
+    lanes: bool = True,
+    chunk: int = LANE_CHUNK,
+    unroll: int = 1,
+):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
-    Equal to `vmap(loss_and_grad)` over the members, and faster for large K on a CPU.
+    Equal to `vmap(loss_and_grad)` over the members (to rounding), and much faster for large K on
+    a CPU. With `method="rtrl"` and single-output networks the members are laid along the last
+    (lane) axis and eq. (14) is written out in closed form (`jaxdrn._rtrl_lanes`); otherwise the
+    one-network gradient is vmapped in blocks.
 
     **Arguments:**
     - `models`: DRNs stacked on a leading axis (`jaxdrn.init_ensemble`).
     - `u`, `y`: inputs and targets as for `loss_and_grad`.
     - `method`: as for `loss_and_grad`.
-    - `block`: members vmapped together.
+    - `block`: members vmapped together (blocked-vmap path).
+    - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
+    - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
+    - `unroll`: time steps per scan iteration of the lane layout.
 
     **Returns:** (F of shape (K,), gradients as a DRN with a leading axis K).
     """
     check_choice("method", method, GRADIENT_METHODS)
     check_positive_int("block", block)
+    check_positive_int("chunk", chunk)
+    check_positive_int("unroll", unroll)
     if not isinstance(models, DRN) or models.w1.ndim != 3:
         raise TypeError("`models` must be a DRN with a leading member axis (see init_ensemble).")
     check_data(u, y)
-    return _ensemble_loss_and_grad(models, u, y, method, block)
+    fast = chunk if lanes and method == "rtrl" and supported(models) else 0
+    return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
 
 
 def _check_model(model) -> None:

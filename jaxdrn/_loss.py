@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._drn import DRN, _as_signal
+from ._drn import DRN, _as_init, _as_signal
 from ._validate import check_finite, is_concrete
 
 
@@ -26,6 +26,18 @@ class SeqData(NamedTuple):
     c0: Float[Array, "h n_out"]
     yn: Float[Array, "Q n_out"]
     w: Float[Array, "Q n_out"]
+
+
+def _signals(model: DRN, u, y, name: str):
+    """(Q, n_in) inputs and (Q, n_out) targets of equal length, with named errors otherwise."""
+    u_arr = _as_signal(f"u{name}", u, model.n_in)
+    y_arr = _as_signal(f"y{name}", y, model.n_out)
+    if u_arr.shape[0] != y_arr.shape[0]:
+        raise ValueError(
+            f"`u{name}` has {u_arr.shape[0]} samples but `y{name}` has {y_arr.shape[0]}; "
+            "they must have the same length."
+        )
+    return u_arr, y_arr
 
 
 def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
@@ -39,13 +51,7 @@ def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> Se
 
     **Returns:** a `SeqData`.
     """
-    u_arr = _as_signal(f"u{name}", u, model.n_in)
-    y_arr = _as_signal(f"y{name}", y, model.n_out)
-    if u_arr.shape[0] != y_arr.shape[0]:
-        raise ValueError(
-            f"`u{name}` has {u_arr.shape[0]} samples but `y{name}` has {y_arr.shape[0]}; "
-            "they must have the same length."
-        )
+    u_arr, y_arr = _signals(model, u, y, name)
     dtype = model.w1.dtype
     z_in = model._prepare(u_arr, u_init)
     c0 = model._c_init(y_init, dtype)
@@ -89,6 +95,28 @@ def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
     return jnp.sum(data.w * (data.yn - c) ** 2)
 
 
+def _experiments(u, y, u_init, y_init, name: str):
+    """Check the one-or-several-experiments convention of `as_dataset` and list the pairs.
+
+    **Returns:** a list of (u, y, u_init, y_init, suffix) with suffix e.g. "[2]" (or "").
+    """
+    pre = f"{name} " if name else ""
+    if isinstance(u, (list, tuple)) != isinstance(y, (list, tuple)):
+        raise TypeError(
+            f"{pre}`u` and `y` must both be arrays (one experiment) or both lists/tuples of arrays "
+            f"(several experiments); got {type(u).__name__} and {type(y).__name__}."
+        )
+    if isinstance(u, (list, tuple)):
+        if len(u) == 0:
+            raise ValueError(f"{pre}`u` is an empty list; give at least one experiment.")
+        if len(u) != len(y):
+            raise ValueError(f"{pre}`u` has {len(u)} experiments but `y` has {len(y)}.")
+        if u_init is not None or y_init is not None:
+            raise ValueError("`u_init`/`y_init` are supported for a single experiment only.")
+        return [(a, b, None, None, f"[{i}]") for i, (a, b) in enumerate(zip(u, y, strict=True))]
+    return [(u, y, u_init, y_init, "")]
+
+
 def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
     """Prepare one sequence or several and stack them on a leading experiment axis.
 
@@ -105,23 +133,44 @@ def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") ->
 
     **Returns:** a `SeqData` with a leading experiment axis.
     """
-    pre = f"{name} " if name else ""
-    if isinstance(u, (list, tuple)) != isinstance(y, (list, tuple)):
-        raise TypeError(
-            f"{pre}`u` and `y` must both be arrays (one experiment) or both lists/tuples of arrays "
-            f"(several experiments); got {type(u).__name__} and {type(y).__name__}."
-        )
-    if isinstance(u, (list, tuple)):
-        if len(u) == 0:
-            raise ValueError(f"{pre}`u` is an empty list; give at least one experiment.")
-        if len(u) != len(y):
-            raise ValueError(f"{pre}`u` has {len(u)} experiments but `y` has {len(y)}.")
-        if u_init is not None or y_init is not None:
-            raise ValueError("`u_init`/`y_init` are supported for a single experiment only.")
-        return stack(
-            [prepare(model, a, b, name=f"[{i}]") for i, (a, b) in enumerate(zip(u, y, strict=True))]
-        )
-    return stack([prepare(model, u, y, u_init=u_init, y_init=y_init)])
+    pairs = _experiments(u, y, u_init, y_init, name)
+    return stack([prepare(model, a, b, u_init=ui, y_init=yi, name=n) for a, b, ui, yi, n in pairs])
+
+
+class RawSeq(NamedTuple):
+    """One sequence as given (physical units), with the short initial histories normalised.
+
+    What the RTRL scan streams when it does the delaying and scaling itself, one step at a time:
+    nothing of length Q is built from the data (`jaxdrn._rtrl.rtrl_scan`).
+    """
+
+    u: Float[Array, "Q n_in"]
+    y: Float[Array, "Q n_out"]
+    p0: Float[Array, "hi n_in"]
+    c0: Float[Array, "h n_out"]
+
+
+def raw_sequences(model: DRN, u, y, *, u_init=None, y_init=None) -> list[RawSeq]:
+    """Validate one experiment or several (the convention of `as_dataset`) without preparing them.
+
+    **Arguments:**
+    - `model`: the DRN.
+    - `u`, `y`: one array each, or equally long lists/tuples of arrays.
+    - `u_init`, `y_init`: initial histories (one experiment only; default zeros).
+
+    **Returns:** a list of `RawSeq`, one per experiment (no padding: each keeps its own length).
+    """
+    out = []
+    for a, b, ui, yi, name in _experiments(u, y, u_init, y_init, ""):
+        u_arr, y_arr = _signals(model, a, b, name)
+        dtype = model.w1.dtype
+        hist = model.max_input_delay
+        if ui is None:
+            p0 = jnp.zeros((hist, model.n_in), dtype)
+        else:
+            p0 = model._scale_in(_as_init("u_init", ui, hist, model.n_in).astype(dtype))
+        out.append(RawSeq(u_arr, y_arr, p0, model._c_init(yi, dtype)))
+    return out
 
 
 def check_data(u, y=None, *, name: str = "") -> None:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
-from ._loss import SeqData
+from ._loss import RawSeq, SeqData
 
 SENSITIVITIES = ("structured", "vjp", "jvp")
 
@@ -91,12 +91,43 @@ def _step_sensitivity(model_of, x, z_in_t, z_fb, s_fb, sensitivity):
     return c, s
 
 
-def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str = "structured"):
+def _stream(model: DRN, data: SeqData | RawSeq):
+    """What the scan reads per step, and how it turns that into (z_in(t), y_n(t), weight).
+
+    A `SeqData` is read as prepared. A `RawSeq` is delayed and scaled one step at a time, with the
+    input history p(t-1..t-hi) in the carry: then nothing of length Q is built inside the compiled
+    function (a prepared copy of the data would be O(Q) temporary memory), and without padding the
+    weight of eq. (12) is one number per channel (the output scale squared).
+
+    **Returns:** (initial extra carry, xs, step function (extra, x_t) -> (extra, z, y_n, w)).
+    """
+    if isinstance(data, SeqData):
+        return (), (data.z_in, data.yn, data.w), lambda extra, xs: (extra,) + tuple(xs)
+    dtype = model.w1.dtype
+    out_sc = model.output_scaling
+    w = jnp.ones((model.n_out,), dtype) * (1.0 if out_sc is None else jnp.asarray(out_sc[1], dtype))
+    w = w * w
+
+    def read(phist, xs):
+        u_t, y_t = xs
+        p = model._scale_in(u_t.astype(dtype))
+        # z_in(t) = [p(t - d) for d in input_delays]; phist[k-1] holds p(t-k)
+        z = jnp.concatenate([p if d == 0 else phist[d - 1] for d in model.input_delays])
+        return (p,) + phist[:-1] if phist else (), z, model._unscale_out(y_t.astype(dtype)), w
+
+    p0 = tuple(data.p0[k] for k in range(data.p0.shape[0]))
+    return p0, (data.u, data.y), read
+
+
+def rtrl_scan(
+    model: DRN, data: SeqData | RawSeq, *, want: str = "grad", sensitivity: str = "structured"
+):
     """One forward-in-time pass over one sequence with the sensitivities of eq. (14).
 
     **Arguments:**
     - `model`: the DRN.
-    - `data`: one prepared sequence (`jaxdrn._loss.prepare`).
+    - `data`: one prepared sequence (`jaxdrn._loss.prepare`) or one raw sequence
+      (`jaxdrn._loss.raw_sequences`, delayed and scaled inside the scan; same result to rounding).
     - `want`: `"grad"` for (F, dF/dx) by eq. (13); `"gn"` for (F, J^T W J, J^T W r) with r = c - y,
       the Gauss-Newton terms that Levenberg-Marquardt needs, accumulated in the scan; `"jac"` for
       (F, J) with the Jacobian rows dc(t)/dx in physical units, shape (Q, n_out, P).
@@ -121,9 +152,11 @@ def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str
     else:
         acc0 = (jnp.zeros((), dtype),)
 
+    extra0, xs, read = _stream(model, data)
+
     def step(carry, xs):
-        chist, shist, acc = carry
-        z_in_t, y_t, w_t = xs
+        chist, shist, acc, extra = carry
+        extra, z_in_t, y_t, w_t = read(extra, xs)
         z_fb = jnp.concatenate([chist[d - 1] for d in delays])
         s_fb = [shist[d - 1] for d in delays]
         c, s = _step_sensitivity(unravel, x, z_in_t, z_fb, s_fb, sensitivity)
@@ -139,11 +172,10 @@ def rtrl_scan(model: DRN, data: SeqData, *, want: str = "grad", sensitivity: str
             acc = (f, acc[1] + s.T @ ws, acc[2] + ws.T @ r)
         else:
             acc = (f,)
-        carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc)
+        carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc, extra)
         return carry, (s if want == "jac" else None)
 
-    xs = (data.z_in, data.yn, data.w)
-    (_, _, acc), rows = jax.lax.scan(step, (c_init, s_init, acc0), xs)
+    (_, _, acc, _), rows = jax.lax.scan(step, (c_init, s_init, acc0, extra0), xs)
     if want == "jac":
         sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
         return acc[0], rows * jnp.reshape(sc, (-1, 1))
