@@ -24,6 +24,7 @@ from ._sharding import (
     constrain_members,
     gather_members,
     member_sharding,
+    place_state,
     put,
     replicated,
     resolve_mesh,
@@ -126,7 +127,7 @@ def _sharded_runner(state, template, data, val, opts, hp, n_var, mesh, block):
     """
     m = state.done.shape[0]
     variant = np.repeat(np.arange(n_var, dtype=np.int32), m // n_var)
-    state, variant = shard_members((state, variant), mesh)
+    state, variant = place_state(state, mesh), shard_members(variant, mesh)
     # Everything else replicated and global, as jit over a multi-process mesh wants its inputs.
     template, data, val = put((template, data, val), replicated(mesh))
     run = lambda s, n: _run_sharded_chunk(

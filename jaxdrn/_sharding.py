@@ -124,6 +124,22 @@ def shard_members(tree, mesh: Mesh):
     return put(pad_members(tree, padded_size(n, mesh)), member_sharding(mesh))
 
 
+def place_state(tree, mesh: Mesh):
+    """Pad and place a training state in the layout of `constrain_members`: leaves with one
+    number per member replicated (the host loop reads them), the others sharded.
+
+    **Arguments:**
+    - `tree`: a PyTree of arrays with a common leading member axis.
+    - `mesh`: the mesh.
+
+    **Returns:** the padded PyTree of global arrays.
+    """
+    n = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    padded = pad_members(tree, padded_size(n, mesh))
+    shard, rep = member_sharding(mesh), replicated(mesh)
+    return jax.tree_util.tree_map(lambda a: put(a, rep if a.ndim == 1 else shard), padded)
+
+
 def gather_members(tree, n: int, mesh: Mesh):
     """The first n members of a sharded PyTree, as a full copy on every device.
 
