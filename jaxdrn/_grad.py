@@ -20,6 +20,9 @@ SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "struct
 # Members per chunk of the lane layout: (P, chunk) sensitivity arrays that stay in L1/L2 (tuned
 # on the 2-core benchmark machine, m = 10).
 LANE_CHUNK = 128
+# Two time steps per scan iteration halve the loop's per-iteration overhead (~1.7x at K = 4096);
+# more unrolling made each iteration's code spill out of cache and ran slower.
+LANE_UNROLL = 2
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -121,7 +124,7 @@ def ensemble_loss_and_grad(
     block: int = 256,
     lanes: bool = True,
     chunk: int = LANE_CHUNK,
-    unroll: int = 1,
+    unroll: int = LANE_UNROLL,
 ):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
