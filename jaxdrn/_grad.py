@@ -20,9 +20,9 @@ SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "struct
 # Members per chunk of the lane layout: (P, chunk) sensitivity arrays that stay in L1/L2 (tuned
 # on the 2-core benchmark machine, m = 10).
 LANE_CHUNK = 128
-# Two time steps per scan iteration halve the loop's per-iteration overhead (~1.7x at K = 4096);
-# more unrolling made each iteration's code spill out of cache and ran slower.
-LANE_UNROLL = 2
+# Rings of h time steps per loop iteration (see jaxdrn._rtrl_lanes): one ring already removes the
+# per-step copies of the sensitivity history (~1.8x at K = 4096); more made no step faster.
+LANE_UNROLL = 1
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -140,7 +140,7 @@ def ensemble_loss_and_grad(
     - `block`: members vmapped together (blocked-vmap path).
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
-    - `unroll`: time steps per scan iteration of the lane layout.
+    - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
 
     **Returns:** (F of shape (K,), gradients as a DRN with a leading axis K).
     """

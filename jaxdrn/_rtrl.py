@@ -3,7 +3,9 @@
 The parameters are handled as one flat vector x (`jax.flatten_util.ravel_pytree(model)`, fields
 in the order w1, w3, b1, w2, b2, each row-major); that is also the column order of the Jacobian.
 The scan carries the output history c(t-1..t-h), the total sensitivities dc(t-k)/dx of eq. (14)
-for k = 1..h, and the accumulators, so memory does not grow with the sequence length Q.
+for k = 1..h, and the accumulators, so memory does not grow with the sequence length Q. Given a
+`RawSeq` (what `loss_and_grad` passes), the scan also delays and scales the raw data itself, with
+the short input history in the carry, so nothing of length Q is built from the data either.
 
 Three ways of getting the per-step derivatives are offered (`sensitivity=`):
 - `"structured"` (default): the explicit derivatives written out by hand from eqs. (9)-(11) (the

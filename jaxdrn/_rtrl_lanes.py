@@ -7,6 +7,9 @@ form with the explicit derivatives of eqs. (9)-(11), delta = w2 (1 - y^2):
 de c/dw1 = delta (x) z_in, de c/dw3 = delta (x) z_fb, de c/db1 = delta, de c/dw2 = y,
 de c/db2 = 1 and de c/dc(t-k) = sum_j delta_j w3[j, k]. Every step is then a few elementwise
 loops over (P, chunk) arrays that stay in cache; `lax.map` runs the chunks one after another.
+Measured at m = 10, K = 4096 on one core, that loop is bound by cache bandwidth: each step reads
+and writes a few (P, chunk) arrays (the sensitivities and the gradient), so float32 is twice as
+fast as float64.
 """
 
 from __future__ import annotations
@@ -41,47 +44,67 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
     out_sc = template.output_scaling
     wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
 
+    # The sensitivities dc(t-k)/dx live in a ring of h slots, s(t) in slot t mod h. Rotating a
+    # tuple history instead makes XLA copy every (P, B) slot each step (the while loop's carry
+    # positions change); with the ring, each slot is overwritten in place by the step that
+    # reads it last. So one loop iteration runs `period` steps (a multiple of h) with the slot
+    # roles fixed at trace time.
+    period = h * unroll
+
+    def step(carry, u_t, y_t, phase):
+        phist, chist, slots, f, g = carry
+        pt = template._scale_in(u_t.astype(dtype))  # (n_in,), shared by all members
+        z_in = jnp.concatenate([pt if d == 0 else phist[d - 1] for d in in_delays])
+        z_fb = [chist[d - 1] for d in delays]  # (B,) each
+        n = b1 + sum(w1[:, i] * z_in[i] for i in range(di))  # eq. (11)
+        n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
+        y = jnp.tanh(n)  # eq. (10)
+        c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
+        delta = w2 * (1.0 - y * y)  # (m, B)
+        ex = jnp.concatenate(
+            [
+                (delta[:, None] * z_in[None, :, None]).reshape(m * di, b),
+                (delta[:, None] * jnp.stack(z_fb)[None]).reshape(m * df, b),
+                delta,
+                y,
+                jnp.ones((1, b), dtype),
+            ]
+        )
+        s = ex
+        for k, d in enumerate(delays):  # eq. (14): de c/dc(t-d) = sum_j delta_j w3[j, k]
+            s = s + jnp.sum(delta * w3[:, k], axis=0) * slots[(phase - d) % h]
+        r = c - template._unscale_out(y_t.astype(dtype))[0]
+        wr = wgt * r
+        slots = slots[:phase] + (s,) + slots[phase + 1 :]  # s(t - h) is no longer needed
+        return (
+            (pt,) + phist[:-1] if phist else (),
+            (c,) + chist[:-1],
+            slots,
+            f + wr * r,
+            g + (2.0 * wr) * s,  # eq. (13)
+        )
+
     def one(seq: RawSeq):
-        def step(carry, xs):
-            phist, chist, shist, f, g = carry
-            u_t, y_t = xs
-            pt = template._scale_in(u_t.astype(dtype))  # (n_in,), shared by all members
-            z_in = jnp.concatenate([pt if d == 0 else phist[d - 1] for d in in_delays])
-            z_fb = [chist[d - 1] for d in delays]  # (B,) each
-            n = b1 + sum(w1[:, i] * z_in[i] for i in range(di))  # eq. (11)
-            n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
-            y = jnp.tanh(n)  # eq. (10)
-            c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
-            delta = w2 * (1.0 - y * y)  # (m, B)
-            ex = jnp.concatenate(
-                [
-                    (delta[:, None] * z_in[None, :, None]).reshape(m * di, b),
-                    (delta[:, None] * jnp.stack(z_fb)[None]).reshape(m * df, b),
-                    delta,
-                    y,
-                    jnp.ones((1, b), dtype),
-                ]
-            )
-            s = ex
-            for k, d in enumerate(delays):  # eq. (14): de c/dc(t-d) = sum_j delta_j w3[j, k]
-                s = s + jnp.sum(delta * w3[:, k], axis=0) * shist[d - 1]
-            r = c - template._unscale_out(y_t.astype(dtype))[0]
-            wr = wgt * r
-            carry = (
-                (pt,) + phist[:-1] if phist else (),
-                (c,) + chist[:-1],
-                (s,) + shist[:-1],
-                f + wr * r,
-                g + (2.0 * wr) * s,  # eq. (13)
-            )
-            return carry, None
+        q = seq.u.shape[0]
+        n_iter = q // period
+
+        def body(i, carry):
+            t0 = i * period
+            us = jax.lax.dynamic_slice_in_dim(seq.u, t0, period)
+            ys = jax.lax.dynamic_slice_in_dim(seq.y, t0, period)
+            for j in range(period):
+                carry = step(carry, us[j], ys[j], j % h)
+            return carry
 
         p0 = tuple(seq.p0[k] for k in range(seq.p0.shape[0]))
         c0 = tuple(jnp.broadcast_to(seq.c0[k, 0], (b,)) for k in range(h))
+        # slot (-k) mod h holds s(-k) = 0: the initial conditions do not depend on x
         s0 = tuple(jnp.zeros((p, b), dtype) for _ in range(h))
-        init = (p0, c0, s0, jnp.zeros((b,), dtype), jnp.zeros((p, b), dtype))
-        out = jax.lax.scan(step, init, (seq.u, seq.y), unroll=unroll)[0]
-        return out[3], out[4]
+        carry = (p0, c0, s0, jnp.zeros((b,), dtype), jnp.zeros((p, b), dtype))
+        carry = jax.lax.fori_loop(0, n_iter, body, carry)
+        for t in range(n_iter * period, q):  # the last q mod period steps (period | t0)
+            carry = step(carry, seq.u[t], seq.y[t], t % h)
+        return carry[3], carry[4]
 
     parts = [one(seq) for seq in seqs]
     return sum(f for f, _ in parts), sum(g for _, g in parts)
@@ -95,7 +118,7 @@ def lanes_loss_and_flat_grad(models: DRN, seqs: list[RawSeq], *, chunk: int, unr
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
     - `chunk`: members per chunk (the lane width of every step's arrays). K need not be a
       multiple: the last chunk is padded with copies of the last member and cut off again.
-    - `unroll`: time steps per scan iteration.
+    - `unroll`: rings of h = max feedback delay time steps per loop iteration.
 
     **Returns:** (F (K,), flat gradients (K, P) in the order of `ravel_pytree` of one member).
     """
