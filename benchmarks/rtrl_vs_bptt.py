@@ -6,15 +6,23 @@ m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped
 data).
 
 Variants, per gradient of F (eq. 12):
-- ``rtrl``: jaxdrn's eq. (14) recursion (``loss_and_grad(method="rtrl")``: one reverse pass per step
-  gives the explicit derivatives, the total sensitivities are carried forward);
+- ``rtrl``: jaxdrn's eq. (14) recursion through the public ``loss_and_grad(method="rtrl")`` (the
+  hand-derived explicit derivatives; the raw data are streamed, delayed and scaled inside the scan,
+  so the compiled gradient builds nothing of length Q);
 - ``rtrl_vjp``: the same recursion with the explicit derivatives from one reverse pass per step
   (``method="vjp"``); ``rtrl_jvp``: with ``jax.jvp`` tangents (``method="jvp"``);
-- ``rtrl_ensemble`` (K > 1): jaxdrn's ``ensemble_loss_and_grad(models, u, y)`` (blocked vmap);
+- ``rtrl_ensemble`` (K > 1): jaxdrn's ``ensemble_loss_and_grad(models, u, y)``: members on the last
+  (lane) axis, eq. (14) in closed form, chunks of members run by ``lax.map``
+  (``jaxdrn._rtrl_lanes``); ``rtrl_ensemble_f32`` the same in float32;
+  ``rtrl_ensemble_vmap`` the same call with ``lanes=False`` (the one-network scan vmapped in
+  blocks, the path before the lane layout); ``rtrl_ensemble_2dev`` / ``rtrl_ensemble_f32_2dev``:
+  in a child process with two host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``
+  before JAX is imported), the members sharded with a ``NamedSharding`` over a 1-D mesh and each
+  device's share run by ``ensemble_loss_and_grad`` under ``jax.shard_map`` (to use both cores);
 - ``fwd``: forward mode through the whole rollout, ``jax.jacfwd`` of F on top of ``model(u)``;
 - ``rtrl_scan`` (K = 1): jaxdrn's RTRL scan alone (``jaxdrn._rtrl.rtrl_scan``) on data prepared
-  beforehand (``jaxdrn._loss.as_dataset``), to separate the recursion's memory from that of the
-  data preparation that ``loss_and_grad`` does inside its compiled function;
+  beforehand (``jaxdrn._loss.as_dataset``: the delayed-input regressors and weights that fit's
+  trainers stack); kept as the diagnosis of the recursion's own memory;
 - ``rtrl_blocked`` (K > 128 only): the same, vmapped over blocks of 128 networks that ``lax.map``
   runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in
   cache;
@@ -39,6 +47,7 @@ Run: ``python benchmarks/rtrl_vs_bptt.py [--quick]``; writes ``results/rtrl_vs_b
 from __future__ import annotations
 
 import json
+import os
 
 import _common as C
 import _reference as R
@@ -48,12 +57,19 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 NAME = "rtrl_vs_bptt"
+ENSEMBLE_VARIANTS = (
+    "rtrl_ensemble",
+    "rtrl_ensemble_f32",
+    "rtrl_ensemble_vmap",
+    "rtrl_ensemble_2dev",
+    "rtrl_ensemble_f32_2dev",
+)
 GRAD_VARIANTS = (
     "rtrl",
     "rtrl_vjp",
     "rtrl_scan",
     "rtrl_blocked",
-    "rtrl_ensemble",
+    *ENSEMBLE_VARIANTS,
     "rtrl_jvp",
     "fwd",
     "bptt",
@@ -142,7 +158,7 @@ def skip_reason(kind: str, variant: str, Q: int, m: int, K: int) -> str | None:
         return f"P = {P} jvp tangents per step: K*Q*P*m = {K * Q * P * m:.1e}"
     if variant == "rtrl_scan" and (K > 1 or m != BASE["m"]):
         return "memory diagnosis: run along the Q axis only"
-    if variant == "rtrl_ensemble" and K == 1:
+    if variant.startswith("rtrl_ensemble") and K == 1:
         return "ensemble API: K > 1 only"
     if variant == "rtrl_vjp" and K * Q * m > 2e8:
         return "the vjp variant is timed up to K*Q*m = 2e8 (it is not jaxdrn's default)"
@@ -169,10 +185,13 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
         f = lambda mod, d: rtrl_scan(mod, d, want="grad")
         compiled, rec = C.compile_stats(f, models, data)
         return compiled, (models, data), rec
-    if variant == "rtrl_ensemble":
+    if variant in ("rtrl_ensemble", "rtrl_ensemble_f32", "rtrl_ensemble_vmap"):
         import jaxdrn
 
-        f = lambda mods, u, y: jaxdrn.ensemble_loss_and_grad(mods, u, y, method="rtrl")
+        if variant.endswith("f32"):
+            models, u, y = jax.tree.map(lambda a: a.astype(jnp.float32), (models, u, y))
+        lanes = variant != "rtrl_ensemble_vmap"
+        f = lambda mods, u, y: jaxdrn.ensemble_loss_and_grad(mods, u, y, lanes=lanes)
         compiled, rec = C.compile_stats(f, models, u, y)
         return compiled, (models, u, y), rec
     if variant == "rtrl_blocked":
@@ -191,11 +210,46 @@ def build(kind: str, variant: str, Q: int, m: int, K: int):
     return compiled, args, rec
 
 
+TWO_DEVICES = """
+import json, sys
+sys.argv = ['x']
+import _common as C
+import rtrl_vs_bptt as B
+import jax, jax.numpy as jnp
+import jaxdrn
+from jaxdrn._sharding import member_mesh, member_sharding, shard_members
+assert len(jax.devices()) == 2, jax.devices()
+models, u, y = B.make_case({Q}, {m}, {K})
+if {f32}:
+    models, u, y = jax.tree.map(lambda a: a.astype(jnp.float32), (models, u, y))
+mesh = member_mesh()
+models = shard_members(models, mesh)  # NamedSharding over the 1-D mesh "members"
+spec = member_sharding(mesh).spec
+local = lambda mods: jaxdrn.ensemble_loss_and_grad(mods, u, y)  # one device's share
+f = jax.shard_map(local, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
+compiled, comp = C.compile_stats(f, models)
+t = C.time_median(lambda: compiled(models), repeats={repeats}, warmup=1, max_seconds={budget})
+print(json.dumps({{**comp, **t, "devices": [str(d) for d in jax.devices()]}}))
+"""
+
+
+def two_device_case(variant, Q, m, K, *, repeats: int, budget_s: float) -> dict:
+    """Time the sharded ensemble gradient in a child process with two host devices."""
+    code = TWO_DEVICES.format(Q=Q, m=m, K=K, f32="f32" in variant, repeats=repeats, budget=budget_s)
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    return C.run_child(code, env={"XLA_FLAGS": flags})
+
+
 def time_case(kind, variant, Q, m, K, *, repeats: int, budget_s: float) -> dict:
     rec: dict = {"kind": kind, "variant": variant, "Q": Q, "m": m, "K": K, "P": 6 * m + 1}
     reason = skip_reason(kind, variant, Q, m, K)
     if reason:
         rec["skipped"] = reason
+        return rec
+    if variant.endswith("_2dev"):
+        rec.update(two_device_case(variant, Q, m, K, repeats=repeats, budget_s=budget_s))
+        if "median_s" in rec:
+            rec["network_steps_per_s"] = K * Q / rec["median_s"]
         return rec
     try:
         compiled, args, comp = build(kind, variant, Q, m, K)
@@ -352,7 +406,7 @@ def summarize(cases) -> dict:
     r4096 = _find(cases, kind="grad", variant="rtrl", Q=1000, m=10, K=4096)
     if r4096:
         s["rtrl_throughput_K4096"] = r4096["network_steps_per_s"]
-    for v in ("rtrl_blocked", "rtrl_ensemble", "rtrl_ens_ref"):
+    for v in ("rtrl_blocked", *ENSEMBLE_VARIANTS, "rtrl_ens_ref"):
         c = _find(cases, kind="grad", variant=v, Q=1000, m=10, K=4096)
         if c:
             s[f"{v}_throughput_K4096"] = c["network_steps_per_s"]

@@ -171,17 +171,27 @@ def headline(res: dict) -> list[tuple[str, str, str, str]]:
         v = s.get("rtrl_throughput_K4096")
         vb = s.get("rtrl_blocked_throughput_K4096")
         ve = s.get("rtrl_ensemble_throughput_K4096")
+        vv = s.get("rtrl_ensemble_vmap_throughput_K4096")
+        v32 = s.get("rtrl_ensemble_f32_throughput_K4096")
+        v2 = s.get("rtrl_ensemble_2dev_throughput_K4096")
+        v232 = s.get("rtrl_ensemble_f32_2dev_throughput_K4096")
         vr = s.get("rtrl_ens_ref_throughput_K4096")
-        best = max([t for t in (v, vb, ve) if t is not None], default=None)
+        m = lambda t: "—" if t is None else f"{t / 1e6:.2f} M/s"
+        best64 = max([t for t in (v, vb, ve, v2) if t is not None], default=None)
+        best32 = max([t for t in (v32, v232) if t is not None], default=None)
+        verdict_text = verdict(best64 and best64 >= 20e6)
+        if not (best64 and best64 >= 20e6) and best32 and best32 >= 20e6:
+            verdict_text += " in float64; **met** in float32"
+        elif v2 and v2 >= 20e6 and not (ve and ve >= 20e6):
+            verdict_text += " on the 2 cores (two host devices); not on one device in float64"
         rows.append(
             (
                 "Ensemble RTRL gradient throughput ≥ 20 M network-steps/s at K = 4096",
-                "—"
-                if v is None
-                else f"`ensemble_loss_and_grad` {(ve or 0) / 1e6:.2f} M/s; plain vmap "
-                f"{v / 1e6:.2f} M/s; vmap in blocks of 128 {(vb or 0) / 1e6:.2f} M/s "
-                f"(yardstick `rtrl_ens_ref`: {(vr or 0) / 1e6:.2f} M/s)",
-                verdict(best and best >= 20e6),
+                f"`ensemble_loss_and_grad` (lane layout) float64 {m(ve)} on one device, "
+                f"{m(v2)} on two host devices; float32 {m(v32)} / {m(v232)}. Before: blocked "
+                f"vmap (`lanes=False`) {m(vv)}; plain vmap {m(v)}; vmap in blocks of 128 "
+                f"{m(vb)} (yardstick `rtrl_ens_ref`: {m(vr)})",
+                verdict_text,
                 "rtrl_vs_bptt",
             )
         )
