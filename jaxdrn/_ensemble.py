@@ -293,6 +293,12 @@ def fit_ensemble(
         )
         full = lambda s: s
     else:
+        if opts.method == "lm" and any(d.platform == "cpu" for d in mesh.devices.flat):
+            # Measured here (jax 0.10.2, forced host devices): a sharded LM chunk whose
+            # devices each vmap several members' Cholesky solves never returns, while the same
+            # chunk with one member per lax.map step runs; so on CPU meshes LM members run one
+            # after another within each device's share (the devices still run in parallel).
+            block = 1
         state, run, full = _sharded_runner(
             state, template, data, val, _static(opts), hp, n_var, mesh, block
         )

@@ -66,6 +66,15 @@ CHILD = textwrap.dedent(
     same(ref, sh, 1e-7)
     shares(sh.sharded_state.best_x, 1)
 
+    # LM with several 10-neuron members per CPU device: vmapped Cholesky solves there once hung
+    # (the sharded path now runs them one after another on CPU meshes)
+    keys8 = jax.random.split(jax.random.PRNGKey(1), 8)
+    kw = dict(method="lm", epochs=3)
+    ref = fit_ensemble(init_ensemble(keys8, 10), u, y, **kw)
+    sh = fit_ensemble(init_ensemble(keys8, 10), u, y, mesh="auto", **kw)
+    same(ref, sh, 1e-7)
+    shares(sh.sharded_state.x, 2)
+
     # payload variants: 4 payloads, one per device; the arrays stay sharded
     kw = dict(n_train=30, n_val=20, settle=3, payloads=[0.0, 0.5, 1.0, 2.0])
     ref, sh = make_dataset(**kw), make_dataset(mesh="auto", **kw)
