@@ -9,9 +9,9 @@ it used per wall second, since XLA's CPU backend may already spread one device's
 several cores. On a 2-core machine, 2 devices is the interesting case; 4 forced devices share
 the same 2 cores and should not be faster.
 
-Levenberg-Marquardt is not timed: on this machine (jax 0.10.2, CPU) a sharded LM chunk with
-several 10-neuron members per forced host device hung in XLA's execution (compiled, then never
-returned; 1 member per device, or 3-neuron networks, ran). Not understood yet; see the README.
+Levenberg-Marquardt is not timed: on CPU meshes `fit_ensemble` runs LM members one after another
+within each device's share (vmapped Cholesky solves across forced host devices hung on this
+machine; see the README, "Running bigger"), so its throughput says little about the sharding.
 
 Run: ``python benchmarks/scaling.py [--quick]``; writes ``results/scaling.json``.
 """
