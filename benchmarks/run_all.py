@@ -577,9 +577,9 @@ def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
         f"{env.get('pyrenn')}; mujoco {env.get('mujoco')}; precision **{env['precision']}**; "
         f"thread env {json.dumps({k: v for k, v in env['env'].items() if v})}.",
         "",
-        "**Caveat:** this run shared a 2-core machine with two other engineers running test "
-        "suites, "
-        "so absolute times are noisy (we saw ±50% between identical runs); ratios are measured in "
+        "**Caveat:** absolute times on a 2-core machine are noisy (we saw ±50% between identical "
+        "runs while other jobs shared it; sections not re-run by this invocation say when their "
+        "script ran); ratios are measured in "
         "the same process, back to back, and are more trustworthy than absolute numbers. Each "
         "number is a median over repeats after compilation, every call ending in "
         "`jax.block_until_ready`; compilation is timed separately.",
