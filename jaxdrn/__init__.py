@@ -22,6 +22,7 @@ from ._experiment import make_signal as make_signal
 from ._experiment import PDServo as PDServo
 from ._motor import MotorParams as MotorParams
 from ._robot import default_robot as default_robot
+from ._robot import deterministic_part as deterministic_part
 from ._robot import inverse_dynamics as inverse_dynamics
 from ._robot import joint_acceleration as joint_acceleration
 from ._robot import Robot as Robot

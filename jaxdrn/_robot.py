@@ -187,3 +187,54 @@ def inverse_dynamics(robot: Robot, theta: Vec2, dtheta: Vec2, ddtheta: Vec2, t=0
         + m_u
     )
     return mo.R / (mo.n * mo.K_t) * braces
+
+
+def _deterministic_terms(term):
+    # PayloadVariation -> None (its mass goes to mT), DisturbanceTorque -> None, others kept.
+    from ._uncertainty import DisturbanceTorque, PayloadVariation, SumOf
+
+    if isinstance(term, SumOf):
+        kept = [t for t in (_deterministic_terms(t) for t in term.terms) if t is not None]
+        return None if not kept else kept[0] if len(kept) == 1 else SumOf(tuple(kept))
+    if isinstance(term, (PayloadVariation, DisturbanceTorque)):
+        return None
+    return term
+
+
+def _mean_extra_mass(term) -> float:
+    from ._uncertainty import PayloadVariation, SumOf
+
+    if isinstance(term, SumOf):
+        return sum(_mean_extra_mass(t) for t in term.terms)
+    if isinstance(term, PayloadVariation):
+        # the time average of delta_mass (1 - cos(...)) / 2 over whole periods
+        return 0.5 * term.delta_mass
+    return 0.0
+
+
+def deterministic_part(robot: Robot) -> Robot:
+    """The part of a robot's M_u that a model driven by the command alone can know.
+
+    The time-varying payload (`PayloadVariation`) is replaced by its time average added to the
+    nominal payload `mT`, the disturbance torque (`DisturbanceTorque`) is removed, and every other
+    term (friction, user terms) is kept. The free-run FIT of this robot against the full plant on
+    a record is the *reference FIT*: the practical limit of any model driven by the command alone,
+    since the payload variation and the disturbance follow time, not the input.
+
+    **Arguments:**
+
+    - `robot`: a `Robot` (its `uncertainty` may be `None`).
+
+    **Returns:**
+
+    A `Robot` with the same arm, motors and friction, `mT` raised by the mean extra payload, and
+    only the time-independent M_u terms.
+    """
+    _check_robot(robot)
+    if robot.uncertainty is None:
+        return robot
+    extra = _mean_extra_mass(robot.uncertainty)
+    arm = eqx.tree_at(lambda a: a.mT, robot.arm, robot.arm.mT + extra)
+    kept = _deterministic_terms(robot.uncertainty)
+    out = eqx.tree_at(lambda r: r.arm, robot, arm)
+    return eqx.tree_at(lambda r: r.uncertainty, out, kept, is_leaf=lambda x: x is None)

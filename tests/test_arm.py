@@ -188,3 +188,13 @@ def test_user_term_and_sum_of_terms():
     assert tree_allclose(total(arm, q, dq, ddq, 0.5), sum(p(arm, q, dq, ddq, 0.5) for p in parts))
     with pytest.raises(ValueError, match="uncertainty"):
         jaxdrn.Robot(uncertainty=fn)
+
+
+def test_deterministic_part_of_default_robot():
+    robot = jaxdrn.default_robot()
+    det = jaxdrn.deterministic_part(robot)
+    assert float(det.arm.mT) == pytest.approx(float(robot.arm.mT) + 0.25)
+    assert isinstance(det.uncertainty, jaxdrn.CoulombFriction)
+    assert jaxdrn.deterministic_part(jaxdrn.default_robot(uncertainty=False)).uncertainty is None
+    with pytest.raises(TypeError, match="robot"):
+        jaxdrn.deterministic_part("robot")
