@@ -20,6 +20,7 @@ from ._experiment import home_command as home_command
 from ._experiment import make_dataset as make_dataset
 from ._experiment import make_signal as make_signal
 from ._experiment import PDServo as PDServo
+from ._experiment import PServo as PServo
 from ._motor import MotorParams as MotorParams
 from ._robot import default_robot as default_robot
 from ._robot import deterministic_part as deterministic_part
@@ -58,3 +59,8 @@ from ._metrics import evaluate as evaluate
 from ._metrics import metrics as metrics
 from ._train import FitResult as FitResult
 from ._train import fit as fit
+
+# --- linear baseline: ARX by least squares (issue 14) ---
+from ._arx import ARX as ARX
+from ._arx import choose_arx as choose_arx
+from ._arx import fit_arx as fit_arx

@@ -30,12 +30,16 @@ SIGNALS = ("aprbs", "random_steps", "multisine", "chirp")
 
 
 class PDServo(eqx.Module):
-    """The conventional decentralized PD joint servo named in the paper's introduction.
+    """A decentralized PD joint servo (the paper's introduction names PD joint control).
 
     A command p [V] in [-10, 10] is a position reference `theta_ref = p * pi/20` rad (so +-10 V maps
     to +-pi/2 rad); the armature voltage is `kp (theta_ref - theta) - kd dtheta` per joint, and the
     amplifier saturates it at `motors.u_max` (done by `simulate`). Evaluated at every RK4 stage: an
-    analog (or kHz-rate digital) servo loop, much faster than the 10 ms identification sample.
+    analog (or kHz-rate digital) servo loop, much faster than the identification sample.
+
+    With the default `kd = 0` this is a **proportional (P) servo**: the damping of the servoed
+    joint comes from the motors' back-EMF and friction alone, not from a derivative term.
+    `PServo()` builds the same servo under that name; pass `kd > 0` for a true PD servo.
 
     **Arguments:**
 
@@ -61,6 +65,23 @@ class PDServo(eqx.Module):
     def __call__(self, theta, dtheta, command):
         """Armature voltage demanded for `command` at state (`theta`, `dtheta`), shape (2,)."""
         return self.kp * (self.ref_scale * command - theta) - self.kd * dtheta
+
+
+class PServo(PDServo):
+    """The default joint servo under its proper name: proportional only (`PDServo` with kd = 0).
+
+    `PServo(kp)` equals `PDServo(kp, kd=0.0)` and is accepted wherever a `PDServo` is.
+
+    **Arguments:**
+
+    - `kp`: proportional gains [V/rad], scalar or shape (2,).
+    - `ref_scale`: reference per command volt [rad/V].
+    """
+
+    def __init__(self, kp=(8.0, 8.0), ref_scale=np.pi / 20):
+        self.kp = kp
+        self.kd = (0.0, 0.0)
+        self.ref_scale = ref_scale
 
 
 @dataclasses.dataclass(frozen=True)
