@@ -1,28 +1,38 @@
 """Reproduce the paper's identification of the two-link robot (Section 4, Figs. 4-5, Tables 1-2).
 
-    python examples/reproduce_paper.py [--out DIR] [--quick] [--mimo] [--method lm|adam|gd]
-                                       [--gradient rtrl|bptt] [--members K] [--epochs N]
+    python examples/reproduce_paper.py [--out DIR] [--quick] [--seeds N | --seed S]
+                                       [--method lm|adam|gd] [--gradient rtrl|bptt]
+                                       [--members K] [--epochs N] [--no-paper-config] [--docs]
 
-Steps (README, "Reproducing the paper" and "Reading the paper"):
-1. the default robot with the uncertainty M_u of eq. (8): time-varying payload, Coulomb friction
-   and an external disturbance torque, under the decentralized PD joint servo;
-2. a block of 1000 training observations (commands within +-10 V, angles within +-1.57 rad), a
-   stopping record for validation stopping and model selection, and a validation record driven by
-   another input that is never used in training or selection;
-3. DRN 1 (joint 1) and DRN 2 (joint 2), m = 10, trained by dynamic backpropagation: an ensemble of
-   random initialisations trained at once, Levenberg-Marquardt on exact RTRL Jacobians by default,
-   the best member chosen on the stopping record;
-4. figures in the layout of Figs. 4 and 5; 5. the learned parameters in the layout of Tables 1-2;
-6. DIR/metrics.json; 7. the paper's own Table 1-2 networks on the same validation input;
-8. optionally (--mimo) one DRN for both joints.
+What it does (docs/reproducing.md explains every step and docs/reading-the-paper.md every reading):
+1. the default robot with the uncertainty M_u of eq. (8) (time-varying payload, Coulomb friction,
+   external disturbance) under the default joint servo (`PServo`: kd = 0, a P servo);
+2. per seed, records from disjoint time windows (each preceded by its own settling time): a
+   training block of 1000 observations (commands within +-10 V, angles within +-1.57 rad), a
+   stopping record for validation stopping and model selection, and one validation record per
+   input class (APRBS, random steps, multisine, chirp) that training and selection never see;
+3. jaxdrn's configuration (the default, its best) and the paper's (m = 10, the delays of eq. 11,
+   one SISO network per joint, APRBS training block), each an ensemble of random initialisations
+   trained by Levenberg-Marquardt on exact RTRL Jacobians, the best member by the stopping record;
+4. baselines on the same records: a linear ARX model (orders chosen on the stopping record, least
+   squares on the training block), and the reference FIT: the robot's deterministic part
+   (`deterministic_part`: payload at its time average, no disturbance, friction kept) run with the
+   same command, servo, start time and initial state, scored against the full plant;
+5. the paper's Tables 1-2 networks as printed: their free-run behaviour (self-oscillation period,
+   amplitude, input sensitivity) and their FIT on the same validation record;
+6. DIR/metrics.json (with the "robustness" blocks over seeds), DIR/results.md, DIR/tables.md,
+   figures in the layout of Figs. 4-5, and the trained models; `--docs` also writes the results
+   table and figures into docs/.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -33,17 +43,71 @@ import jax
 if "--float32" not in sys.argv:
     jax.config.update("jax_enable_x64", True)
 
+import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxdrn as jd  # noqa: E402
 
 JOINTS = ("joint 1", "joint 2")
+NETS = ("drn1", "drn2")  # DRN k identifies joint k (metrics.json keys; ARX and reference too)
 # The trained networks see commands / 10 V and emit angles in units of 1.57 rad (scaling stored
 # inside the model, so a saved model is self-contained); the paper's tables work in raw units.
 INPUT_SCALING = (0.0, 10.0)
 OUTPUT_SCALING = (0.0, 1.57)
-SIGNALS = ("aprbs", "random_steps", "multisine", "chirp")
+# The validation input classes (metrics.json names) and the signal each one is.
+CLASSES = {"aprbs": "aprbs", "steps": "random_steps", "multisine": "multisine", "chirp": "chirp"}
+# Which record holds each class: "validation" is the APRBS record (the paper's kind of input).
+RECORD_OF = {"aprbs": "validation", "steps": "steps", "multisine": "multisine", "chirp": "chirp"}
+VALIDATION_RECORDS = tuple(RECORD_OF.values())
+DT = 0.05  # the default sample time (not changed here: the plant is the default plant)
+SETTLE = 100  # samples holding the home command before every record (dropped)
+AMPLITUDE, HOLD_MIN, HOLD_MAX = 9.0, 5, 20  # make_dataset's defaults for every signal
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """What is identified and how: network size and delays, structure, training design.
+
+    `structure` is "siso" (DRN k: command k in, angle k out, as the paper) or "miso" (DRN k:
+    both commands in, angle k out). `design` lists (signal class, share) pairs: consecutive
+    segments of the training block and of the stopping record, together n_train observations.
+    """
+
+    hidden: int
+    input_delays: tuple[int, ...]
+    feedback_delays: tuple[int, ...]
+    structure: str
+    design: tuple[tuple[str, float], ...]
+
+    def design_text(self) -> str:
+        return " + ".join(f"{c} {share:.0%}" for c, share in self.design)
+
+    def describe(self) -> str:
+        return (
+            f"m = {self.hidden}, input delays {self.input_delays}, feedback delays "
+            f"{self.feedback_delays}, {self.structure.upper()}, training block "
+            f"{self.design_text()}"
+        )
+
+
+PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
+BEST = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 0.75), ("chirp", 0.25)))
+
+
+def parse_design(text: str) -> tuple[tuple[str, float], ...]:
+    """Parse `aprbs:3+chirp:1` into `(("aprbs", 0.75), ("chirp", 0.25))`; no weight means 1."""
+    parts = []
+    for item in text.split("+"):
+        cls, _, weight = item.partition(":")
+        if cls not in CLASSES:
+            raise ValueError(f"unknown class {cls!r}; choose from {list(CLASSES)}")
+        w = float(weight) if weight else 1.0
+        if not w > 0:
+            raise ValueError(f"the weight of {cls!r} must be positive; got {weight!r}")
+        parts.append((cls, w))
+    total = sum(w for _, w in parts)
+    return tuple((c, w / total) for c, w in parts)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -51,108 +115,478 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="out", help="output directory (default: out/)")
     p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
-    p.add_argument("--mimo", action="store_true", help="also train one MIMO DRN for both joints")
+    p.add_argument("--seed", type=int, default=0, help="the seed of a single run (default 0)")
+    p.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (robustness)")
     p.add_argument("--method", default="lm", choices=("lm", "adam", "gd"))
     p.add_argument("--gradient", default="rtrl", choices=("rtrl", "bptt"))
     p.add_argument("--members", type=int, default=None, help="random initialisations per DRN")
     p.add_argument("--epochs", type=int, default=None, help="maximum training epochs")
-    p.add_argument("--hidden", type=int, default=10, help="hidden neurons m (paper: 10)")
-    p.add_argument("--n-train", type=int, default=1000, help="training observations (paper: 1000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of signals and initialisations")
-    p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
+    p.add_argument("--hidden", type=int, default=None, help="m of the default configuration")
+    p.add_argument("--structure", choices=("siso", "miso"), default=None, help="of the default")
     p.add_argument(
-        "--val-signal",
-        default="aprbs",
-        choices=SIGNALS,
-        help="kind of the validation input (its own seed), never used in training",
+        "--design", default=None, help="training block of the default, e.g. aprbs:3+chirp:1"
     )
+    p.add_argument("--n-train", type=int, default=1000, help="observations per record (paper 1000)")
+    p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
+    p.add_argument("--no-paper-config", action="store_true", help="skip the paper's configuration")
     p.add_argument("--float32", action="store_true", help="train in float32 (default float64)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--docs", default=None, nargs="?", const="docs", help="also write into DOCS/")
     args = p.parse_args(argv)
     if args.members is None:
-        args.members = 4 if args.quick else 16
+        args.members = 2 if args.quick else 16
     if args.epochs is None:
-        args.epochs = 15 if args.quick else 300
+        args.epochs = 4 if args.quick else 300
     if args.quick:
-        args.n_train = min(args.n_train, 300)
+        args.n_train = min(args.n_train, 200)
     if args.learning_rate is None:
         args.learning_rate = 1e-2 if args.method == "adam" else 1e-4
-    for name in ("members", "epochs", "hidden", "n_train"):
+    for name in ("members", "epochs", "n_train") + ("seeds",) * (args.seeds is not None):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.hidden is not None and args.hidden < 1:
+        p.error("--hidden must be >= 1")
+    try:
+        design = parse_design(args.design) if args.design else BEST.design
+    except ValueError as err:
+        p.error(f"--design: {err}")
+    args.config = dataclasses.replace(
+        BEST,
+        hidden=args.hidden or BEST.hidden,
+        structure=args.structure or BEST.structure,
+        design=design,
+    )
+    args.seed_list = list(range(args.seeds)) if args.seeds is not None else [args.seed]
     return args
 
 
-def make_data(args):
-    """Training block + stopping record (one experiment) and the never-used validation record."""
-    robot = jd.default_robot()
-    n = args.n_train
-    main = jd.make_dataset(robot, key=args.seed, n_train=n, n_val=n)
-    unseen = jd.make_dataset(
-        robot, key=args.seed + 1000, n_train=n, n_val=n, val_signal=args.val_signal
+# --------------------------------------------------------------------------------------------
+# Records
+
+
+# Compiled once per (class, length): run op by op, every signal would compile each of its ops.
+_make_signal = jax.jit(
+    jd.make_signal,
+    static_argnums=(0, 2),
+    static_argnames=("dt", "amplitude", "hold_min", "hold_max"),
+)
+# A model called outside jit compiles its scan on every call (its weights are constants there).
+_run = eqx.filter_jit(lambda model, u: model(u))
+
+
+def _signal(cls: str, key, n: int):
+    return _make_signal(
+        CLASSES[cls], key, n, dt=DT, amplitude=AMPLITUDE, hold_min=HOLD_MIN, hold_max=HOLD_MAX
     )
-    records = {
-        "train": (main.u_train, main.y_train),
-        "stopping": (main.u_val, main.y_val),
-        "validation": (unseen.u_val, unseen.y_val),
-    }
-    return robot, records, (main, unseen)
 
 
-def _column(a, cols):
-    return a[:, cols[0]] if len(cols) == 1 else a[:, list(cols)]
+def design_signal(design, key, n: int):
+    """A command block of n samples: the design's segments, in order, of their shares of n."""
+    keys = jax.random.split(key, len(design))
+    cuts = np.round(n * np.cumsum([0.0] + [w for _, w in design])).astype(int)
+    spans = zip(design, keys, cuts[:-1], cuts[1:], strict=True)
+    return jnp.concatenate([_signal(c, k, int(b - a)) for (c, _), k, a, b in spans if b > a])
 
 
-def train(args, data, cols, key):
-    """Train an ensemble for the joints `cols` (one joint: SISO; both: MIMO); best by stopping."""
-    n = len(cols)
-    models = jd.init_ensemble(
-        jax.random.split(key, args.members),
-        args.hidden,
-        n_in=n,
-        n_out=n,
-        input_scaling=INPUT_SCALING,
-        output_scaling=OUTPUT_SCALING,
-        dtype=jnp.float32 if args.float32 else None,
-    )
-    (u, y), (us, ys) = data["train"], data["stopping"]
-    t0 = time.perf_counter()
-    result = jd.fit_ensemble(
-        models,
-        _column(u, cols),
-        _column(y, cols),
-        validation=(_column(us, cols), _column(ys, cols)),
-        method=args.method,
-        gradient=args.gradient,
-        epochs=args.epochs,
-        learning_rate=args.learning_rate,
-        progress=True,
-    )
-    return result, time.perf_counter() - t0
+def record_names(configs) -> list[str]:
+    """Every record one seed needs, in the order of its time windows."""
+    names = []
+    for tag, _ in configs:
+        suffix = "" if tag == "default" else f"_{tag}"
+        names += [f"train{suffix}", f"stopping{suffix}"]
+    return names + list(VALIDATION_RECORDS)
 
 
-def scores(model, data, cols) -> dict:
-    """FIT%, NRMSE, RMSE, ... of the free-run output on each record (per channel for MIMO)."""
+def make_records(robot, servo, configs, seed: int, n: int, coupling: bool = False) -> dict:
+    """Simulate every record of one seed, each in its own time window.
+
+    Window w of seed s starts at t0 = SETTLE dt + (s W + w) (n + SETTLE) dt (W windows per seed):
+    records never overlap in time, within or across seeds, settling included. Each record holds
+    the home command for SETTLE samples, then its command; its initial state is the state after
+    settling. Validation records also get the reference output (the deterministic part, same
+    command, servo, start time and initial state).
+    """
+    names = record_names(configs)
+    det = jd.deterministic_part(robot)
+    home = jnp.broadcast_to(jd.home_command(robot, servo), (SETTLE, 2))
+    key = jax.random.key(seed)
+    designs = {}
+    for tag, cfg in configs:
+        suffix = "" if tag == "default" else f"_{tag}"
+        designs[f"train{suffix}"] = designs[f"stopping{suffix}"] = cfg.design
     out = {}
-    for name, (u, y) in data.items():
-        m = jd.evaluate(model, _column(u, cols), _column(y, cols))
-        entry = {k: [float(v) for v in np.atleast_1d(m[k])] for k in m}
-        out[name] = {k: v[0] for k, v in entry.items()} if len(cols) == 1 else entry
+    for w, name in enumerate(names):
+        k = jax.random.fold_in(key, w)
+        cls = next((c for c, r in RECORD_OF.items() if r == name), None)
+        u = _signal(cls, k, n) if cls else design_signal(designs[name], k, n)
+        t0 = SETTLE * DT + (seed * len(names) + w) * (n + SETTLE) * DT
+        tr = jd.simulate(
+            robot,
+            jnp.concatenate([home, u.astype(home.dtype)]),
+            dt=DT,
+            servo=servo,
+            t0=t0 - SETTLE * DT,
+        )
+        x0 = jnp.concatenate([tr.theta[SETTLE - 1], tr.dtheta[SETTLE - 1]])
+        rec = {"u": np.asarray(u), "y": np.asarray(tr.theta[SETTLE:]), "t0": t0, "n": n}
+        rec["voltage"] = np.asarray(tr.voltage[SETTLE:])
+        if cls:
+            ref = jd.simulate(det, u, dt=DT, servo=servo, x0=x0, t0=t0)
+            rec["reference"] = np.asarray(ref.theta)
+            if coupling:
+                # the reference with the other joint's command held at home: what joint k's
+                # angle owes to the other joint's motion (the coupling a SISO DRN cannot see)
+                alone = []
+                for j in (0, 1):
+                    u_j = u.at[:, 1 - j].set(home[0, 1 - j].astype(u.dtype))
+                    tr_j = jd.simulate(det, u_j, dt=DT, servo=servo, x0=x0, t0=t0)
+                    alone.append(np.asarray(tr_j.theta[:, j]))
+                rec["reference_own_command"] = np.stack(alone, 1)
+        rec["class"] = cls or " + ".join(f"{c} {w:.0%}" for c, w in designs[name])
+        out[name] = rec
     return out
+
+
+def data_report(records, robot) -> dict:
+    """Range checks of the records: peak |theta|, samples beyond 1.57 rad, voltage saturation."""
+    peak = max(float(np.max(np.abs(r["y"]))) for r in records.values())
+    beyond = {k: int(np.sum(np.abs(r["y"]) > 1.57)) for k, r in records.items()}
+    u_max = float(np.max(np.asarray(robot.motors.u_max)))
+    sat = float(
+        np.mean(
+            np.concatenate([np.abs(r["voltage"]).ravel() for r in records.values()])
+            >= 0.999 * u_max
+        )
+    )
+    return {"max_abs_theta": peak, "samples_beyond_1.57": beyond, "saturated_fraction": sat}
+
+
+# --------------------------------------------------------------------------------------------
+# Models
+
+
+def _inputs(cfg: Config, u, j: int):
+    return u[:, j] if cfg.structure == "siso" else u
+
+
+def train_config(args, cfg: Config, recs, tag: str, key):
+    """Train DRN 1 and DRN 2 of one configuration; each the best of an ensemble by stopping."""
+    suffix = "" if tag == "default" else f"_{tag}"
+    tr, st = recs[f"train{suffix}"], recs[f"stopping{suffix}"]
+    nets, info = {}, {}
+    for j, name in enumerate(NETS):
+        models = jd.init_ensemble(
+            jax.random.split(jax.random.fold_in(key, j), args.members),
+            cfg.hidden,
+            n_in=1 if cfg.structure == "siso" else 2,
+            n_out=1,
+            input_delays=cfg.input_delays,
+            feedback_delays=cfg.feedback_delays,
+            input_scaling=INPUT_SCALING,
+            output_scaling=OUTPUT_SCALING,
+            dtype=jnp.float32 if args.float32 else None,
+        )
+        t0 = time.perf_counter()
+        res = jd.fit_ensemble(
+            models,
+            _inputs(cfg, tr["u"], j),
+            tr["y"][:, j],
+            validation=(_inputs(cfg, st["u"], j), st["y"][:, j]),
+            method=args.method,
+            gradient=args.gradient,
+            epochs=args.epochs,
+            learning_rate=args.learning_rate,
+        )
+        nets[name] = res.best_model
+        info[name] = {
+            "train_s": time.perf_counter() - t0,
+            "members": args.members,
+            "best": int(res.best),
+            "best_epoch": int(res.best_epoch[res.best]),
+            "stop_reasons": list(res.stop_reasons),
+            "diverged": int(np.sum(res.diverged)),
+        }
+    return nets, info
+
+
+def predict_config(cfg: Config, nets, u) -> np.ndarray:
+    """Free-run outputs of DRN 1 and DRN 2, stacked as (Q, 2)."""
+    return np.stack([np.asarray(_run(nets[n], _inputs(cfg, u, j))) for j, n in enumerate(NETS)], 1)
+
+
+def fit_arx(recs, tag: str):
+    """The MIMO ARX baseline: orders by free-run FIT on the stopping record, LS on training."""
+    suffix = "" if tag == "default" else f"_{tag}"
+    tr, st = recs[f"train{suffix}"], recs[f"stopping{suffix}"]
+    model, scores = jd.choose_arx(tr["u"], tr["y"], st["u"], st["y"])
+    return model, {
+        "na": model.na,
+        "nb": model.nb,
+        "nk": model.nk,
+        "stopping_fit": max(scores.values()),
+    }
+
+
+def score(y, c) -> dict:
+    """FIT%, NRMSE, RMSE per joint of outputs c against the plant's y."""
+    m = jd.metrics(y, c)
+    return {k: [float(v) for v in np.asarray(m[k])] for k in ("fit", "nrmse", "rmse")}
+
+
+def per_net(scores_by_record: dict) -> dict:
+    """{record: {fit: [j1, j2], ...}} -> {"drn1": {record: {fit: j1, ...}}, "drn2": ...}."""
+    return {
+        n: {r: {k: v[j] for k, v in s.items()} for r, s in scores_by_record.items()}
+        for j, n in enumerate(NETS)
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's tables
+
+
+def _period(c: np.ndarray, max_period: int = 50) -> int | None:
+    tol = 1e-6 * max(1.0, float(np.ptp(c)))
+    return next((k for k in range(1, max_period + 1) if np.max(np.abs(c[k:] - c[:-k])) < tol), None)
+
+
+@eqx.filter_jit
+def _constant_runs(net, levels):
+    return jax.vmap(lambda p: net(jnp.full(2000, p)))(levels)
+
+
+def paper_tables(val) -> dict:
+    """What the printed Tables 1-2 do: free run for constant inputs, and on the validation record.
+
+    For each constant input p in [-10, 10] V (81 levels) the network runs 2000 steps from zero
+    initial conditions; the last 200 samples give the period of the steady state (None when it
+    does not repeat within 50 samples: not periodic), its half peak-to-peak amplitude and mean.
+    On the validation record: FIT against the plant, and the correlation of the output with the
+    input. A period-2 steady state for every constant input is a self-oscillating network; an
+    affine scaling of the input only selects other constant levels inside this range, and one of
+    the output only rescales the oscillation, so no scaling makes it track the plant.
+    """
+    out = {}
+    levels = np.linspace(-10.0, 10.0, 81)
+    for which, j in ((1, 0), (2, 1)):
+        net = jd.paper_drn(which)
+        runs = np.asarray(_constant_runs(net, jnp.asarray(levels)))[:, -200:]
+        periods = [_period(c) for c in runs]
+        amps = [float(np.ptp(c) / 2) for c in runs]
+        means = [float(np.mean(c)) for c in runs]
+        c = np.asarray(_run(net, val["u"][:, j]))
+        finite = bool(np.all(np.isfinite(c)))
+        m = jd.metrics(val["y"][:, j], c) if finite else None
+        slope = float(np.polyfit(levels, means, 1)[0])
+        out[f"drn{which}"] = {
+            "joint": j + 1,
+            "constant_input_periods": sorted({p for p in periods if p is not None}),
+            "non_periodic_levels": int(sum(p is None for p in periods)),
+            "amplitude_range": [min(amps), max(amps)],
+            "mean_range": [min(means), max(means)],
+            "mean_output_slope_per_volt": slope,
+            "validation_corr_with_input": float(np.corrcoef(c, val["u"][:, j])[0, 1]),
+            "validation_fit": float(m["fit"][0]) if finite else None,
+            "validation_output_range": [float(np.min(c)), float(np.max(c))],
+        }
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Summaries
+
+
+def robustness(per_seed: list, key: str) -> dict:
+    """{"drn1": {class: {"fit": [...], "mean", "std", "reference": [...], ...}}, "drn2": ...}."""
+    out = {}
+    for j, n in enumerate(NETS):
+        out[n] = {}
+        for cls, rec in RECORD_OF.items():
+            fit = [s[key][rec]["fit"][j] for s in per_seed]
+            ref = [s["reference"][rec]["fit"][j] for s in per_seed]
+            gap = [a - b for a, b in zip(fit, ref, strict=True)]
+            out[n][cls] = {
+                "fit": fit,
+                "mean": float(np.mean(fit)),
+                "std": float(np.std(fit, ddof=1)) if len(fit) > 1 else 0.0,
+                "reference": ref,
+                "reference_mean": float(np.mean(ref)),
+                "mean_minus_reference": float(np.mean(fit) - np.mean(ref)),
+                "worst_seed_minus_reference": float(min(gap)),
+            }
+    return out
+
+
+def targets(block: dict) -> dict:
+    """The issue's targets: mean within 1.5 points of the mean reference, every seed within 3."""
+    ok_mean = all(e["mean_minus_reference"] >= -1.5 for n in NETS for e in block[n].values())
+    ok_worst = all(e["worst_seed_minus_reference"] >= -3.0 for n in NETS for e in block[n].values())
+    worst = min(
+        ((n, c, e["mean_minus_reference"]) for n in NETS for c, e in block[n].items()),
+        key=lambda t: t[2],
+    )
+    lowest = min(((n, c, e["mean"]) for n in NETS for c, e in block[n].items()), key=lambda t: t[2])
+    return {
+        "mean_within_1.5_of_reference": ok_mean,
+        "every_seed_within_3_of_reference": ok_worst,
+        "largest_gap": {"net": worst[0], "class": worst[1], "mean_minus_reference": worst[2]},
+        "lowest_mean_fit": {"net": lowest[0], "class": lowest[1], "mean": lowest[2]},
+    }
+
+
+def _ms(e: dict) -> str:
+    return f"{e['mean']:.1f} ± {e['std']:.1f}"
+
+
+def results_markdown(results: dict) -> str:
+    """results.md: mean ± std over seeds per input class, beside ARX and the reference FIT."""
+    seeds = results["settings"]["seeds"]
+    blocks = [("jaxdrn (default)", "robustness")]
+    if "robustness_paper" in results:
+        blocks.append(("paper's configuration", "robustness_paper"))
+    blocks += [("ARX (default block)", "robustness_arx")]
+    if "robustness_arx_paper" in results:
+        blocks.append(("ARX (APRBS block)", "robustness_arx_paper"))
+    s = results["settings"]
+    lines = [
+        f"Validation FIT % over seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} seed(s)): "
+        "mean ± std (sample std over seeds), on records that training and selection never saw.",
+        "The reference FIT is the plant's deterministic part on the same record (the practical "
+        "limit of a model driven by the command alone).",
+        "",
+        f"- jaxdrn (default): {s['configs']['default']}",
+    ]
+    if "paper" in s["configs"]:
+        lines.append(f"- paper's configuration: {s['configs']['paper']}")
+    lines += [
+        "- ARX: MIMO, orders chosen on the stopping record, least squares on the training block "
+        f"(default block: ARX{tuple(s['arx']['default'].values())[:3]} (na, nb, nk))",
+        "",
+        "| model | joint | " + " | ".join(CLASSES) + " |",
+        "|---|---|" + "---:|" * len(CLASSES),
+    ]
+    for j, n in enumerate(NETS):
+        for label, key in blocks:
+            cells = [_ms(results[key][n][c]) for c in CLASSES]
+            lines.append(f"| {label} | {JOINTS[j]} | " + " | ".join(cells) + " |")
+        ref = [f"{results['robustness'][n][c]['reference_mean']:.1f}" for c in CLASSES]
+        lines.append(f"| **reference** | {JOINTS[j]} | " + " | ".join(ref) + " |")
+    lines += ["", "Gap to the reference (mean FIT − mean reference; worst seed in brackets):", ""]
+    lines += ["| model | joint | " + " | ".join(CLASSES) + " |", "|---|---|" + "---:|" * 4]
+    for j, n in enumerate(NETS):
+        for label, key in blocks[: 2 if "robustness_paper" in results else 1]:
+            e = results[key][n]
+            cells = [
+                f"{e[c]['mean_minus_reference']:+.1f} ({e[c]['worst_seed_minus_reference']:+.1f})"
+                for c in CLASSES
+            ]
+            lines.append(f"| {label} | {JOINTS[j]} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for label, key in blocks[: 2 if "robustness_paper" in results else 1]:
+        t = results[f"targets_{key}"]
+        lines.append(
+            f"- {label}: mean within 1.5 points of the reference everywhere: "
+            f"**{'yes' if t['mean_within_1.5_of_reference'] else 'no'}**; every seed within 3: "
+            f"**{'yes' if t['every_seed_within_3_of_reference'] else 'no'}**; largest gap "
+            f"{t['largest_gap']['mean_minus_reference']:+.1f} ({t['largest_gap']['net'].upper()}, "
+            f"{t['largest_gap']['class']}); lowest mean FIT {t['lowest_mean_fit']['mean']:.1f} "
+            f"({t['lowest_mean_fit']['net'].upper()}, {t['lowest_mean_fit']['class']})."
+        )
+    lines += ["", "Per seed (validation FIT %, joint 1 / joint 2):", ""]
+    lines += ["| seed | model | " + " | ".join(CLASSES) + " |", "|---|---|" + "---:|" * 4]
+    for i, seed in enumerate(seeds):
+        for label, key in blocks[: 2 if "robustness_paper" in results else 1] + [
+            ("reference", None)
+        ]:
+            cells = []
+            for c in CLASSES:
+                if key is None:
+                    a, b = (results["robustness"][n][c]["reference"][i] for n in NETS)
+                else:
+                    a, b = (results[key][n][c]["fit"][i] for n in NETS)
+                cells.append(f"{a:.1f} / {b:.1f}")
+            lines.append(f"| {seed} | {label} | " + " | ".join(cells) + " |")
+    fs = results["first_seed"]
+    lines += [
+        "",
+        f"Coupling (seed {fs['seed']}): the reference FIT, and the same with the other joint's "
+        "command held at home (what a joint's angle owes to the other joint's motion):",
+        "",
+        "| joint | " + " | ".join(CLASSES) + " |",
+        "|---|" + "---:|" * 4,
+    ]
+    for j, n in enumerate(NETS):
+        cells = [
+            f"{fs['reference'][n][r]['fit']:.1f} → "
+            f"{fs['reference_own_command_only'][n][r]['fit']:.1f}"
+            for r in RECORD_OF.values()
+        ]
+        lines.append(f"| {JOINTS[j]} | " + " | ".join(cells) + " |")
+    pt = results["paper_tables"]
+    lines += [
+        "",
+        "The paper's Tables 1-2 as printed, free run (constant inputs in ±10 V, 81 levels):",
+        "",
+        "| network | steady-state period(s) [samples] | amplitude | mean output | "
+        "slope of mean [per V] | corr(output, input) | validation FIT % |",
+        "|---|---|---|---|---:|---:|---:|",
+    ]
+    for n in NETS:
+        p = pt[n]
+        fit = "n/a" if p["validation_fit"] is None else f"{p['validation_fit']:.0f}"
+        k = p["non_periodic_levels"]
+        extra = f" (+{k} non-periodic levels)" if k else ""
+        lines.append(
+            f"| Table {n[-1]} | {', '.join(map(str, p['constant_input_periods'])) or 'none'}"
+            f"{extra}"
+            f" | {p['amplitude_range'][0]:.2f}–{p['amplitude_range'][1]:.2f} | "
+            f"{p['mean_range'][0]:.2f}–{p['mean_range'][1]:.2f} | "
+            f"{p['mean_output_slope_per_volt']:.4f} | "
+            f"{p['validation_corr_with_input']:.3f} | {fit} |"
+        )
+    t = results["timings"]
+    env = results["environment"]
+    lines += [
+        "",
+        f"Run: {t['total_s']:.0f} s wall on {env['cpu_count']} CPU(s) "
+        f"(load average {env['load_start'][0]:.1f} at the start, {env['load_end'][0]:.1f} at the "
+        f"end), jax {env['jax']}, {results['settings']['precision']}.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def detail_markdown(results: dict) -> str:
+    """Every record of the first seed: FIT%, NRMSE, RMSE per network."""
+    lines = [
+        "| model | joint | record | FIT % | NRMSE | RMSE [rad] |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for label, key in (("jaxdrn", "default"), ("paper config", "paper"), ("ARX", "arx")):
+        if key not in results["first_seed"]:
+            continue
+        for j, n in enumerate(NETS):
+            for rec, e in results["first_seed"][key][n].items():
+                lines.append(
+                    f"| {label} | {JOINTS[j]} | {rec} | {e['fit']:.2f} | {e['nrmse']:.4f} | "
+                    f"{e['rmse']:.4f} |"
+                )
+    return "\n".join(lines) + "\n"
 
 
 def table_markdown(model, title: str) -> str:
     """The learned parameters in the layout of the paper's Tables 1-2 (SISO networks)."""
     w1, w3 = np.asarray(model.w1), np.asarray(model.w3)
     b1, w2, b2 = np.asarray(model.b1), np.asarray(model.w2), float(model.b2)
+    head = [f"ω¹{k + 1}ⱼ" for k in range(w1.shape[1])] + [f"ω³{k + 1}ⱼ" for k in range(w3.shape[1])]
     lines = [
         f"### {title}",
         "",
-        "| j | ω¹₁ⱼ | ω¹₂ⱼ | ω³₁ⱼ | ω³₂ⱼ | b¹ⱼ | ω²ⱼ |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| j | " + " | ".join(head) + " | b¹ⱼ | ω²ⱼ |",
+        "|---:|" + "---:|" * (len(head) + 2),
     ]
     for j in range(w1.shape[0]):
-        vals = [w1[j, 0], w1[j, 1], w3[j, 0], w3[j, 1], b1[j], w2[j]]
+        vals = [*w1[j], *w3[j], b1[j], w2[j]]
         lines.append(f"| {j + 1} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
     lines += [
         "",
@@ -194,55 +628,6 @@ def plot_figure(path, t, u, y, c, title):
     plt.close(fig)
 
 
-def evaluate_paper_tables(data) -> dict:
-    """The paper's Table 1-2 networks, free run on the validation input (V in, rad out)."""
-    paper = {}
-    u, y = data["validation"]
-    for which, col in ((1, 0), (2, 1)):
-        c = np.asarray(jd.paper_drn(which)(u[:, col]))
-        finite = bool(np.all(np.isfinite(c)))
-        m = jd.metrics(y[:, col], c) if finite else None
-        paper[f"drn{which}"] = {
-            "joint": col + 1,
-            "fit": float(m["fit"][0]) if finite else None,
-            "rmse": float(m["rmse"][0]) if finite else None,
-            "nrmse": float(m["nrmse"][0]) if finite else None,
-            "output_range": [float(np.nanmin(c)), float(np.nanmax(c))],
-            "finite": finite,
-        }
-    paper["note"] = (
-        "The paper's robot parameters, sample time and data scaling are not given, so its networks "
-        "are run on this robot's validation input only to show what they do with the same input "
-        "in the same units (V in, rad out); a poor fit here says nothing about the paper's robot."
-    )
-    return paper
-
-
-def results_markdown(results: dict, nets) -> str:
-    """The metrics table (FIT%, NRMSE, RMSE per record) as markdown, as in the README."""
-    lines = [
-        "| network | record | FIT % | NRMSE | RMSE [rad] |",
-        "|---|---|---:|---:|---:|",
-    ]
-    for name, cols in nets:
-        for record in ("train", "stopping", "validation"):
-            fit, nrmse, rmse = (
-                np.atleast_1d(results[name][record][k]) for k in ("fit", "nrmse", "rmse")
-            )
-            for c, j in enumerate(cols):
-                who = name.upper() if len(cols) == 1 else f"MIMO, {JOINTS[j]}"
-                lines.append(
-                    f"| {who} | {record} | {fit[c]:.2f} | {nrmse[c]:.4f} | {rmse[c]:.4f} |"
-                )
-    for k in ("drn1", "drn2"):
-        p = results["paper_tables"][k]
-        fit = "n/a" if p["fit"] is None else f"{p['fit']:.1f}"
-        rmse = "n/a" if p["rmse"] is None else f"{p['rmse']:.3f}"
-        nrmse = "n/a" if p["nrmse"] is None else f"{p['nrmse']:.3f}"
-        lines.append(f"| paper Table {k[-1]} as printed | validation | {fit} | {nrmse} | {rmse} |")
-    return "\n".join(lines) + "\n"
-
-
 def _robot_settings(robot) -> dict:
     """The robot's physical parameters as plain numbers (for metrics.json)."""
     out = {}
@@ -258,94 +643,153 @@ def _robot_settings(robot) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------------------------
+
+
+def run_seed(args, robot, servo, configs, seed: int, log, first: bool) -> tuple[dict, dict]:
+    """Records, training, baselines and scores of one seed; returns (scores, artefacts)."""
+    t0 = time.perf_counter()
+    recs = make_records(robot, servo, configs, seed, args.n_train, coupling=first)
+    data_s = time.perf_counter() - t0
+    scored = {
+        "records": {k: {"t0": r["t0"], "n": r["n"], "class": r["class"]} for k, r in recs.items()}
+    }
+    scored["data_report"] = data_report(recs, robot)
+    scored["timings"] = {"data_s": data_s}
+    scored["reference"] = {r: score(recs[r]["y"], recs[r]["reference"]) for r in VALIDATION_RECORDS}
+    if first:
+        scored["reference_own_command"] = {
+            r: score(recs[r]["y"], recs[r]["reference_own_command"]) for r in VALIDATION_RECORDS
+        }
+    artefacts = {"records": recs, "nets": {}}
+    key = jax.random.key(seed)
+    for i, (tag, cfg) in enumerate(configs):
+        suffix = "" if tag == "default" else f"_{tag}"
+        nets, info = train_config(args, cfg, recs, tag, jax.random.fold_in(key, 100 + i))
+        evaluated = [f"train{suffix}", f"stopping{suffix}", *VALIDATION_RECORDS]
+        scored[tag] = {
+            r: score(recs[r]["y"], predict_config(cfg, nets, recs[r]["u"])) for r in evaluated
+        }
+        scored[f"ensemble_{tag}"] = info
+        scored["timings"][f"{tag}_train_s"] = sum(v["train_s"] for v in info.values())
+        arx, orders = fit_arx(recs, tag)
+        scored[f"arx_{tag}"] = {
+            r: score(recs[r]["y"], np.asarray(arx.simulate(recs[r]["u"]))) for r in evaluated
+        }
+        scored[f"arx_orders_{tag}"] = orders
+        artefacts["nets"][tag] = nets
+        fits = " ".join(
+            f"{c} {scored[tag][r]['fit'][0]:.1f}/{scored[tag][r]['fit'][1]:.1f}"
+            for c, r in RECORD_OF.items()
+        )
+        log(
+            f"      seed {seed}, {tag}: trained in {scored['timings'][f'{tag}_train_s']:.1f} s; "
+            f"validation FIT% {fits}"
+        )
+    ref = scored["reference"]
+    refs = " ".join(
+        f"{c} {ref[r]['fit'][0]:.1f}/{ref[r]['fit'][1]:.1f}" for c, r in RECORD_OF.items()
+    )
+    log(f"      seed {seed}, reference: {refs}")
+    return scored, artefacts
+
+
 def main(argv=None) -> dict:
     """Run the whole reproduction; returns the metrics also written to DIR/metrics.json."""
     args = parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    load_start = os.getloadavg()
     log = lambda msg: print(msg, flush=True)
-    n_steps = 5 + int(args.mimo)
+    robot, servo = jd.default_robot(), jd.PServo()
+    configs = [("default", args.config)] + ([] if args.no_paper_config else [("paper", PAPER)])
+    for tag, cfg in configs:
+        log(f"configuration {tag}: {cfg.describe()}")
 
-    log(f"[1/{n_steps}] robot and data ({args.n_train} training observations)")
-    t0 = time.perf_counter()
-    robot, data, (main_ds, unseen_ds) = make_data(args)
-    timings = {"data_s": time.perf_counter() - t0}
-    for ds in (main_ds, unseen_ds):
-        for msg in ds.report.messages:
-            log(f"      data: {msg}")
-    dt = main_ds.dt
-    log(f"      simulated in {timings['data_s']:.1f} s; dt = {dt} s; "
-        f"peak |θ| {main_ds.report.max_abs_theta:.3f} rad")  # fmt: skip
+    per_seed, first = [], None
+    for i, seed in enumerate(args.seed_list):
+        log(f"[seed {seed}] {i + 1}/{len(args.seed_list)}: records, training, baselines")
+        scored, artefacts = run_seed(args, robot, servo, configs, seed, log, first=i == 0)
+        per_seed.append(scored)
+        if first is None:
+            first = (scored, artefacts)
 
     results = {}
+    scored, artefacts = first
+    # the first seed's scores per network (train / stopping / every validation record)
+    results["drn1"], results["drn2"] = (per_net(scored["default"])[n] for n in NETS)
+    results["first_seed"] = {
+        "seed": args.seed_list[0],
+        "default": per_net(scored["default"]),
+        "arx": per_net(scored["arx_default"]),
+        "reference": per_net(scored["reference"]),
+        "reference_own_command_only": per_net(scored["reference_own_command"]),
+    }
+    if "paper" in scored:
+        results["first_seed"]["paper"] = per_net(scored["paper"])
+    results["robustness"] = robustness(per_seed, "default")
+    results["targets_robustness"] = targets(results["robustness"])
+    results["robustness_arx"] = robustness(per_seed, "arx_default")
+    if "paper" in scored:
+        results["robustness_paper"] = robustness(per_seed, "paper")
+        results["targets_robustness_paper"] = targets(results["robustness_paper"])
+        results["robustness_arx_paper"] = robustness(per_seed, "arx_paper")
+    results["ensembles"] = [{k: s[k] for k in s if k.startswith("ensemble_")} for s in per_seed]
+
+    log("the paper's Tables 1-2 as printed: free run and the validation record")
+    results["paper_tables"] = paper_tables(artefacts["records"]["validation"])
+    for n in NETS:
+        log(f"      Table {n[-1]}: {results['paper_tables'][n]}")
+
     tables = ["# Learned parameters (layout of the paper's Tables 1-2)", ""]
-    key = jax.random.PRNGKey(args.seed)
-    nets = [("drn1", (0,)), ("drn2", (1,))] + ([("mimo", (0, 1))] if args.mimo else [])
-    for i, (name, cols) in enumerate(nets):
-        what = "both joints (MIMO)" if len(cols) == 2 else JOINTS[cols[0]]
-        log(f"[{2 + i}/{n_steps}] {name.upper()}: {what}, {args.members} initialisations, "
-            f"{args.method} ({args.gradient})")  # fmt: skip
-        res, secs = train(args, data, cols, jax.random.fold_in(key, i))
-        best = res.best_model
-        timings[f"{name}_train_s"] = secs
-        sc = scores(best, data, cols)
-        sc["ensemble"] = {
-            "members": args.members,
-            "best": int(res.best),
-            "best_epoch": int(res.best_epoch[res.best]),
-            "stop_reasons": list(res.stop_reasons),
-            "diverged": int(np.sum(res.diverged)),
-        }
-        results[name] = sc
-        jd.save_model(out / f"{name}.eqx", best)
-        log(f"      trained in {secs:.1f} s; FIT% train {sc['train']['fit']}, "
-            f"validation {sc['validation']['fit']}")  # fmt: skip
-        if len(cols) == 1:
-            tables.append(table_markdown(best, f"{name.upper()} ({JOINTS[cols[0]]})"))
-            if not args.no_plots:
-                u, y = data["validation"]
-                j = cols[0]
-                fig = "fig4_drn1.png" if name == "drn1" else "fig5_drn2.png"
-                title = f"{name.upper()}, {JOINTS[j]}: validation input, never used in training"
-                t = np.arange(u.shape[0]) * dt
-                c = np.asarray(best(u[:, j]))
-                plot_figure(out / fig, t, np.asarray(u[:, j]), np.asarray(y[:, j]), c, title)
-
-    log(f"[{n_steps - 1}/{n_steps}] the paper's Table 1-2 networks on the same validation input")
-    results["paper_tables"] = evaluate_paper_tables(data)
-    for k in ("drn1", "drn2"):
-        log(f"      paper {k}: {results['paper_tables'][k]}")
+    for tag, nets in artefacts["nets"].items():
+        for j, n in enumerate(NETS):
+            jd.save_model(out / f"{n}{'' if tag == 'default' else '_' + tag}.eqx", nets[n])
+            tables.append(
+                table_markdown(nets[n], f"{n.upper()} ({JOINTS[j]}), {tag} configuration")
+            )
     (out / "tables.md").write_text("\n".join(tables))
-    log("\n".join(tables))
+    if not args.no_plots:
+        val, cfg = artefacts["records"]["validation"], args.config
+        pred = predict_config(cfg, artefacts["nets"]["default"], val["u"])
+        t = np.arange(val["u"].shape[0]) * DT + val["t0"]
+        for j, (n, fig) in enumerate(zip(NETS, ("fig4_drn1.png", "fig5_drn2.png"), strict=True)):
+            title = (
+                f"{n.upper()}, {JOINTS[j]}: validation input (seed {args.seed_list[0]}), "
+                "never used in training"
+            )
+            plot_figure(out / fig, t, val["u"][:, j], val["y"][:, j], pred[:, j], title)
 
-    timings["total_s"] = time.perf_counter() - t_start
     results["settings"] = {
         "robot": _robot_settings(robot),
-        "dt": dt,
-        "mode": main_ds.mode,
-        "n_train": args.n_train,
-        "signals": {
-            "train": f"aprbs, seed {args.seed} (training block)",
-            "stopping": f"aprbs, seed {args.seed} (validation record of the same experiment)",
-            "validation": f"{args.val_signal}, seed {args.seed + 1000}, never used in training",
+        "servo": {
+            "kind": "P (PServo: kd = 0)",
+            "kp": np.asarray(servo.kp).tolist(),
+            "kd": np.asarray(servo.kd).tolist(),
         },
-        "seed": args.seed,
+        "dt": DT,
+        "settle_samples": SETTLE,
+        "n_train": args.n_train,
+        "seeds": args.seed_list,
+        "records": {k: {"t0": v["t0"], "n": v["n"]} for k, v in scored["records"].items()},
+        "record_classes": {k: v["class"] for k, v in scored["records"].items()},
+        "records_by_seed": [
+            {k: {"t0": v["t0"], "n": v["n"]} for k, v in s["records"].items()} for s in per_seed
+        ],
+        "configs": {tag: cfg.describe() for tag, cfg in configs},
+        "arx": {tag: per_seed[0][f"arx_orders_{tag}"] for tag, _ in configs},
         "members": args.members,
         "epochs": args.epochs,
         "method": args.method,
         "gradient": args.gradient,
         "learning_rate": args.learning_rate if args.method != "lm" else None,
-        "hidden": args.hidden,
         "precision": "float32" if args.float32 else "float64",
         "input_scaling": INPUT_SCALING,
         "output_scaling": OUTPUT_SCALING,
+        "signal_amplitude": AMPLITUDE,
         "quick": args.quick,
-        "data_report": {
-            "max_abs_theta": max(main_ds.report.max_abs_theta, unseen_ds.report.max_abs_theta),
-            "saturated_fraction": main_ds.report.saturated_fraction,
-            "messages": list(main_ds.report.messages + unseen_ds.report.messages),
-        },
+        "data_report": [s["data_report"] for s in per_seed],
     }
     results["environment"] = {
         "jax": jax.__version__,
@@ -353,15 +797,33 @@ def main(argv=None) -> dict:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
+        "load_start": list(load_start),
+        "load_end": list(os.getloadavg()),
     }
-    results["timings"] = timings
+    results["timings"] = {
+        "per_seed": [s["timings"] for s in per_seed],
+        "total_s": time.perf_counter() - t_start,
+    }
+    md = results_markdown(results) + "\nFirst seed, every record:\n\n" + detail_markdown(results)
     (out / "metrics.json").write_text(json.dumps(results, indent=2))
-    (out / "results.md").write_text(results_markdown(results, nets))
-    log(f"[{n_steps}/{n_steps}] wrote {out}/metrics.json, tables.md, figures and models "
-        f"in {timings['total_s']:.1f} s")  # fmt: skip
-    for name, _ in nets:
-        log(f"      {name}: validation FIT% {results[name]['validation']['fit']}")
-    log(results_markdown(results, nets))
+    (out / "results.md").write_text(md)
+    if args.docs:
+        docs = Path(args.docs)
+        docs.mkdir(parents=True, exist_ok=True)
+        (docs / "reproduce-results.md").write_text(
+            "# Reproduction results\n\nWritten by `python examples/reproduce_paper.py "
+            + " ".join(argv if argv is not None else sys.argv[1:])
+            + "` (do not edit by hand).\n\n"
+            + md
+        )
+        for fig in ("fig4_drn1.png", "fig5_drn2.png"):
+            if (out / fig).exists():
+                shutil.copy(out / fig, docs / fig)
+    log(md)
+    log(
+        f"wrote {out}/metrics.json, results.md, tables.md, figures and models in "
+        f"{results['timings']['total_s']:.1f} s"
+    )
     return results
 
 

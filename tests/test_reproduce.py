@@ -1,42 +1,118 @@
-"""The main job (examples/reproduce_paper.py) end to end in its --quick form."""
+"""The main job (examples/reproduce_paper.py) end to end in its --quick form, and its parts."""
 
 import importlib.util
 import json
 import math
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import jaxdrn
+
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "reproduce_paper.py"
+CLASSES = ("aprbs", "steps", "multisine", "chirp")
 
 
 def _load():
     spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the class is built
     spec.loader.exec_module(module)
     return module
 
 
-def test_quick_run_writes_finite_outputs(tmp_path):
-    results = _load().main(["--quick", "--out", str(tmp_path)])
-    outputs = ("fig4_drn1.png", "fig5_drn2.png", "metrics.json", "tables.md", "results.md")
-    for name in outputs + ("drn1.eqx", "drn2.eqx"):
-        assert (tmp_path / name).stat().st_size > 0, name
-    written = json.loads((tmp_path / "metrics.json").read_text())
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    results = _load().main(["--quick", "--seeds", "2", "--out", str(out), "--no-plots"])
+    return out, results
+
+
+def test_quick_run_writes_finite_outputs(quick):
+    out, results = quick
+    for name in ("metrics.json", "tables.md", "results.md", "drn1.eqx", "drn2_paper.eqx"):
+        assert (out / name).stat().st_size > 0, name
+    written = json.loads((out / "metrics.json").read_text())
     assert written.keys() == results.keys()
     for net in ("drn1", "drn2"):
-        for record in ("train", "validation"):
+        for record in ("train", "stopping", "validation", "steps", "multisine", "chirp"):
             entry = written[net][record]
             for k in ("fit", "nrmse", "rmse"):
                 assert math.isfinite(entry[k]), (net, record, k)
             assert entry["fit"] == pytest.approx(100 * (1 - entry["nrmse"]))
-    assert written["settings"]["n_train"] == 300 and written["settings"]["quick"]
+    assert written["settings"]["n_train"] == 200 and written["settings"]["quick"]
     assert written["environment"]["jax"]
-    tables = (tmp_path / "tables.md").read_text()
-    assert tables.count("| 10 |") == 2  # ten hidden neurons in each of the two tables
+    assert (out / "tables.md").read_text().count("| 10 |") == 4  # m = 10, two nets, two configs
+
+
+def test_records_are_disjoint_in_time(quick):
+    _, results = quick
+    s = results["settings"]
+    assert {"train", "stopping", "validation", "steps", "multisine", "chirp"} <= set(s["records"])
+    spans = []
+    for recs in s["records_by_seed"]:
+        for r in recs.values():
+            # each record is preceded by its own settling time, which must not overlap either
+            spans.append((r["t0"] - s["settle_samples"] * s["dt"], r["t0"] + r["n"] * s["dt"]))
+    spans.sort()
+    assert all(a[1] <= b[0] + 1e-9 for a, b in zip(spans, spans[1:], strict=False))
+    assert len(spans) == 2 * len(s["records"])
+
+
+def test_robustness_blocks_have_the_issue_layout(quick):
+    _, results = quick
+    for block in ("robustness", "robustness_paper", "robustness_arx"):
+        for net in ("drn1", "drn2"):
+            assert set(results[block][net]) == set(CLASSES)
+            for cls in CLASSES:
+                e = results[block][net][cls]
+                assert len(e["fit"]) == len(e["reference"]) == 2
+                assert e["mean"] == pytest.approx(np.mean(e["fit"]))
+                assert e["std"] == pytest.approx(np.std(e["fit"], ddof=1))
+    # the reference does not depend on the model: every block carries the same one
+    ref = results["robustness"]["drn1"]["chirp"]["reference"]
+    assert results["robustness_paper"]["drn1"]["chirp"]["reference"] == ref
+    # the reference plant is close to the plant on the APRBS record (payload mean, no disturbance)
+    assert min(results["robustness"]["drn2"]["aprbs"]["reference"]) > 90.0
+    assert "reference" in (Path(quick[0]) / "results.md").read_text()
+
+
+def test_paper_tables_are_self_oscillating(quick):
+    _, results = quick
+    for net in ("drn1", "drn2"):
+        p = results["paper_tables"][net]
+        assert p["constant_input_periods"] and p["constant_input_periods"][0] == 2
+        assert p["amplitude_range"][0] > 1.0  # a sustained oscillation, never a fixed point
+        assert p["validation_fit"] < 0
+
+
+def test_design_signal_shares_and_parse():
+    mod = _load()
+    design = mod.parse_design("aprbs:3+chirp")
+    assert design == (("aprbs", 0.75), ("chirp", 0.25))
+    u = np.asarray(mod.design_signal(design, __import__("jax").random.key(0), 200))
+    assert u.shape == (200, 2) and np.max(np.abs(u)) <= 9.0 + 1e-12
+    with pytest.raises(ValueError, match="unknown class"):
+        mod.parse_design("aprbs+sawtooth")
 
 
 def test_bad_option_is_named(capsys):
+    mod = _load()
     with pytest.raises(SystemExit):
-        _load().parse_args(["--members", "0"])
+        mod.parse_args(["--members", "0"])
     assert "--members" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.parse_args(["--design", "aprbs:-1"])
+    assert "--design" in capsys.readouterr().err
+
+
+def test_pservo_is_the_default_servo_by_its_name():
+    p, pd = jaxdrn.PServo(), jaxdrn.PDServo()
+    assert isinstance(p, jaxdrn.PDServo)
+    np.testing.assert_array_equal(np.asarray(p.kd), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(p.kp), np.asarray(pd.kp))
+    assert float(p.ref_scale) == float(pd.ref_scale)
+    with pytest.raises(ValueError, match="kp"):
+        jaxdrn.PServo(kp=-1.0)
