@@ -79,15 +79,17 @@ class Config:
     feedback_delays: tuple[int, ...]
     structure: str
     design: tuple[tuple[str, float], ...]
+    stopping_design: tuple[tuple[str, float], ...] | None = None  # None: the same as `design`
 
-    def design_text(self) -> str:
-        return " + ".join(f"{c} {share:.0%}" for c, share in self.design)
+    def stopping(self) -> tuple[tuple[str, float], ...]:
+        return self.design if self.stopping_design is None else self.stopping_design
 
     def describe(self) -> str:
+        text = lambda d: " + ".join(f"{c} {share:.0%}" for c, share in d)
         return (
             f"m = {self.hidden}, input delays {self.input_delays}, feedback delays "
             f"{self.feedback_delays}, {self.structure.upper()}, training block "
-            f"{self.design_text()}"
+            f"{text(self.design)}, stopping record {text(self.stopping())}"
         )
 
 
@@ -126,6 +128,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--design", default=None, help="training block of the default, e.g. aprbs:3+chirp:1"
     )
+    p.add_argument("--stopping-design", default=None, help="stopping record of the default")
     p.add_argument("--n-train", type=int, default=1000, help="observations per record (paper 1000)")
     p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
     p.add_argument("--no-paper-config", action="store_true", help="skip the paper's configuration")
@@ -150,11 +153,16 @@ def parse_args(argv=None) -> argparse.Namespace:
         design = parse_design(args.design) if args.design else BEST.design
     except ValueError as err:
         p.error(f"--design: {err}")
+    try:
+        stop = parse_design(args.stopping_design) if args.stopping_design else BEST.stopping_design
+    except ValueError as err:
+        p.error(f"--stopping-design: {err}")
     args.config = dataclasses.replace(
         BEST,
         hidden=args.hidden or BEST.hidden,
         structure=args.structure or BEST.structure,
         design=design,
+        stopping_design=stop,
     )
     args.seed_list = list(range(args.seeds)) if args.seeds is not None else [args.seed]
     return args
@@ -213,7 +221,7 @@ def make_records(robot, servo, configs, seed: int, n: int, coupling: bool = Fals
     designs = {}
     for tag, cfg in configs:
         suffix = "" if tag == "default" else f"_{tag}"
-        designs[f"train{suffix}"] = designs[f"stopping{suffix}"] = cfg.design
+        designs[f"train{suffix}"], designs[f"stopping{suffix}"] = cfg.design, cfg.stopping()
     out = {}
     for w, name in enumerate(names):
         k = jax.random.fold_in(key, w)
@@ -315,16 +323,24 @@ def predict_config(cfg: Config, nets, u) -> np.ndarray:
 
 
 def fit_arx(recs, tag: str):
-    """The MIMO ARX baseline: orders by free-run FIT on the stopping record, LS on training."""
+    """The ARX baseline per joint (as DRN k): orders by free-run FIT on the stopping record.
+
+    Least squares on the training block, with a constant term: the servo's gravity sag gives
+    joint 1 an offset that a model without one cannot follow (its FIT drops far below 50 %).
+    """
     suffix = "" if tag == "default" else f"_{tag}"
     tr, st = recs[f"train{suffix}"], recs[f"stopping{suffix}"]
-    model, scores = jd.choose_arx(tr["u"], tr["y"], st["u"], st["y"])
-    return model, {
-        "na": model.na,
-        "nb": model.nb,
-        "nk": model.nk,
-        "stopping_fit": max(scores.values()),
-    }
+    models, orders = [], {}
+    for j, n in enumerate(NETS):
+        model, scores = jd.choose_arx(
+            tr["u"][:, j], tr["y"][:, j], st["u"][:, j], st["y"][:, j], intercept=True
+        )
+        models.append(model)
+        orders[n] = {"na": model.na, "nb": model.nb, "nk": model.nk}
+    simulate = lambda u: np.stack(
+        [np.asarray(m.simulate(u[:, j])) for j, m in enumerate(models)], 1
+    )
+    return simulate, orders
 
 
 def score(y, c) -> dict:
@@ -459,8 +475,13 @@ def results_markdown(results: dict) -> str:
     if "paper" in s["configs"]:
         lines.append(f"- paper's configuration: {s['configs']['paper']}")
     lines += [
-        "- ARX: MIMO, orders chosen on the stopping record, least squares on the training block "
-        f"(default block: ARX{tuple(s['arx']['default'].values())[:3]} (na, nb, nk))",
+        "- ARX: one per joint (command k in, angle k out) with a constant term, orders (na, nb, "
+        "nk) chosen on the stopping record, least squares on the training block (first seed, "
+        "default block: "
+        + ", ".join(
+            f"{JOINTS[j]} {tuple(s['arx']['default'][n].values())}" for j, n in enumerate(NETS)
+        )
+        + ")",
         "",
         "| model | joint | " + " | ".join(CLASSES) + " |",
         "|---|---|" + "---:|" * len(CLASSES),
@@ -673,9 +694,7 @@ def run_seed(args, robot, servo, configs, seed: int, log, first: bool) -> tuple[
         scored[f"ensemble_{tag}"] = info
         scored["timings"][f"{tag}_train_s"] = sum(v["train_s"] for v in info.values())
         arx, orders = fit_arx(recs, tag)
-        scored[f"arx_{tag}"] = {
-            r: score(recs[r]["y"], np.asarray(arx.simulate(recs[r]["u"]))) for r in evaluated
-        }
+        scored[f"arx_{tag}"] = {r: score(recs[r]["y"], arx(recs[r]["u"])) for r in evaluated}
         scored[f"arx_orders_{tag}"] = orders
         artefacts["nets"][tag] = nets
         fits = " ".join(
