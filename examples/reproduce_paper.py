@@ -94,7 +94,7 @@ class Config:
 
 
 PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
-BEST = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 0.75), ("chirp", 0.25)))
+BEST = Config(6, (0, 1), (1, 2), "siso", (("aprbs", 0.75), ("chirp", 0.25)))
 
 
 def parse_design(text: str) -> tuple[tuple[str, float], ...]:

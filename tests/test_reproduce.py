@@ -44,7 +44,9 @@ def test_quick_run_writes_finite_outputs(quick):
             assert entry["fit"] == pytest.approx(100 * (1 - entry["nrmse"]))
     assert written["settings"]["n_train"] == 200 and written["settings"]["quick"]
     assert written["environment"]["jax"]
-    assert (out / "tables.md").read_text().count("| 10 |") == 4  # m = 10, two nets, two configs
+    tables = (out / "tables.md").read_text()
+    assert tables.count("| 10 |") == 2  # the paper's m = 10, one table per joint
+    assert tables.count("| 6 |") == 4  # the default's m = 6 (its last rows), and rows 6 of m = 10
 
 
 def test_records_are_disjoint_in_time(quick):
