@@ -1,18 +1,34 @@
-"""Run every benchmark script and regenerate ``benchmarks/RESULTS.md`` (tables, headline ratios
-against
-the targets of the benchmark issue, plots, machine and software record).
+"""Run the benchmark scripts, write ``benchmarks/RESULTS.md`` and the generated blocks of the docs.
 
-Scripts run one after another, each in its own process (``python <script> [--quick]``), with their
-output logged to ``results/logs/``. The list is ``SCRIPTS`` plus any name in ``OPTIONAL`` whose
-file is
-present (``plant.py``, ``scaling.py``); more can be added with ``--extra name.py``. A script writes
-``results/<name>.json``; if its module defines ``markdown(result: dict) -> str``, that text is its
-section of RESULTS.md, otherwise the section lists the JSON's ``summary`` (or top-level numbers).
+Every ``benchmarks/<name>.py`` whose name does not start with ``_`` is a benchmark script (so a new
+script joins by existing; helpers are ``_common.py``, ``_reference.py``). Each runs in its own
+process (``python <name>.py [--quick]``, log in ``results/logs/``) and writes
+``results/<name>.json`` through ``_common.write_json``. A script may also define, at module level:
 
-Run: ``python benchmarks/run_all.py [--quick] [--only peers training] [--skip plant]
-[--report-only]``.
-``--quick`` is a smoke run: tiny sizes, results under ``results/quick/`` and
-``results/quick/RESULTS.md``.
+- ``markdown(result: dict) -> str``: its section of RESULTS.md (otherwise the JSON's ``summary``
+  is tabulated);
+- ``headline(result: dict) -> list[dict]``: rows of the headline table, each
+  ``{"target", "measured", "verdict" (True / False / None), "detail" (optional)}``;
+- ``blocks(result: dict) -> dict[str, str]``: named Markdown blocks for the docs (see below);
+- ``TITLE``: its section title.
+
+A script that cannot run here (a GPU benchmark on a CPU machine, a missing optional peer) exits 0
+after writing ``{"skipped": "<reason>"}``; it is then listed under "Not run here" instead of
+getting a section. A script without a result file is listed there too. Missing scripts are
+simply absent.
+
+**Generated blocks.** README.md and docs/*.md show benchmark numbers only between markers
+
+    <!-- BEGIN generated: NAME (python benchmarks/run_all.py --report-only) -->
+    ...
+    <!-- END generated: NAME -->
+
+and every full or ``--report-only`` run rewrites those blocks from results/*.json
+(``tests/test_docs.py`` checks that they are current, so a hand edit or a stale block fails).
+
+Run: ``python benchmarks/run_all.py [--quick] [--only NAME ...] [--skip NAME ...]
+[--report-only]``. ``--quick`` is a smoke run: tiny sizes, results and RESULTS.md under
+``results/quick/``; it never touches the docs.
 """
 
 from __future__ import annotations
@@ -21,6 +37,7 @@ import argparse
 import importlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,29 +46,40 @@ from pathlib import Path
 
 import _common as C
 
-SCRIPTS = ["peers.py", "rtrl_vs_bptt.py", "training.py"]
-OPTIONAL = ["plant.py", "scaling.py"]
+# Report order; scripts not listed here follow in alphabetical order.
+ORDER = ["peers", "rtrl_vs_bptt", "training", "plant", "scaling", "online", "physics", "limits"]
+ORDER += ["gpu"]
 TIMEOUT_S = {"quick": 300, "full": 1800}
+ROOT = C.HERE.parent
+# Files whose generated blocks run_all rewrites (and tests/test_docs.py checks).
+DOC_FILES = ["README.md", "docs/*.md"]
 
 
-def scripts(extra=(), only=(), skip=()) -> list[str]:
-    names = SCRIPTS + [s for s in OPTIONAL if (C.HERE / s).exists()] + list(extra)
-    stem = lambda s: Path(s).stem
+def discover() -> list[str]:
+    """The benchmark scripts present in benchmarks/, in report order (names without .py)."""
+    found = {p.stem for p in C.HERE.glob("*.py") if not p.name.startswith("_")} - {"run_all"}
+    rank = {n: i for i, n in enumerate(ORDER)}
+    return sorted(found, key=lambda n: (rank.get(n, len(ORDER)), n))
+
+
+def select(names, only=(), skip=()) -> list[str]:
+    stems = [Path(n).stem for n in names]
     if only:
-        names = [s for s in names if stem(s) in only]
-    return [s for s in names if stem(s) not in skip]
+        stems = [n for n in stems if n in {Path(o).stem for o in only}]
+    return [n for n in stems if n not in {Path(s).stem for s in skip}]
 
 
-def run_script(script: str, quick: bool) -> dict:
+def run_script(name: str, quick: bool) -> dict:
     """Run one script in its own process; return its name, exit code and wall seconds."""
     logs = C.out_dir(quick) / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    path = C.HERE / script
-    src = path.read_text()
-    cmd = [sys.executable, str(path)] + (["--quick"] if quick and "--quick" in src else [])
+    path = C.HERE / f"{name}.py"
+    cmd = [sys.executable, str(path)] + (
+        ["--quick"] if quick and "--quick" in path.read_text() else []
+    )
     t0 = time.perf_counter()
     print(f"== {' '.join(cmd[1:])}", flush=True)
-    with open(logs / f"{path.stem}.log", "w") as log:
+    with open(logs / f"{name}.log", "w") as log:
         # Own process group, so that a timeout also ends the script's own child processes.
         proc = subprocess.Popen(
             cmd, cwd=str(C.HERE), stdout=log, stderr=subprocess.STDOUT, start_new_session=True
@@ -64,16 +92,39 @@ def run_script(script: str, quick: bool) -> dict:
             rc = "timeout"
     wall = time.perf_counter() - t0
     print(f"   exit {rc} after {wall:.0f} s", flush=True)
-    return {"script": script, "rc": rc, "wall_s": wall, "quick_flag": "--quick" in cmd}
+    return {"script": f"{name}.py", "rc": rc, "wall_s": wall, "quick_flag": "--quick" in cmd}
 
 
 def load(name: str, quick: bool) -> dict | None:
     """A script's result JSON: results/quick/ for quick runs (then results/ as a fallback)."""
-    for d in ([C.out_dir(True)] if quick else []) + [C.RESULTS]:
+    for d in ([C.RESULTS / "quick"] if quick else []) + [C.RESULTS]:
         p = d / f"{name}.json"
         if p.exists():
             return json.loads(p.read_text())
     return None
+
+
+def load_all(names, quick: bool = False) -> dict[str, dict]:
+    """name -> result for every script in `names` that has a result file."""
+    return {n: r for n in names if (r := load(n, quick)) is not None}
+
+
+def hook(name: str, attr: str):
+    """A script's optional module-level `attr` (markdown, headline, blocks, TITLE), or None.
+
+    The source is checked first so that scripts without the hook are never imported (importing
+    one pulls in jax, jaxdrn and possibly optional peers).
+    """
+    path = C.HERE / f"{name}.py"
+    if not path.exists() or not re.search(rf"^(def |){attr}\b", path.read_text(), re.M):
+        return None
+    try:
+        if str(C.HERE) not in sys.path:
+            sys.path.insert(0, str(C.HERE))
+        return getattr(importlib.import_module(name), attr, None)
+    except Exception as err:  # noqa: BLE001 - a broken hook must not stop the report
+        print(f"   {name}.{attr} unavailable: {err!r}")
+        return None
 
 
 # ---------------------------------------------------------------- formatting
@@ -84,152 +135,158 @@ def x(v, digits=1) -> str:
 
 
 def verdict(ok) -> str:
+    if isinstance(ok, str):
+        return ok
     return "n/a" if ok is None else ("**met**" if ok else "**not met**")
-
-
-def headline(res: dict) -> list[tuple[str, str, str, str]]:
-    """(target, measured, verdict, where) rows for the issue's targets."""
-    rows = []
-    pe, rb, tr = res.get("peers"), res.get("rtrl_vs_bptt"), res.get("training")
-    if pe:
-        r = pe["ratios"]
-        v = r.get("lm_per_iteration_pyrenn_over_jaxdrn")
-        rows.append(
-            (
-                "One LM iteration ≥ 50× faster than pyrenn (float64)",
-                f"{x(v)} ({C.fmt_s(pe['pyrenn']['per_iteration_s'])} vs "
-                f"{C.fmt_s(pe['jaxdrn_lm']['per_iteration_s'])})",
-                verdict(v and v >= 50),
-                "peers",
-            )
-        )
-        v = r.get("lm_end_to_end_pyrenn_over_jaxdrn_fresh_process")
-        fresh = pe["jaxdrn_lm"].get("fresh_process", {}).get("first_call_s")
-        rows.append(
-            (
-                f"End to end, {pe['iterations']} LM iterations incl. compilation ≥ 5× "
-                "(jaxdrn: first `fit` call in a fresh process)",
-                f"{x(v)} ({C.fmt_s(pe['pyrenn']['train_s'])} vs {C.fmt_s(fresh)}; "
-                f"{x(r.get('lm_end_to_end_pyrenn_over_jaxdrn_first_call'))} for the first call "
-                "in the warmed benchmark process)",
-                verdict(v and v >= 5),
-                "peers",
-            )
-        )
-        v = r.get("torch_eager_over_jaxdrn_rtrl_grad")
-        rows.append(
-            (
-                "PyTorch eager BPTT ≥ 50× slower per gradient than jaxdrn (one network)",
-                x(v, 0) + " (vs jaxdrn RTRL)",
-                verdict(v and v >= 50),
-                "peers",
-            )
-        )
-    if rb:
-        s = rb["summary"]
-        v = s.get("rtrl_over_bptt_K1")
-        rows.append(
-            (
-                "RTRL gradient ≤ 1.5× BPTT's time, one network",
-                x(v, 2),
-                verdict(None if v is None else v <= 1.5),
-                "rtrl_vs_bptt",
-            )
-        )
-        v = s.get("rtrl_over_bptt_K256")
-        rows.append(
-            (
-                "RTRL gradient ≤ 1.0× BPTT's time, 256 vmapped networks",
-                x(v, 2),
-                verdict(None if v is None else v <= 1.0),
-                "rtrl_vs_bptt",
-            )
-        )
-        g, gb = s.get("rtrl_temp_growth_Q1e3_to_1e5"), s.get("bptt_temp_growth_Q1e3_to_1e5")
-        gs = s.get("rtrl_scan_temp_growth_Q1e3_to_1e5")
-        rows.append(
-            (
-                "RTRL temp memory flat in Q (≤ 2× from Q = 1e3 to 1e5) while BPTT's grows",
-                f"`loss_and_grad(method='rtrl')` {x(g)} "
-                f"({C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e3'))} → "
-                f"{C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e5'))}); BPTT {x(gb, 0)} "
-                f"({C.fmt_bytes(s.get('bptt_temp_bytes_Q1e3'))} → "
-                f"{C.fmt_bytes(s.get('bptt_temp_bytes_Q1e5'))})",
-                verdict(None if g is None else (g <= 2 and (gb or 0) > 2)),
-                "rtrl_vs_bptt",
-            )
-        )
-        rows.append(
-            (
-                "(diagnosis) jaxdrn's RTRL scan alone, on data prepared outside",
-                f"{x(gs)} ({C.fmt_bytes(s.get('rtrl_scan_temp_bytes_Q1e3'))} → "
-                f"{C.fmt_bytes(s.get('rtrl_scan_temp_bytes_Q1e5'))})",
-                verdict(None if gs is None else gs <= 2),
-                "rtrl_vs_bptt",
-            )
-        )
-        v = s.get("rtrl_throughput_K4096")
-        vb = s.get("rtrl_blocked_throughput_K4096")
-        ve = s.get("rtrl_ensemble_throughput_K4096")
-        vv = s.get("rtrl_ensemble_vmap_throughput_K4096")
-        v32 = s.get("rtrl_ensemble_f32_throughput_K4096")
-        v2 = s.get("rtrl_ensemble_2dev_throughput_K4096")
-        v232 = s.get("rtrl_ensemble_f32_2dev_throughput_K4096")
-        vr = s.get("rtrl_ens_ref_throughput_K4096")
-        m = lambda t: "—" if t is None else f"{t / 1e6:.2f} M/s"
-        best64 = max([t for t in (v, vb, ve, v2) if t is not None], default=None)
-        best32 = max([t for t in (v32, v232) if t is not None], default=None)
-        verdict_text = verdict(best64 and best64 >= 20e6)
-        if not (best64 and best64 >= 20e6) and best32 and best32 >= 20e6:
-            verdict_text += " in float64; **met** in float32"
-        elif v2 and v2 >= 20e6 and not (ve and ve >= 20e6):
-            verdict_text += " on the 2 cores (two host devices); not on one device in float64"
-        rows.append(
-            (
-                "Ensemble RTRL gradient throughput ≥ 20 M network-steps/s at K = 4096",
-                f"`ensemble_loss_and_grad` (lane layout) float64 {m(ve)} on one device, "
-                f"{m(v2)} on two host devices; float32 {m(v32)} / {m(v232)}. Before: blocked "
-                f"vmap (`lanes=False`) {m(vv)}; plain vmap {m(v)}; vmap in blocks of 128 "
-                f"{m(vb)} (yardstick `rtrl_ens_ref`: {m(vr)})",
-                verdict_text,
-                "rtrl_vs_bptt",
-            )
-        )
-    if tr:
-        v = tr["fit_first_call"]["lm"]["compile_s"]
-        text, worst = f"{C.fmt_s(v)} in the benchmark process", v
-        if pe and "first_call_s" in pe["jaxdrn_lm"].get("fresh_process", {}):
-            cold = (
-                pe["jaxdrn_lm"]["fresh_process"]["first_call_s"]
-                - pe["jaxdrn_lm"]["run"]["median_s"]
-            )
-            text += f"; {C.fmt_s(cold)} in a fresh process (first call minus a compiled call)"
-            worst = max(worst, cold)
-        rows.append(
-            (
-                "First-call compile of `fit` ≤ 5 s (LM, m = 10, Q = 1000)",
-                text,
-                verdict(worst <= 5),
-                "training, peers",
-            )
-        )
-        s = tr["summary"].get("LM (RTRL Jacobians)", {})
-        rows.append(
-            (
-                "(issue: time to validation FIT 95%, LM)",
-                C.fmt_s(s.get("median_time_to_val_fit_95")) + f" (best validation FIT "
-                f"{s.get('best_val_fit_max', float('nan')):.1f}%)",
-                "reported",
-                "training",
-            )
-        )
-    return rows
 
 
 def table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(out)
+
+
+def row(target, measured, ok, script, detail=None) -> dict:
+    return {
+        "target": target,
+        "measured": measured,
+        "verdict": ok,
+        "script": script,
+        "detail": detail,
+    }
+
+
+def headline(res: dict) -> list[dict]:
+    """The headline rows: the performance targets of jaxdrn's benchmark issue, then any script's
+    own `headline(result)` rows. `measured` is short (README, docs); `detail` adds context
+    (RESULTS.md only)."""
+    rows = []
+    pe, rb, tr = res.get("peers"), res.get("rtrl_vs_bptt"), res.get("training")
+    if pe:
+        r, jl = pe["ratios"], pe["jaxdrn_lm"]
+        v = r.get("lm_per_iteration_pyrenn_over_jaxdrn")
+        rows.append(
+            row(
+                "one LM iteration vs pyrenn's `train_LM` (same network and data): ≥ 50× faster",
+                f"{x(v)} ({C.fmt_s(jl['per_iteration_s'])} vs "
+                f"{C.fmt_s(pe['pyrenn']['per_iteration_s'])})",
+                v and v >= 50,
+                "peers",
+            )
+        )
+        v = r.get("lm_end_to_end_pyrenn_over_jaxdrn_fresh_process")
+        fresh = jl.get("fresh_process", {}).get("first_call_s")
+        rows.append(
+            row(
+                f"{pe['iterations']} LM iterations end to end, with compilation, in a fresh "
+                "process: ≥ 5× faster than pyrenn",
+                f"{x(v)} ({C.fmt_s(fresh)} vs {C.fmt_s(pe['pyrenn']['train_s'])})",
+                v and v >= 5,
+                "peers",
+                f"{x(r.get('lm_end_to_end_pyrenn_over_jaxdrn_first_call'))} for the first call "
+                "in the warmed benchmark process",
+            )
+        )
+        v = r.get("torch_eager_over_jaxdrn_rtrl_grad")
+        rows.append(
+            row(
+                "one gradient vs PyTorch eager BPTT (one network): ≥ 50× faster",
+                x(v, 0),
+                v and v >= 50,
+                "peers",
+                "jaxdrn's RTRL `loss_and_grad`, compiled",
+            )
+        )
+    if rb:
+        s = rb["summary"]
+        v1, v256 = s.get("rtrl_over_bptt_K1"), s.get("rtrl_over_bptt_K256")
+        if v1 is not None and v256 is not None:
+            rows.append(
+                row(
+                    "RTRL / BPTT gradient time: one network ≤ 1.5×; 256 vmapped ≤ 1.0×",
+                    f"{x(v1, 2)}; {x(v256, 2)}",
+                    v1 <= 1.5 and v256 <= 1.0,
+                    "rtrl_vs_bptt",
+                )
+            )
+        g, gb = s.get("rtrl_temp_growth_Q1e3_to_1e5"), s.get("bptt_temp_growth_Q1e3_to_1e5")
+        if g is not None:
+            rows.append(
+                row(
+                    "RTRL temporary memory from Q = 1e3 to 1e5: ≤ 2× (while BPTT's grows)",
+                    f"`loss_and_grad`: {x(g)} ({C.fmt_bytes(s.get('rtrl_temp_bytes_Q1e5'))}); "
+                    f"BPTT {x(gb, 0)}",
+                    g <= 2 and (gb or 0) > 2,
+                    "rtrl_vs_bptt",
+                    f"BPTT {C.fmt_bytes(s.get('bptt_temp_bytes_Q1e3'))} → "
+                    f"{C.fmt_bytes(s.get('bptt_temp_bytes_Q1e5'))}; jaxdrn's RTRL scan alone, on "
+                    f"data prepared outside: {x(s.get('rtrl_scan_temp_growth_Q1e3_to_1e5'))}",
+                )
+            )
+        m = lambda t: "—" if t is None else f"{t / 1e6:.1f} M/s"
+        ve, v2 = (
+            s.get("rtrl_ensemble_throughput_K4096"),
+            s.get("rtrl_ensemble_2dev_throughput_K4096"),
+        )
+        v32 = s.get("rtrl_ensemble_f32_throughput_K4096")
+        v232 = s.get("rtrl_ensemble_f32_2dev_throughput_K4096")
+        if ve is not None:
+            best = max(t for t in (ve, v2) if t is not None)
+            one_core = "" if ve >= 20e6 else " (one device in float64: not met)"
+            rows.append(
+                row(
+                    "RTRL gradients of K = 4096 networks (`ensemble_loss_and_grad`): "
+                    "≥ 20 M network-steps/s on the machine",
+                    f"float64 {m(ve)} on one device, {m(v2)} on two host devices; float32 "
+                    f"{m(v32)} / {m(v232)}",
+                    ("**met**" + one_core) if best >= 20e6 else False,
+                    "rtrl_vs_bptt",
+                    f"before the lane layout: blocked vmap (`lanes=False`) "
+                    f"{m(s.get('rtrl_ensemble_vmap_throughput_K4096'))}, plain vmap "
+                    f"{m(s.get('rtrl_throughput_K4096'))}; benchmark-local yardstick "
+                    f"`rtrl_ens_ref` {m(s.get('rtrl_ens_ref_throughput_K4096'))}",
+                )
+            )
+    if tr:
+        v = tr["fit_first_call"]["lm"]["compile_s"]
+        text, worst, detail = f"{C.fmt_s(v)}", v, "in the benchmark process"
+        if pe and "first_call_s" in pe["jaxdrn_lm"].get("fresh_process", {}):
+            cold = (
+                pe["jaxdrn_lm"]["fresh_process"]["first_call_s"]
+                - pe["jaxdrn_lm"]["run"]["median_s"]
+            )
+            text = f"{C.fmt_s(cold)} in a fresh process; {C.fmt_s(v)} in the benchmark process"
+            detail = "first call minus a compiled call"
+            worst = max(worst, cold)
+        rows.append(
+            row(
+                f"first call of `fit` (LM, m = {tr['m']}, Q = {tr['Q']}): ≤ 5 s",
+                text,
+                worst <= 5,
+                "training, peers",
+                detail,
+            )
+        )
+    for name, r in res.items():
+        fn = hook(name, "headline")
+        if fn is not None and not r.get("skipped"):
+            for item in fn(r):
+                rows.append({"script": name, "detail": None, **item})
+    return rows
+
+
+def headline_table(rows: list[dict], detail: bool) -> str:
+    if detail:
+        body = [
+            [r["target"], r["measured"] + (f" — {r['detail']}" if r.get("detail") else ""),
+             verdict(r["verdict"]), r["script"]]
+            for r in rows
+        ]  # fmt: skip
+        return table(["target", "measured", "verdict", "script"], body)
+    return table(
+        ["target", "measured", "verdict"],
+        [[r["target"], r["measured"], verdict(r["verdict"])] for r in rows],
+    )
 
 
 def section_peers(r: dict) -> str:
@@ -373,89 +430,6 @@ def section_peers(r: dict) -> str:
     return "\n".join(lines)
 
 
-def section_rtrl(r: dict) -> str:
-    lines = [
-        f"Around m = {r['base']['m']}, Q = {r['base']['Q']}, K = {r['base']['K']}, one axis at "
-        "a time. Time = median per call; temp = XLA compiled memory analysis "
-        "(`temp_size_in_bytes`); `rtrl_ref` and `rtrl_ens_ref` are benchmark-local yardsticks "
-        "(not jaxdrn).",
-        "",
-    ]
-    if "agreement" in r:
-        a = r["agreement"]
-        lines += [
-            "All variants compute the same thing (Q = 300, m = 10, float64): max |gradient − "
-            "BPTT's| "
-            + ", ".join(
-                f"{k[5:-8]} {v:.1e}"
-                for k, v in a.items()
-                if k.startswith("grad_") and k != "grad_scale"
-            )
-            + f" (gradient scale {a['grad_scale']:.2g}); max |Jacobian − jacfwd's| rtrl "
-            f"{a['jac_rtrl_vs_jacfwd']:.1e}, jacrev {a['jac_jacrev_vs_jacfwd']:.1e}.",
-            "",
-        ]
-    for kind, title in (("grad", "Per gradient"), ("jac", "Per Jacobian (Q × P)")):
-        rows = []
-        for c in r["cases"]:
-            if c["kind"] != kind:
-                continue
-            if "skipped" in c or "error" in c:
-                rows.append(
-                    [
-                        c["variant"],
-                        c["Q"],
-                        c["m"],
-                        c["K"],
-                        "skipped: " + c.get("skipped", c.get("error", ""))[:90],
-                        "",
-                        "",
-                        "",
-                    ]
-                )
-                continue
-            rows.append(
-                [
-                    c["variant"],
-                    c["Q"],
-                    c["m"],
-                    c["K"],
-                    C.fmt_s(c["median_s"]),
-                    C.fmt_bytes(c.get("temp_bytes")),
-                    C.fmt_s(c.get("compile_s")),
-                    f"{c['network_steps_per_s'] / 1e6:.2f}",
-                ]
-            )
-        lines += [
-            f"**{title}**",
-            "",
-            table(["variant", "Q", "m", "K", "time", "temp", "compile", "M net-steps/s"], rows),
-            "",
-        ]
-    if r.get("rss"):
-        rows = [
-            [
-                c["variant"],
-                c["Q"],
-                c["K"],
-                C.fmt_bytes(c.get("peak_rss")),
-                C.fmt_bytes(c.get("peak_rss_increase")),
-                C.fmt_bytes(c.get("temp_bytes")),
-            ]
-            for c in r["rss"]
-            if "error" not in c and "skipped" not in c
-        ]
-        lines += [
-            "**Peak RSS** (fresh process per case; increase = peak − RSS after imports, "
-            "includes compilation):",
-            "",
-            table(["gradient", "Q", "K", "peak RSS", "increase", "XLA temp"], rows),
-            "",
-        ]
-    lines += ["![rtrl_vs_bptt](rtrl_vs_bptt.png)" if not r["quick"] else "", ""]
-    return "\n".join(lines)
-
-
 def section_training(r: dict) -> str:
     rows = []
     for label, s in r["summary"].items():
@@ -526,6 +500,159 @@ def section_training(r: dict) -> str:
     )
 
 
+def _num(v) -> str:
+    return f"{v:.0e}".replace("e+0", "e") if isinstance(v, int) and v >= 10000 else str(v)
+
+
+def _why(reasons: dict[str, list[str]]) -> str:
+    """The reasons cells were not run, each once with the variants it applies to. A variant whose
+    reasons differ only in sizes gets the part they share."""
+    by_text: dict[str, list[str]] = {}
+    for variant, texts in reasons.items():
+        unique = list(dict.fromkeys(texts))
+        text = unique[0] if len(unique) == 1 else unique[0].split(": ")[0]
+        by_text.setdefault(text.rstrip("."), []).append(f"`{variant}`")
+    return "; ".join(f"{', '.join(v)}: {t}" for t, v in by_text.items())
+
+
+def section_rtrl(r: dict) -> str:
+    """One table per swept axis, the fixed sizes stated once in its caption; variants as rows and
+    the axis values as columns; a variant that did not run at some size shows "—" (the reasons
+    listed once under the table), and one that ran at none is left out."""
+    base = r["base"]
+    lines = [
+        "Sweeps around m = {m}, Q = {Q}, K = {K}, one axis at a time (float64). Each cell: median "
+        "time per call, then XLA's temporary memory (compiled memory analysis, "
+        "`temp_size_in_bytes`). `rtrl_ref` and `rtrl_ens_ref` are benchmark-local yardsticks, not "
+        "jaxdrn.".format(**base),
+        "",
+    ]
+    if "agreement" in r:
+        a = r["agreement"]
+        lines += [
+            "All variants compute the same thing (Q = 300, m = 10, float64): max |gradient − "
+            "BPTT's| "
+            + ", ".join(
+                f"{k[5:-8]} {v:.1e}"
+                for k, v in a.items()
+                if k.startswith("grad_") and k != "grad_scale"
+            )
+            + f" (gradient scale {a['grad_scale']:.2g}); max |Jacobian − jacfwd's| rtrl "
+            f"{a['jac_rtrl_vs_jacfwd']:.1e}, jacrev {a['jac_jacrev_vs_jacfwd']:.1e}.",
+            "",
+        ]
+    compile_s = [c["compile_s"] for c in r["cases"] if "compile_s" in c and "median_s" in c]
+    kinds = (("grad", "gradient (F and dF/dx)"), ("jac", "Jacobian (Q × P)"))
+    for kind, what in kinds:
+        for axis, values in r["axes"].items():
+            fixed = ", ".join(f"{k} = {_num(v)}" for k, v in base.items() if k != axis)
+            cases = [
+                c for c in r["cases"]
+                if c["kind"] == kind and all(c[k] == v for k, v in base.items() if k != axis)
+                and c[axis] in values
+            ]  # fmt: skip
+            variants = list(dict.fromkeys(c["variant"] for c in cases))
+            reasons: dict[str, list[str]] = {}
+            rows = []
+            for var in variants:
+                cells, ran = [], set()
+                for val in values:
+                    c = next((c for c in cases if c["variant"] == var and c[axis] == val), None)
+                    if c is None:
+                        cells.append("")
+                    elif "median_s" in c:
+                        ran.add(val)
+                        cell = f"{C.fmt_s(c['median_s'])} · {C.fmt_bytes(c.get('temp_bytes'))}"
+                        if axis == "K":
+                            cell += f" · {c['network_steps_per_s'] / 1e6:.1f} M/s"
+                        cells.append(cell)
+                    else:
+                        why = c.get("skipped", c.get("error", "did not run"))
+                        reasons.setdefault(var, []).append(why)
+                        cells.append("—")
+                # A variant measured only at the base point belongs to another axis's table.
+                if ran - {base[axis]}:
+                    rows.append([var] + cells)
+                else:
+                    reasons.pop(var, None)
+            if not rows:
+                continue
+            cell = "time · temp" + (" · network-steps/s" if axis == "K" else "")
+            lines += [
+                f"**Per {what}, along {axis}** ({fixed}; cells: {cell})",
+                "",
+                table(["variant"] + [f"{axis} = {_num(v)}" for v in values], rows),
+                "",
+            ]
+            if reasons:
+                lines += ["—: not run. " + _why(reasons) + ".", ""]
+    if compile_s:
+        lines += [
+            f"Compile times of these cases: {C.fmt_s(min(compile_s))} to "
+            f"{C.fmt_s(max(compile_s))} (median "
+            f"{C.fmt_s(sorted(compile_s)[len(compile_s) // 2])}).",
+            "",
+        ]
+    if r.get("rss"):
+        rows = [
+            [
+                c["variant"],
+                _num(c["Q"]),
+                c["K"],
+                C.fmt_bytes(c.get("peak_rss")),
+                C.fmt_bytes(c.get("peak_rss_increase")),
+                C.fmt_bytes(c.get("temp_bytes")),
+            ]
+            for c in r["rss"]
+            if "error" not in c and "skipped" not in c
+        ]
+        lines += [
+            f"**Peak RSS** (m = {base['m']}; a fresh process per case; increase = peak − RSS "
+            "after imports, includes compilation):",
+            "",
+            table(["gradient", "Q", "K", "peak RSS", "increase", "XLA temp"], rows),
+            "",
+        ]
+    lines += ["![rtrl_vs_bptt](rtrl_vs_bptt.png)" if not r["quick"] else "", ""]
+    return "\n".join(lines)
+
+
+def collapse_constant_columns(md: str) -> str:
+    """In every Markdown table of `md` with at least three rows, a column (other than the first)
+    with the same value in every row is removed and stated once above the table: "All rows:
+    samples Q = 1000." (so each table states its fixed axes once)."""
+    lines, out, i = md.split("\n"), [], 0
+    is_row = lambda s: s.startswith("|") and s.endswith("|")
+    while i < len(lines):
+        if not (is_row(lines[i]) and i + 1 < len(lines) and set(lines[i + 1]) <= set("|-: ")):
+            out.append(lines[i])
+            i += 1
+            continue
+        j = i + 2
+        while j < len(lines) and is_row(lines[j]):
+            j += 1
+        cells = [[c.strip() for c in s.strip("|").split("|")] for s in lines[i:j]]
+        header, body = cells[0], cells[2:]
+        keep = list(range(len(header)))
+        fixed = []
+        if len(body) >= 3 and all(len(b) == len(header) for b in body):
+            for k in range(1, len(header)):
+                vals = {b[k] for b in body}
+                if len(vals) == 1:
+                    keep.remove(k)
+                    if vals != {""}:
+                        fixed.append(f"{header[k]} = {vals.pop()}")
+        if fixed:
+            out += ["All rows: " + "; ".join(fixed) + ".", ""]
+        for n, c in enumerate(cells):
+            if n == 1:
+                out.append("|" + "---|" * len(keep))
+            else:
+                out.append("| " + " | ".join(c[k] for k in keep) + " |")
+        i = j
+    return "\n".join(out)
+
+
 def section_generic(name: str, r: dict) -> str:
     body = r.get("summary") or {
         k: v for k, v in r.items() if isinstance(v, (int, float, str)) and k != "benchmark"
@@ -547,28 +674,177 @@ TITLES = {
 }
 
 
+def title(name: str) -> str:
+    return TITLES.get(name) or hook(name, "TITLE") or f"`{name}.py`"
+
+
 def section(name: str, r: dict) -> str:
     if name in RENDER:
         return RENDER[name](r)
-    try:  # a script may render its own section
-        mod = importlib.import_module(name)
-        if hasattr(mod, "markdown"):
-            return mod.markdown(r)
-    except Exception as err:  # noqa: BLE001 - fall back to the generic table
-        print(f"   {name}.markdown unavailable: {err}")
-    return section_generic(name, r)
+    fn = hook(name, "markdown")
+    if fn is not None:
+        try:
+            return collapse_constant_columns(fn(r))
+        except Exception as err:  # noqa: BLE001 - fall back to the generic table
+            print(f"   {name}.markdown failed: {err!r}")
+    return collapse_constant_columns(section_generic(name, r))
+
+
+# ---------------------------------------------------------------- generated blocks of the docs
+
+
+def block_plant(r: dict) -> str:
+    rows = {(q["simulator"], q["batch"]): q["robot_samples_per_s"] for q in r["rows"]}
+    sims = list(dict.fromkeys(s for s, _ in rows))
+    batches = sorted({b for _, b in rows})
+    body = [[s] + [f"{rows[(s, b)]:.2g}" if (s, b) in rows else "—" for b in batches] for s in sims]
+    ratios = ", ".join(
+        f"{v:.0f}× at B = {k}" for k, v in r["ratio_jaxdrn_no_Mu_over_mujoco"].items()
+    )
+    env = r["environment"]
+    return "\n".join(
+        [
+            f"Robot-samples per second, `jit(vmap(simulate))` over B robots (payload variants), "
+            f"{r['dt'] * 1e3:.0f} ms samples × {r['substeps']} RK4 substeps, PD servo, "
+            f"{env['precision']}, {env['cpu_model']} ({env['cpu_cores']} cores), jax {env['jax']}; "
+            f"MuJoCo {env.get('mujoco')} steps the same model (RK4, `mj_step` from Python, robots "
+            "one after another, so its rate does not grow with B):",
+            "",
+            table(["simulator"] + [f"B = {b}" for b in batches], body),
+            "",
+            f"jaxdrn over MuJoCo on the same model without M_u: {ratios}; the two trajectories "
+            f"agree to {r['max_abs_theta_difference_rad']:.1g} rad. (`benchmarks/plant.py`, "
+            f"run {env['date_utc'][:10]}.)",
+        ]
+    )
+
+
+def block_scaling(r: dict, rb: dict | None) -> str:
+    env = r["environment"]
+    body = []
+    for q in r["rows"]:
+        if "error" in q:
+            body.append([q.get("devices", "?"), f"error: {q['error']}", "", ""])
+            continue
+        a, base = q["adam"], r["rows"][0]["adam"]
+        body.append(
+            [
+                q["devices"],
+                f"{a['steps_per_s']:.3g}",
+                f"{a['steps_per_s'] / base['steps_per_s']:.2f}×",
+                f"{a['cpu_s_per_wall_s']:.2f}",
+            ]
+        )
+    epochs = r["rows"][0].get("adam", {}).get("epochs")
+    text = [
+        f'`fit_ensemble(mesh="auto")`, K = {r["K"]} DRNs (m = {r["hidden"]}), Q = {r["Q"]}, '
+        f"{epochs} Adam epochs per call, {env['precision']}, {env['cpu_model']} "
+        f"({env['cpu_cores']} cores), one fresh process per device count; 2 devices are the 2 real "
+        "cores, 4 are forced host devices on the same 2 cores:",
+        "",
+        table(["host devices", "network-steps/s", "vs 1 device", "CPU s per wall s"], body),
+    ]
+    if rb:
+        s = rb["summary"]
+        one, two = (
+            s.get("rtrl_ensemble_throughput_K4096"),
+            s.get("rtrl_ensemble_2dev_throughput_K4096"),
+        )
+        if one and two:
+            text += [
+                "",
+                f"The raw ensemble gradient shards better: `ensemble_loss_and_grad` for K = 4096 "
+                f"(float64) runs {one / 1e6:.1f} M network-steps/s on one device and "
+                f"{two / 1e6:.1f} M/s on two host devices ({two / one:.2f}×).",
+            ]
+    text += ["", f"(`benchmarks/scaling.py`, run {env['date_utc'][:10]}.)"]
+    return "\n".join(text)
+
+
+def blocks(res: dict) -> dict[str, str]:
+    """Every generated block, by name, rendered from the result files."""
+    out = {}
+    rows = headline(res)
+    if rows:
+        dates = sorted(
+            {
+                res[n]["environment"]["date_utc"][:10]
+                for n in ("peers", "rtrl_vs_bptt", "training")
+                if n in res
+            }
+        )
+        env = next(iter(res.values()))["environment"]
+        out["headline"] = "\n".join(
+            [
+                headline_table(rows, detail=False),
+                "",
+                f"{env['precision']}, {env['cpu_model']} ({env['cpu_cores']} cores), jax "
+                f"{env['jax']}; runs of {', '.join(dates)}; generated from "
+                "`benchmarks/results/*.json` by `benchmarks/run_all.py`.",
+            ]
+        )
+    if "plant" in res and not res["plant"].get("skipped"):
+        out["plant-speed"] = block_plant(res["plant"])
+    if "scaling" in res and not res["scaling"].get("skipped"):
+        out["scaling"] = block_scaling(res["scaling"], res.get("rtrl_vs_bptt"))
+    for name, r in res.items():
+        fn = hook(name, "blocks")
+        if fn is not None and not r.get("skipped"):
+            out.update(fn(r))
+    return out
+
+
+BLOCK = re.compile(
+    r"(<!-- BEGIN generated: (?P<name>[\w-]+) [^>]*-->\n)(?P<body>.*?)"
+    r"(\n<!-- END generated: (?P=name) -->)",
+    re.S,
+)
+
+
+def doc_files() -> list[Path]:
+    return sorted({p for pattern in DOC_FILES for p in ROOT.glob(pattern)})
+
+
+def fill_blocks(text: str, rendered: dict[str, str]) -> str:
+    """`text` with every generated block replaced by its rendering (unknown names: ValueError)."""
+
+    def sub(m):
+        name = m["name"]
+        if name not in rendered:
+            raise ValueError(f"generated block {name!r} has no renderer or no result file")
+        return m.group(1) + rendered[name].rstrip("\n") + m.group(4)
+
+    return BLOCK.sub(sub, text)
+
+
+def update_docs(rendered: dict[str, str]) -> list[Path]:
+    changed = []
+    for p in doc_files():
+        old = p.read_text()
+        new = fill_blocks(old, rendered)
+        if new != old:
+            p.write_text(new)
+            changed.append(p)
+    for p in changed:
+        print(f"updated generated blocks in {p.relative_to(ROOT)}")
+    return changed
+
+
+# ---------------------------------------------------------------- the report
 
 
 def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
-    res = {Path(s).stem: load(Path(s).stem, quick) for s in names}
-    env = next((r["environment"] for r in res.values() if r), C.environment())
+    res = load_all(names, quick)
+    live = {n: r for n, r in res.items() if not r.get("skipped")}
+    env = next((r["environment"] for r in live.values()), C.environment())
     parts = [
         "# Benchmark results"
         + (" (quick smoke run — tiny sizes, not the results)" if quick else ""),
         "",
-        f"Generated by `python benchmarks/run_all.py{' --quick' if quick else ''}` on "
-        f"{env['date_utc']}. Regenerate with the `bench` extra installed (see "
-        f"`benchmarks/README.md`).",
+        f"Generated by `python benchmarks/run_all.py{' --quick' if quick else ''}` from "
+        "`results/*.json`. Regenerate with the `bench` extra installed (see `README.md` here); "
+        "`--report-only` rewrites this file and the docs' generated blocks without running "
+        "anything.",
         "",
         "**Machine:** " + f"{env['cpu_model']}, {env['cpu_cores']} cores; {env['platform']}; "
         f"Python {env['python']}; jax {env['jax']} / jaxlib {env['jaxlib']} "
@@ -578,34 +854,33 @@ def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
         f"thread env {json.dumps({k: v for k, v in env['env'].items() if v})}.",
         "",
         "**Caveat:** absolute times on a 2-core machine are noisy (we saw ±50% between identical "
-        "runs while other jobs shared it; sections not re-run by this invocation say when their "
-        "script ran); ratios are measured in "
-        "the same process, back to back, and are more trustworthy than absolute numbers. Each "
-        "number is a median over repeats after compilation, every call ending in "
-        "`jax.block_until_ready`; compilation is timed separately.",
+        "runs while other jobs shared it); ratios are measured in the same process, back to back, "
+        "and are more trustworthy than absolute numbers. Each number is a median over repeats "
+        "after compilation, every call ending in `jax.block_until_ready`; compilation is timed "
+        "separately. Each section says when its script ran.",
         "",
-        "## Headline: the benchmark issue's targets",
+        "## Headline: the performance targets",
         "",
-        table(["target", "measured", "verdict", "script"], headline(res)),
+        headline_table(headline(live), detail=True),
         "",
     ]
-    ran = {Path(r["script"]).stem for r in runs}
-    for name, r in res.items():
-        parts += [f"## {TITLES.get(name, name)}", ""]
-        if r and runs and name not in ran:
-            parts += [
-                f"_Not re-run by this invocation: results of an earlier run of `{name}.py` "
-                f"({r['environment']['date_utc']})._",
-                "",
-            ]
-        parts.append(
-            (section(name, r).rstrip() + "\n")
-            if r
-            else "_No result file: the script did not run or failed (see results/logs)._\n"
-        )
+    for name, r in live.items():
+        parts += [
+            f"## {title(name)}",
+            "",
+            f"_Run {r['environment']['date_utc']}._",
+            "",
+            section(name, r).rstrip() + "\n",
+        ]
+    missing = [
+        f"`{n}.py`: no result file (see results/logs/{n}.log)" for n in names if n not in res
+    ]
+    missing += [f"`{n}.py`: {r['skipped']}" for n, r in res.items() if r.get("skipped")]
+    if missing:
+        parts += ["## Not run here", ""] + [f"- {m}" for m in missing] + [""]
     if runs:
         parts += [
-            "## Script runs",
+            "## Script runs of the last `run_all.py` invocation",
             "",
             table(
                 ["script", "exit", "wall"],
@@ -616,6 +891,8 @@ def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
     path = (C.out_dir(True) if quick else C.HERE) / "RESULTS.md"
     path.write_text("\n".join(parts))
     print(f"wrote {path}")
+    if not quick:
+        update_docs(blocks(live))
     return path
 
 
@@ -624,16 +901,22 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run with tiny sizes")
     ap.add_argument("--only", nargs="*", default=(), help="script names (without .py) to run")
     ap.add_argument("--skip", nargs="*", default=(), help="script names to skip")
-    ap.add_argument("--extra", nargs="*", default=(), help="more scripts in benchmarks/ to run")
-    ap.add_argument("--report-only", action="store_true", help="only regenerate RESULTS.md")
+    ap.add_argument(
+        "--extra", nargs="*", default=(), help="(kept for old command lines; every script runs)"
+    )
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing; rewrite RESULTS.md and the docs' generated blocks from results/*.json",
+    )
     args = ap.parse_args(argv)
-    names = scripts(args.extra, args.only, args.skip)
+    names = discover()
     if args.report_only:  # keep the record of the last real run
         runs = (load("run_all", args.quick) or {}).get("runs", [])
     else:
-        runs = [run_script(s, args.quick) for s in names]
+        runs = [run_script(s, args.quick) for s in select(names, args.only, args.skip)]
         C.write_json("run_all", {"quick": args.quick, "runs": runs})
-    report(scripts(args.extra), args.quick, runs)
+    report(names, args.quick, runs)
 
 
 if __name__ == "__main__":
