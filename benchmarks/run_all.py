@@ -109,6 +109,11 @@ def load_all(names, quick: bool = False) -> dict[str, dict]:
     return {n: r for n in names if (r := load(n, quick)) is not None}
 
 
+def measured(res: dict[str, dict]) -> dict[str, dict]:
+    """The results of scripts that ran (not those that wrote only `{"skipped": reason}`)."""
+    return {n: r for n, r in res.items() if not r.get("skipped")}
+
+
 def hook(name: str, attr: str):
     """A script's optional module-level `attr` (markdown, headline, blocks, TITLE), or None.
 
@@ -697,7 +702,7 @@ def block_plant(r: dict) -> str:
     rows = {(q["simulator"], q["batch"]): q["robot_samples_per_s"] for q in r["rows"]}
     sims = list(dict.fromkeys(s for s, _ in rows))
     batches = sorted({b for _, b in rows})
-    body = [[s] + [f"{rows[(s, b)]:.2g}" if (s, b) in rows else "—" for b in batches] for s in sims]
+    body = [[s] + [f"{rows[(s, b)]:.3g}" if (s, b) in rows else "—" for b in batches] for s in sims]
     ratios = ", ".join(
         f"{v:.0f}× at B = {k}" for k, v in r["ratio_jaxdrn_no_Mu_over_mujoco"].items()
     )
@@ -755,7 +760,8 @@ def block_scaling(r: dict, rb: dict | None) -> str:
                 "",
                 f"The raw ensemble gradient shards better: `ensemble_loss_and_grad` for K = 4096 "
                 f"(float64) runs {one / 1e6:.1f} M network-steps/s on one device and "
-                f"{two / 1e6:.1f} M/s on two host devices ({two / one:.2f}×).",
+                f"{two / 1e6:.1f} M/s on two host devices ({two / one:.2f}×; "
+                "`benchmarks/rtrl_vs_bptt.py`).",
             ]
     text += ["", f"(`benchmarks/scaling.py`, run {env['date_utc'][:10]}.)"]
     return "\n".join(text)
@@ -794,10 +800,11 @@ def blocks(res: dict) -> dict[str, str]:
     return out
 
 
+# A marker is a line of its own (so that one quoted in the text is not one).
 BLOCK = re.compile(
-    r"(<!-- BEGIN generated: (?P<name>[\w-]+) [^>]*-->\n)(?P<body>.*?)"
-    r"(\n<!-- END generated: (?P=name) -->)",
-    re.S,
+    r"^(?P<begin><!-- BEGIN generated: (?P<name>[\w-]+)[^>]*-->)$(?P<body>.*?)"
+    r"^(?P<end><!-- END generated: (?P=name) -->)$",
+    re.S | re.M,
 )
 
 
@@ -812,7 +819,8 @@ def fill_blocks(text: str, rendered: dict[str, str]) -> str:
         name = m["name"]
         if name not in rendered:
             raise ValueError(f"generated block {name!r} has no renderer or no result file")
-        return m.group(1) + rendered[name].rstrip("\n") + m.group(4)
+        # Blank lines around the body, so that Markdown does not read it as part of the comments.
+        return m["begin"] + "\n\n" + rendered[name].strip("\n") + "\n\n" + m["end"]
 
     return BLOCK.sub(sub, text)
 
@@ -835,7 +843,7 @@ def update_docs(rendered: dict[str, str]) -> list[Path]:
 
 def report(names: list[str], quick: bool, runs: list[dict]) -> Path:
     res = load_all(names, quick)
-    live = {n: r for n, r in res.items() if not r.get("skipped")}
+    live = measured(res)
     env = next((r["environment"] for r in live.values()), C.environment())
     parts = [
         "# Benchmark results"
