@@ -8,9 +8,15 @@ import re
 import sys
 from pathlib import Path
 
+import pytest
+
 import jaxdrn
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import run_all  # noqa: E402  (benchmarks/ is not a package)
+
+sys.path.remove(str(ROOT / "benchmarks"))
 README = ROOT / "README.md"
 QUICKSTART = (
     "pip install -e . && python examples/reproduce_paper.py",
@@ -33,14 +39,33 @@ def test_readme_starts_with_the_two_quickstart_commands():
     assert first.group(1).strip().splitlines() == list(QUICKSTART)
 
 
+def test_fill_blocks_replaces_marked_lines_only():
+    begin = "<!-- BEGIN generated: speed (python benchmarks/run_all.py --report-only) -->"
+    end = "<!-- END generated: speed -->"
+    text = f"a `{begin}` quoted\n{begin}\nold\n{end}\nz\n"
+    out = run_all.fill_blocks(text, {"speed": "| new |"})
+    assert out == f"a `{begin}` quoted\n{begin}\n\n| new |\n\n{end}\nz\n"
+    assert run_all.fill_blocks(out, {"speed": "| new |"}) == out  # idempotent
+    with pytest.raises(ValueError, match="speed"):
+        run_all.fill_blocks(text, {})
+
+
+def test_constant_columns_are_stated_once():
+    md = "| x | a | b |\n|---|---|---|\n| 1 | 5 | p |\n| 2 | 5 | q |\n| 3 | 5 | r |"
+    assert run_all.collapse_constant_columns(md).splitlines() == [
+        "All rows: a = 5.",
+        "",
+        "| x | b |",
+        "|---|---|",
+        "| 1 | p |",
+        "| 2 | q |",
+        "| 3 | r |",
+    ]
+
+
 def test_generated_blocks_are_current():
     """Benchmark numbers in README.md and docs/*.md are exactly what run_all renders from the
     result files: a hand edit, or a result re-run without `run_all.py --report-only`, fails."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import run_all
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
     rendered = run_all.blocks(run_all.measured(run_all.load_all(run_all.discover())))
     found = 0
     for path in run_all.doc_files():
