@@ -313,7 +313,7 @@ def section_peers(r: dict) -> str:
         f"{chk['sse_numpy']:.10g}. Verdict: {'equal' if chk['equal'] else 'NOT equal'}.",
         "",
         table(
-            ["", "pyrenn (NumPy, RTRL + LM)", "jaxdrn `fit(method='lm')`", "ratio"],
+            ["", "pyrenn (NumPy, RTRL + LM)", f"`{jl.get('impl', 'jaxdrn.fit')}`", "ratio"],
             [
                 ["one Jacobian (RTRL pass)", C.fmt_s(pr["jacobian_s"]), "—", ""],
                 [
