@@ -3,11 +3,11 @@
 This module only re-exports; each concept lives in one private module.
 """
 
-# ruff: noqa: I001 -- imports are grouped in the sections below (one per issue), not sorted.
+# ruff: noqa: I001 -- imports are grouped in the sections below (one per layer), not sorted.
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__
 
-# --- plant: arm, motors, uncertainty, simulation, experiments (issue 2) ---
+# --- plant: arm, motors, uncertainty, simulation, experiments ---
 from ._arm import ArmParams as ArmParams
 from ._arm import coriolis as coriolis
 from ._arm import forward_dynamics as forward_dynamics
@@ -41,14 +41,14 @@ from ._uncertainty import Uncertainty as Uncertainty
 from ._uncertainty import UserTerm as UserTerm
 from ._validate import first_out_of_range as first_out_of_range
 
-# --- model and derivatives: DRN, RTRL, BPTT (issue 3) ---
+# --- model and derivatives: DRN, RTRL, BPTT ---
 from ._drn import DRN as DRN
 from ._drn import paper_drn as paper_drn
 from ._grad import ensemble_loss_and_grad as ensemble_loss_and_grad
 from ._grad import jacobian as jacobian
 from ._grad import loss_and_grad as loss_and_grad
 
-# --- training, ensembles, metrics, persistence (issue 3) ---
+# --- training, ensembles, metrics, persistence ---
 from ._ensemble import EnsembleResult as EnsembleResult
 from ._ensemble import fit_ensemble as fit_ensemble
 from ._ensemble import init_ensemble as init_ensemble
@@ -58,3 +58,15 @@ from ._metrics import evaluate as evaluate
 from ._metrics import metrics as metrics
 from ._train import FitResult as FitResult
 from ._train import fit as fit
+
+# --- the training engine: option objects, stop reasons, the problem protocol ---
+from ._engine import train as train
+from ._engine import TrainOutcome as TrainOutcome
+from ._members import EnsembleOutcome as EnsembleOutcome
+from ._members import train_ensemble as train_ensemble
+from ._options import Checkpoint as Checkpoint
+from ._options import LevenbergMarquardt as LevenbergMarquardt
+from ._options import Stopping as Stopping
+from ._problem import AbstractProblem as AbstractProblem
+from ._stop import StopReason as StopReason
+from ._train import DRNProblem as DRNProblem

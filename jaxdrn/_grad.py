@@ -9,7 +9,7 @@ from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
 from ._drn import DRN
-from ._loss import as_dataset, check_data, raw_sequences
+from ._loss import as_dataset, check_data, check_drn, raw_sequences
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
@@ -148,17 +148,10 @@ def ensemble_loss_and_grad(
     check_positive_int("block", block)
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
-    if not isinstance(models, DRN) or models.w1.ndim != 3:
-        raise TypeError("`models` must be a DRN with a leading member axis (see init_ensemble).")
+    check_drn(models, batched=True, name="models")
     check_data(u, y)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
-
-
-def _check_model(model) -> None:
-    if not isinstance(model, DRN) or model.w1.ndim != 2:
-        what = "a batched DRN" if isinstance(model, DRN) else type(model).__name__
-        raise TypeError(f"`model` must be a single jaxdrn.DRN; got {what}.")
 
 
 def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init=None):
@@ -176,7 +169,7 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
     **Returns:** (F, gradient as a `DRN` whose arrays are dF/d(weight)).
     """
     check_choice("method", method, GRADIENT_METHODS)
-    _check_model(model)
+    check_drn(model)
     check_data(u, y)
     check_finite("u_init", u_init)  # traced inside the jit below, so checked here
     check_finite("y_init", y_init)
@@ -221,7 +214,7 @@ def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "str
     the columns follow `jax.flatten_util.ravel_pytree(model)[0]`.
     """
     check_choice("sensitivity", sensitivity, SENSITIVITIES)
-    _check_model(model)
+    check_drn(model)
     check_data(u)
     check_finite("u_init", u_init)
     check_finite("y_init", y_init)

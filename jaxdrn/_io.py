@@ -7,7 +7,6 @@ rather than garbage weights. Writes are atomic: a temporary file in the target's
 `os.replace`, so a crash or kill leaves either the previous file or the new one, never half of one.
 """
 
-import dataclasses
 import hashlib
 import io
 import json
@@ -19,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from ._drn import DRN
+from ._version import __version__
 
 MAGIC = b"JAXDRN-FILE 1\n"
 
@@ -100,8 +100,6 @@ def _pack(header: dict, sections: dict) -> bytes:
         {"name": k, "length": len(v), "sha256": hashlib.sha256(v).hexdigest()}
         for k, v in sections.items()
     ]
-    from . import __version__
-
     header["jaxdrn_version"] = __version__
     return MAGIC + json.dumps(header).encode() + b"\n" + b"".join(sections.values())
 
@@ -183,59 +181,65 @@ def load_model(path) -> DRN:
     return _deserialise(path, sections["model"], like, "model")
 
 
-def write_checkpoint(path, state, times: list, opts, model: DRN) -> None:
-    """Write a training state, its best model and the settings to `path` atomically.
+def write_checkpoint(
+    path, state, times: list, options: dict, fingerprint: dict, model=None
+) -> None:
+    """Write a training state, the settings and (optionally) the best model to `path` atomically.
 
     **Arguments:**
+
     - `path`: file path.
     - `state`: a `TrainState` (possibly with a leading member axis).
     - `times`: cumulative wall times recorded so far.
-    - `opts`: the static `Options`.
-    - `model`: a network of the trained configuration (the layout of the flat parameters).
+    - `options`: the engine's settings as JSON-able values (compared on resume).
+    - `fingerprint`: the problem's `fingerprint()` (compared on resume).
+    - `model`: None, or a (config, model) pair (`AbstractProblem.checkpoint_model`): stored so
+        that `load_model` reads the best model of the checkpoint.
 
-    **Returns:** None.
+    **Returns:**
+
+    None.
     """
-    from jax.flatten_util import ravel_pytree
-
-    unravel = ravel_pytree(model)[1]
-    best = state.best_x
-    best_model = unravel(best) if best.ndim == 1 else unravel(best[jnp.argmin(state.best_val)])
     header = {
         "kind": "checkpoint",
-        "model": model_config(model),
-        "options": dataclasses.asdict(opts),
+        "problem": fingerprint,
+        "options": options,
         "shape": list(state.x.shape),
         "times": list(times),
     }
-    sections = {"model": _serialise(best_model), "state": _serialise(state)}
+    sections = {"state": _serialise(state)}
+    if model is not None:
+        header["model"] = model[0]
+        sections = {"model": _serialise(model[1]), **sections}
     _atomic_write(path, _pack(header, sections))
 
 
-def read_checkpoint(path, like_state, opts, model: DRN):
-    """Read a checkpoint for resuming, checking it was written for this configuration.
+def read_checkpoint(path, like_state, options: dict, fingerprint: dict):
+    """Read a checkpoint for resuming, checking it was written for this problem and settings.
 
     **Arguments:**
+
     - `path`: file path.
     - `like_state`: a `TrainState` of the expected structure (the fresh initial state).
-    - `opts`: the `Options` of the resumed run.
-    - `model`: the network configuration of the resumed run.
+    - `options`: the settings of the resumed run (as for `write_checkpoint`).
+    - `fingerprint`: the problem's `fingerprint()`.
 
-    **Returns:** (state, times).
+    **Returns:**
+
+    (state, times).
     """
     header, sections = _unpack(path)
-    if header.get("kind") != "checkpoint":
+    if header.get("kind") != "checkpoint" or "state" not in sections:
         raise ValueError(f"`resume`: {os.fspath(path)!r} is not a training checkpoint.")
-    if header["model"] != model_config(model):
+    if header.get("problem") != fingerprint:
         raise ValueError(
-            f"`resume`: checkpoint was written for model {header['model']}, "
-            f"not {model_config(model)}."
+            f"`resume`: checkpoint was written for problem {header.get('problem')}, "
+            f"not {fingerprint}."
         )
-    if header["options"] != dataclasses.asdict(opts):
-        diff = {
-            k: (v, dataclasses.asdict(opts)[k])
-            for k, v in header["options"].items()
-            if dataclasses.asdict(opts).get(k) != v
-        }
+    stored = header.get("options", {})
+    if stored != options:
+        keys = sorted(set(stored) | set(options))
+        diff = {k: (stored.get(k), options.get(k)) for k in keys if stored.get(k) != options.get(k)}
         raise ValueError(f"`resume`: checkpoint options differ (stored, given): {diff}.")
     if header["shape"] != list(like_state.x.shape):
         raise ValueError(f"`resume`: checkpoint holds state of shape {header['shape']}.")

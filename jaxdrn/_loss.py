@@ -195,3 +195,27 @@ def check_data(u, y=None, *, name: str = "") -> None:
         elif is_concrete(x):  # NumPy view: no device round trip for the check
             a = np.asarray(x)
             check_finite(f"{pre}{label}", a[:, None] if a.ndim == 1 else a)
+
+
+def check_drn(model, *, batched: bool = False, name: str = "model") -> None:
+    """Raise TypeError unless `model` is a single DRN (or, with `batched`, DRNs stacked on a
+    leading member axis as `init_ensemble` makes them); the one place jaxdrn checks this.
+
+    **Arguments:**
+
+    - `model`: the value to check.
+    - `batched`: whether a leading member axis is wanted.
+    - `name`: the argument's name, for the message.
+
+    **Returns:**
+
+    None.
+    """
+    want = 3 if batched else 2
+    if isinstance(model, DRN) and model.w1.ndim == want:
+        return
+    if batched:
+        raise TypeError(f"`{name}` must be a DRN with a leading member axis (see init_ensemble).")
+    what = "a batched DRN" if isinstance(model, DRN) else type(model).__name__
+    hint = " (use the ensemble functions for several networks)" if isinstance(model, DRN) else ""
+    raise TypeError(f"`{name}` must be a single jaxdrn.DRN; got {what}{hint}.")

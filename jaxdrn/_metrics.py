@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 
 from ._drn import DRN, _as_signal
-from ._loss import check_data
+from ._loss import check_data, check_drn
 from ._validate import check_choice
 
 METRICS = ("sse", "mse", "rmse", "nrmse", "fit", "r2")
@@ -54,8 +54,7 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     **Returns:** the metrics dict, arrays of shape (n_out,).
     """
     check_choice("mode", mode, ("free-run", "one-step"))
-    if not isinstance(model, DRN) or model.w1.ndim != 2:
-        raise TypeError(f"`model` must be a single jaxdrn.DRN; got {type(model).__name__}.")
+    check_drn(model)
     check_data(u, y)
     us, ys = (u, y) if isinstance(u, (list, tuple)) else ([u], [y])
     if not isinstance(ys, (list, tuple)) or len(us) != len(ys):

@@ -1,12 +1,13 @@
 """fit: Levenberg-Marquardt (trainlm semantics), gd and adam, validation stopping, bad input."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import flat, tree_allclose
 
-from jaxdrn import DRN, _train, evaluate, fit, loss_and_grad, metrics
+from jaxdrn import DRN, _engine, evaluate, fit, loss_and_grad, metrics
 from jaxdrn._lm import lm_step
 
 TRUE = DRN(3, key=jax.random.PRNGKey(5))
@@ -91,9 +92,9 @@ def test_several_experiments_and_stops():
 
 def test_reproducible_no_retrace_float32():
     a = fit(M0, U, Y, epochs=10)
-    size = _train._run_chunk._cached._cache_size()
+    traces = eqx.debug.get_num_traces(_engine.traced_chunk)
     b = fit(M0, U, Y, epochs=10)
-    assert _train._run_chunk._cached._cache_size() == size
+    assert eqx.debug.get_num_traces(_engine.traced_chunk) == traces
     assert a.history["loss"] == b.history["loss"]
     assert all(np.array_equal(x, y) for x, y in zip(flat(a.model), flat(b.model), strict=True))
     m32 = DRN(3, key=jax.random.PRNGKey(1), dtype=jnp.float32)
