@@ -58,3 +58,14 @@ from ._metrics import evaluate as evaluate
 from ._metrics import metrics as metrics
 from ._train import FitResult as FitResult
 from ._train import fit as fit
+
+# --- online identification: RTRL sample by sample, payload schedules ---
+from ._uncertainty import PayloadSchedule as PayloadSchedule
+from ._online import AbstractOnlineRule as AbstractOnlineRule
+from ._online import OnlineInfo as OnlineInfo
+from ._online import OnlineState as OnlineState
+from ._online import Safeguards as Safeguards
+from ._online_rules import OnlineGradient as OnlineGradient
+from ._online_rules import OnlineRLS as OnlineRLS
+from ._online_fit import fit_online as fit_online
+from ._online_fit import OnlineResult as OnlineResult

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import ArmParams, lumped_coriolis, lumped_gravity, lumped_mass_matrix
-from ._validate import check_finite, check_positive
+from ._validate import check_finite, check_positive, is_concrete
 
 Vec2 = Float[Array, "2"]
 
@@ -99,16 +99,20 @@ class PayloadVariation(Uncertainty):
         return 0.5 * self.delta_mass * (1 - jnp.cos(2 * jnp.pi * t / self.period + self.phase))
 
     def __call__(self, arm, theta, dtheta, ddtheta, t):
-        # H, C, G are linear in mT: a payload-only arm (all link terms zero) gives the difference.
-        dm = self.extra_mass(t)
-        l1, l2 = arm.l1, arm.l2
-        # Section 4's a, b, c, d, e for a point mass dm at the tip and massless links.
-        a, b, c, d, e = dm * l1**2, dm * l2**2, dm * l2 * l1, dm * l1, dm * l2
-        return (
-            lumped_mass_matrix(a, b, c, theta) @ ddtheta
-            + lumped_coriolis(c, theta, dtheta)
-            + lumped_gravity(d, e, arm.g, theta)
-        )
+        return _tip_mass_torque(arm, self.extra_mass(t), theta, dtheta, ddtheta)
+
+
+def _tip_mass_torque(arm: ArmParams, dm, theta, dtheta, ddtheta) -> Vec2:
+    """Joint torques of an extra point mass `dm` at the tip: eq. (6)'s H, C, G for it alone."""
+    # H, C, G are linear in mT: a payload-only arm (all link terms zero) gives the difference.
+    l1, l2 = arm.l1, arm.l2
+    # Section 4's a, b, c, d, e for a point mass dm at the tip and massless links.
+    a, b, c, d, e = dm * l1**2, dm * l2**2, dm * l2 * l1, dm * l1, dm * l2
+    return (
+        lumped_mass_matrix(a, b, c, theta) @ ddtheta
+        + lumped_coriolis(c, theta, dtheta)
+        + lumped_gravity(d, e, arm.g, theta)
+    )
 
 
 class CoulombFriction(Uncertainty):
@@ -187,6 +191,57 @@ class UserTerm(Uncertainty):
         if self.params is None:
             return jnp.asarray(self.fn(arm, theta, dtheta, ddtheta, t))
         return jnp.asarray(self.fn(self.params, arm, theta, dtheta, ddtheta, t))
+
+
+class PayloadSchedule(Uncertainty):
+    """A payload that follows a piecewise-linear schedule in time on top of the arm's nominal `mT`.
+
+    The extra mass is interpolated linearly between the breakpoints `(times[k], masses[k])` and
+    held at the first / last value outside them; a repeated time makes a step there (the mass
+    jumps from the earlier to the later entry). A slow drift from 0 to 2 kg over a record of
+    `T` seconds is `PayloadSchedule((0.0, T), (0.0, 2.0))`; a 1 kg step at 100 s is
+    `PayloadSchedule((100.0, 100.0), (0.0, 1.0))`. Its torque enters M_u as for
+    `PayloadVariation` (eq. 8).
+
+    **Arguments:**
+
+    - `times`: breakpoints [s], non-decreasing, shape (K,).
+    - `masses`: the extra payload at each breakpoint [kg], non-negative, shape (K,).
+    """
+
+    times: Float[ArrayLike, " K"] = eqx.field(converter=_arr)
+    masses: Float[ArrayLike, " K"] = eqx.field(converter=_arr)
+
+    def __check_init__(self):
+        for name in ("times", "masses"):
+            value = getattr(self, name)
+            if jnp.ndim(value) != 1 or jnp.shape(value)[0] == 0:
+                raise ValueError(f"`{name}` must have shape (K,), K >= 1; got {jnp.shape(value)}.")
+        if jnp.shape(self.times) != jnp.shape(self.masses):
+            raise ValueError(
+                f"`times` and `masses` must have one shape; got {jnp.shape(self.times)} and "
+                f"{jnp.shape(self.masses)}."
+            )
+        check_finite("times", self.times)
+        check_positive("masses", self.masses, allow_zero=True)
+        if is_concrete(self.times) and bool(jnp.any(jnp.diff(self.times) < 0)):
+            raise ValueError(f"`times` must be non-decreasing; got {self.times}.")
+
+    def extra_mass(self, t):
+        """The extra payload [kg] at time `t` [s]."""
+        times, masses = self.times, self.masses
+        if times.shape[0] == 1:
+            return masses[0] + 0.0 * t
+        # side="right": at a repeated time the later segment (after the step) is the one used
+        i = jnp.clip(jnp.searchsorted(times, t, side="right"), 1, times.shape[0] - 1)
+        t0, t1, m0, m1 = times[i - 1], times[i], masses[i - 1], masses[i]
+        span = jnp.where(t1 > t0, t1 - t0, 1.0)
+        # a zero-length segment is a step: the later mass from its time on
+        frac = jnp.where(t1 > t0, jnp.clip((t - t0) / span, 0.0, 1.0), t >= t1)
+        return m0 + frac * (m1 - m0)
+
+    def __call__(self, arm, theta, dtheta, ddtheta, t):
+        return _tip_mass_torque(arm, self.extra_mass(t), theta, dtheta, ddtheta)
 
 
 def default_uncertainty() -> Uncertainty:

@@ -1,0 +1,266 @@
+"""Online identification: one parameter update per sample from the RTRL sensitivities of eq. (14).
+
+At sample t the network first produces its free-run output c(t) from its own past outputs with
+the parameters updated up to t-1 (the closed loop of eq. (10)); then the a priori error
+e(t) = y(t) - c(t) and the sensitivity dc(t)/dx update the parameters. The sensitivity is carried
+forward through the fed-back outputs exactly as in eq. (14), but each step's explicit derivatives
+are taken at the current parameters while the carried dc(t-k)/dx were computed at earlier ones:
+the standard real-time recurrent learning approximation, exact in the limit of slowly changing
+parameters. Memory is that of one step: the state holds x, the P x P covariance (RLS) and the h
+fed-back outputs, sensitivities and inputs, whatever the record length.
+
+The rules follow Optax's shape: a rule is a value with `init(model) -> state` and
+`update(state, u_t, y_t) -> (state, c_t)`, pure JAX, so it can be jitted, scanned and vmapped.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._drn import DRN, _as_init
+from ._loss import RawSeq
+from ._rtrl import _stream, _structured_step
+from ._validate import check_positive
+
+# Per-sample flags of what the safeguards did, in the order of `OnlineInfo.flags`.
+FLAGS = ("sensitivity_clipped", "step_clipped", "cov_limited", "reset")
+
+
+def _number(name: str, value, *, allow_none: bool = False, allow_zero: bool = False):
+    """A positive scalar option as a NumPy float (traced by `jit`, so sweeping it is free)."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, jax.Array):
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"`{name}` must be a real number; got {value!r}.")
+    check_positive(name, value, allow_zero=allow_zero)
+    return np.asarray(float(value))
+
+
+class Safeguards(eqx.Module):
+    """Limits that keep an online update stable; each acts only when its bound is crossed.
+
+    A non-finite update (whatever its cause) is never applied: the parameters are kept, the
+    covariance is reset to its initial value and the carried sensitivities to zero (flag "reset").
+    That guard is always on; the three bounds below may be switched off with `None`.
+
+    **Arguments:**
+
+    - `max_sensitivity`: largest norm of dc(t)/dx (network units); a larger one is scaled down
+        to it (flag "sensitivity_clipped"). Bounds the growth of eq. (14) when the closed loop
+        of the network is locally unstable.
+    - `max_step`: largest Euclidean norm of one parameter change; a larger step is scaled down
+        (flag "step_clipped").
+    - `max_cov`: largest mean eigenvalue trace(P)/n_params of the RLS covariance; a larger P is
+        scaled down to it (flag "cov_limited"). Stops covariance wind-up under forgetting when
+        the data excite some directions little (ignored by the gradient rule).
+    """
+
+    max_sensitivity: Float[ArrayLike, ""] | None = eqx.field(default=1e3)
+    max_step: Float[ArrayLike, ""] | None = eqx.field(default=0.1)
+    max_cov: Float[ArrayLike, ""] | None = eqx.field(default=1e2)
+
+    def __init__(self, max_sensitivity=1e3, max_step=0.1, max_cov=1e2):
+        self.max_sensitivity = _number("max_sensitivity", max_sensitivity, allow_none=True)
+        self.max_step = _number("max_step", max_step, allow_none=True)
+        self.max_cov = _number("max_cov", max_cov, allow_none=True)
+
+
+class OnlineState(eqx.Module):
+    """Everything an online rule carries from one sample to the next (all in the network's units).
+
+    **Attributes:**
+
+    - `model`: the network with the parameters updated so far.
+    - `cov`: the RLS covariance P, (n_params, n_params); shape (0,) for the gradient rule.
+    - `c_hist`: the fed-back outputs, `c_hist[k-1]` = c(t-k) normalised, (h, n_out).
+    - `s_hist`: their sensitivities dc(t-k)/dx of eq. (14), (h, n_out, n_params).
+    - `p_hist`: the normalised inputs p(t-k), (max input delay, n_in).
+    - `count`: the number of samples processed.
+    """
+
+    model: DRN
+    cov: Float[Array, "P P"] | Float[Array, " 0"]
+    c_hist: Float[Array, "h n_out"]
+    s_hist: Float[Array, "h n_out P"]
+    p_hist: Float[Array, "hi n_in"]
+    count: Int[Array, ""]
+
+
+class OnlineInfo(eqx.Module):
+    """What one update did besides predicting.
+
+    **Attributes:**
+
+    - `flags`: bools in the order of `jaxdrn._online.FLAGS` ("sensitivity_clipped",
+        "step_clipped", "cov_limited", "reset").
+    - `cov_trace`: trace(P) after the update (0 for the gradient rule).
+    """
+
+    flags: Array
+    cov_trace: Array
+
+
+def _limit(v, size, bound):
+    """`v` scaled by bound / size where size > bound (no change for `bound` None); and whether."""
+    if bound is None:
+        return v, jnp.asarray(False)
+    bound = jnp.asarray(bound, v.dtype)
+    over = size > bound
+    return jnp.where(over, v * (bound / jnp.where(over, size, 1.0)), v), over
+
+
+def _norm(v):
+    return jnp.sqrt(jnp.sum(v * v))
+
+
+class AbstractOnlineRule(eqx.Module):
+    """An online update rule over the flat parameters x of `ravel_pytree(model)`.
+
+    Subclasses give the initial covariance and `gain`; `init` and `update` are shared.
+    """
+
+    safeguards: Safeguards
+
+    def initial_cov(self, n_params: int, dtype) -> Array:
+        """The covariance at the start (and after a reset)."""
+        raise NotImplementedError
+
+    def gain(self, cov, psi, e):
+        """The parameter change and the new covariance from one sample.
+
+        **Arguments:**
+
+        - `cov`: the covariance before the sample.
+        - `psi`: the weighted sensitivity d c(t) / dx, (n_out, n_params), physical units.
+        - `e`: the weighted a priori error y(t) - c(t), (n_out,), physical units.
+
+        **Returns:** (dx (n_params,), new covariance).
+        """
+        raise NotImplementedError
+
+    def init(self, model: DRN, *, u_init=None, y_init=None) -> OnlineState:
+        """The state before the first sample.
+
+        **Arguments:**
+
+        - `model`: the network to start from (one DRN; `eqx.filter_vmap` this method for a
+            stacked ensemble).
+        - `u_init`, `y_init`: inputs and outputs before t = 0 as in `DRN.__call__` (default
+            zeros: the record starts at rest).
+
+        **Returns:** an `OnlineState`.
+        """
+        if not isinstance(model, DRN):
+            raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")
+        x = ravel_pytree(model)[0]
+        dtype, n = x.dtype, x.shape[0]
+        hist = model.max_input_delay
+        if u_init is None:
+            p0 = jnp.zeros((hist, model.n_in), dtype)
+        else:
+            p0 = model._scale_in(_as_init("u_init", u_init, hist, model.n_in).astype(dtype))
+        h = model.max_feedback_delay
+        return OnlineState(
+            model=model,
+            cov=self.initial_cov(n, dtype),
+            c_hist=model._c_init(y_init, dtype),
+            s_hist=jnp.zeros((h, model.n_out, n), dtype),
+            p_hist=p0,
+            count=jnp.asarray(0, jnp.int32),
+        )
+
+    def update(self, state: OnlineState, u_t, y_t):
+        """Predict c(t) in free run, then update the parameters from y(t).
+
+        **Arguments:**
+
+        - `state`: the state after sample t-1.
+        - `u_t`: the input at t, a scalar or shape (n_in,).
+        - `y_t`: the measured output at t, a scalar or shape (n_out,).
+
+        **Returns:** (new state, c(t) in physical units, shaped like `y_t`), where c(t) was
+        produced before the update.
+        """
+        state, c, _ = self.update_with_info(state, u_t, y_t)
+        return state, jnp.reshape(c, jnp.shape(y_t))
+
+    def update_with_info(self, state: OnlineState, u_t, y_t):
+        """`update`, also returning what the safeguards did.
+
+        **Returns:** (new state, c(t) physical, shape (n_out,), `OnlineInfo`).
+        """
+        model = state.model
+        x, unravel = ravel_pytree(model)
+        u_t = _sample("u_t", u_t, model.n_in, x.dtype)
+        y_t = _sample("y_t", y_t, model.n_out, x.dtype)
+        raw = RawSeq(u_t[None], y_t[None], state.p_hist, state.c_hist)
+        split = lambda a: tuple(a[k] for k in range(a.shape[0]))
+        carry = (x, state.cov, split(state.c_hist), split(state.s_hist), split(state.p_hist))
+        carry, (c, info) = online_step(self, unravel, _stream(model, raw)[2], carry, (u_t, y_t))
+        x, cov, chist, shist, phist = carry
+        stack = lambda hist, like: jnp.stack(hist) if hist else like
+        new = OnlineState(
+            model=unravel(x),
+            cov=cov,
+            c_hist=jnp.stack(chist),
+            s_hist=jnp.stack(shist),
+            p_hist=stack(phist, state.p_hist),
+            count=state.count + 1,
+        )
+        return new, c, info
+
+
+def _sample(name: str, v, n: int, dtype):
+    v = jnp.asarray(v)
+    if v.size != n or v.ndim > 1:
+        want = "a scalar or shape (1,)" if n == 1 else f"shape ({n},)"
+        raise ValueError(f"`{name}` must be {want} (one sample); got shape {v.shape}.")
+    return jnp.reshape(v, (n,)).astype(dtype)
+
+
+def online_step(rule: AbstractOnlineRule, unravel, read, carry, xs):
+    """One online sample on the flat carry; what `update` and `fit_online`'s scan both run.
+
+    **Arguments:**
+
+    - `rule`: the update rule.
+    - `unravel`: flat x -> DRN (from `ravel_pytree`).
+    - `read`: the per-step reader of `jaxdrn._rtrl._stream` (delays and scales one sample).
+    - `carry`: (x, cov, c history, sensitivity history, input history), histories as tuples
+        with index k-1 holding time t-k.
+    - `xs`: (u_t (n_in,), y_t (n_out,)) in physical units.
+
+    **Returns:** (new carry, (c(t) physical (n_out,), `OnlineInfo`)).
+    """
+    x, cov, chist, shist, phist = carry
+    model = unravel(x)
+    phist, z_in, yn, w = read(phist, xs)
+    delays = model.feedback_delays
+    z_fb = jnp.concatenate([chist[d - 1] for d in delays])
+    c, s = _structured_step(model, z_in, z_fb, [shist[d - 1] for d in delays])  # eq. (14)
+    guard = rule.safeguards
+    s, s_clipped = _limit(s, _norm(s), guard.max_sensitivity)
+    root_w = jnp.sqrt(w)
+    # physical units, so that F of eq. (12) is what the recursion minimises (with forgetting)
+    psi, e = root_w[:, None] * s, root_w * (yn - c)
+    dx, cov_new = rule.gain(cov, psi, e)
+    dx, dx_clipped = _limit(dx, _norm(dx), guard.max_step)
+    cov_limited = jnp.asarray(False)
+    if cov.size and guard.max_cov is not None:
+        cov_new, cov_limited = _limit(cov_new, jnp.trace(cov_new), guard.max_cov * x.shape[0])
+    ok = jnp.all(jnp.isfinite(dx)) & jnp.all(jnp.isfinite(cov_new)) & jnp.all(jnp.isfinite(s))
+    x = jnp.where(ok, x + dx, x)
+    cov = jnp.where(ok, cov_new, rule.initial_cov(x.shape[0], x.dtype))
+    s = jnp.where(ok, s, 0.0)
+    shist = tuple(jnp.where(ok, a, 0.0) for a in shist)
+    flags = jnp.stack([s_clipped, dx_clipped, cov_limited & ok, ~ok])
+    trace = jnp.trace(cov) if cov.size else jnp.zeros((), x.dtype)
+    c_phys = model._scale_out(c)
+    return (x, cov, (c,) + chist[:-1], (s,) + shist[:-1], phist), (c_phys, OnlineInfo(flags, trace))

@@ -1,0 +1,92 @@
+"""The online update rules: recursive least squares with forgetting, and a plain gradient step."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import ArrayLike, Float
+
+from ._online import AbstractOnlineRule, Safeguards, _number
+
+
+class OnlineRLS(AbstractOnlineRule):
+    """Recursive Gauss-Newton (recursive least squares with exponential forgetting).
+
+    Minimises sum_k lambda^(t-k) |y(k) - c(k)|^2 one sample at a time: with psi = dc(t)/dx and
+    the a priori error e, K = P psi^T (lambda I + psi P psi^T)^-1, x += K e,
+    P = (P - K psi P) / lambda. Memory of about 1 / (1 - lambda) samples.
+
+    **Arguments:**
+
+    - `forgetting`: lambda in (0, 1]; 1 weighs all samples equally (a fixed plant).
+    - `init_cov`: P at the start, `init_cov * I` (large: trust the data; small: trust the
+        starting network).
+    - `safeguards`: a `Safeguards`.
+    """
+
+    forgetting: Float[ArrayLike, ""]
+    init_cov: Float[ArrayLike, ""]
+
+    def __init__(self, forgetting=0.999, init_cov=1.0, safeguards: Safeguards | None = None):
+        self.forgetting = _number("forgetting", forgetting)
+        if not isinstance(self.forgetting, jax.Array) and not float(self.forgetting) <= 1.0:
+            raise ValueError(f"`forgetting` must be in (0, 1]; got {forgetting!r}.")
+        self.init_cov = _number("init_cov", init_cov)
+        self.safeguards = _check_safeguards(safeguards)
+
+    def initial_cov(self, n_params, dtype):
+        return jnp.asarray(self.init_cov, dtype) * jnp.eye(n_params, dtype=dtype)
+
+    def gain(self, cov, psi, e):
+        lam = jnp.asarray(self.forgetting, cov.dtype)
+        p_psi = cov @ psi.T  # (P, n_out)
+        s = lam * jnp.eye(psi.shape[0], dtype=cov.dtype) + psi @ p_psi
+        if psi.shape[0] == 1:  # no LU for a 1 x 1 system
+            k = p_psi / s[0, 0]
+        else:
+            k = jnp.linalg.solve(s, p_psi.T).T
+        new = (cov - k @ p_psi.T) / lam
+        return k @ e, 0.5 * (new + new.T)  # symmetric against rounding
+
+
+class OnlineGradient(AbstractOnlineRule):
+    """A plain gradient step on the instantaneous error: x += eta psi^T e.
+
+    **Arguments:**
+
+    - `learning_rate`: eta >= 0 (0 keeps the parameters: a free run that still carries the
+        sensitivities).
+    - `normalised`: divide the step by 1 + |psi|^2 (normalised LMS: scale-free and stable for
+        eta < 2 on a linear model).
+    - `safeguards`: a `Safeguards` (`max_cov` is not used).
+    """
+
+    learning_rate: Float[ArrayLike, ""]
+    normalised: bool = eqx.field(static=True)
+
+    def __init__(self, learning_rate=1e-3, *, normalised=False, safeguards=None):
+        self.learning_rate = _number("learning_rate", learning_rate, allow_zero=True)
+        if not isinstance(normalised, bool):
+            raise TypeError(f"`normalised` must be a bool; got {normalised!r}.")
+        self.normalised = normalised
+        self.safeguards = _check_safeguards(safeguards)
+
+    def initial_cov(self, n_params, dtype):
+        return jnp.zeros((0,), dtype)
+
+    def gain(self, cov, psi, e):
+        step = jnp.asarray(self.learning_rate, psi.dtype) * (psi.T @ e)
+        if self.normalised:
+            step = step / (1.0 + jnp.sum(psi * psi))
+        return step, cov
+
+
+def _check_safeguards(safeguards):
+    if safeguards is None:
+        return Safeguards()
+    if not isinstance(safeguards, Safeguards):
+        raise TypeError(
+            f"`safeguards` must be a jaxdrn.Safeguards; got {type(safeguards).__name__}."
+        )
+    return safeguards
