@@ -116,6 +116,11 @@ def _limit(v, size, bound):
     return jnp.where(over, v * (bound / jnp.where(over, size, 1.0)), v), over
 
 
+def _trace(a):
+    # the strided diagonal: jnp.trace masks and sums the whole matrix, a pass over P x P
+    return jnp.sum(a.reshape(-1)[:: a.shape[0] + 1])
+
+
 def _norm(v):
     return jnp.sqrt(jnp.sum(v * v))
 
@@ -132,6 +137,10 @@ class AbstractOnlineRule(eqx.Module):
         """The covariance at the start (and after a reset)."""
         raise NotImplementedError
 
+    def initial_trace(self, n_params: int, dtype) -> Array:
+        """trace of `initial_cov`, without building it."""
+        return _trace(self.initial_cov(n_params, dtype))
+
     def gain(self, cov, psi, e):
         """The parameter change and the new covariance from one sample.
 
@@ -141,7 +150,7 @@ class AbstractOnlineRule(eqx.Module):
         - `psi`: the weighted sensitivity d c(t) / dx, (n_out, n_params), physical units.
         - `e`: the weighted a priori error y(t) - c(t), (n_out,), physical units.
 
-        **Returns:** (dx (n_params,), new covariance).
+        **Returns:** (dx (n_params,), new covariance, its trace).
         """
         raise NotImplementedError
 
@@ -250,17 +259,22 @@ def online_step(rule: AbstractOnlineRule, unravel, read, carry, xs):
     root_w = jnp.sqrt(w)
     # physical units, so that F of eq. (12) is what the recursion minimises (with forgetting)
     psi, e = root_w[:, None] * s, root_w * (yn - c)
-    dx, cov_new = rule.gain(cov, psi, e)
+    dx, cov_new, trace = rule.gain(cov, psi, e)
     dx, dx_clipped = _limit(dx, _norm(dx), guard.max_step)
     cov_limited = jnp.asarray(False)
     if cov.size and guard.max_cov is not None:
-        cov_new, cov_limited = _limit(cov_new, jnp.trace(cov_new), guard.max_cov * x.shape[0])
-    ok = jnp.all(jnp.isfinite(dx)) & jnp.all(jnp.isfinite(cov_new)) & jnp.all(jnp.isfinite(s))
+        bound = guard.max_cov * x.shape[0]
+        factor, cov_limited = _limit(jnp.ones((), x.dtype), trace, bound)
+        cov_new, trace = factor * cov_new, factor * trace
+    # no reduction over the new P (it would cost a pass over P x P): its trace stands for it
+    ok = jnp.all(jnp.isfinite(dx)) & jnp.isfinite(trace) & jnp.all(jnp.isfinite(s))
     x = jnp.where(ok, x + dx, x)
-    cov = jnp.where(ok, cov_new, rule.initial_cov(x.shape[0], x.dtype))
+    if cov.size:
+        cov0 = rule.initial_cov(x.shape[0], x.dtype)
+        trace0 = rule.initial_trace(x.shape[0], x.dtype)
+        cov, trace = jnp.where(ok, cov_new, cov0), jnp.where(ok, trace, trace0)
     s = jnp.where(ok, s, 0.0)
     shist = tuple(jnp.where(ok, a, 0.0) for a in shist)
     flags = jnp.stack([s_clipped, dx_clipped, cov_limited & ok, ~ok])
-    trace = jnp.trace(cov) if cov.size else jnp.zeros((), x.dtype)
     c_phys = model._scale_out(c)
     return (x, cov, (c,) + chist[:-1], (s,) + shist[:-1], phist), (c_phys, OnlineInfo(flags, trace))

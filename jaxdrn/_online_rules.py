@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
-from ._online import AbstractOnlineRule, Safeguards, _number
+from ._online import AbstractOnlineRule, Safeguards, _number, _trace
 
 
 class OnlineRLS(AbstractOnlineRule):
@@ -38,16 +38,27 @@ class OnlineRLS(AbstractOnlineRule):
     def initial_cov(self, n_params, dtype):
         return jnp.asarray(self.init_cov, dtype) * jnp.eye(n_params, dtype=dtype)
 
+    def initial_trace(self, n_params, dtype):
+        return jnp.asarray(self.init_cov, dtype) * n_params
+
     def gain(self, cov, psi, e):
         lam = jnp.asarray(self.forgetting, cov.dtype)
         p_psi = cov @ psi.T  # (P, n_out)
         s = lam * jnp.eye(psi.shape[0], dtype=cov.dtype) + psi @ p_psi
-        if psi.shape[0] == 1:  # no LU for a 1 x 1 system
-            k = p_psi / s[0, 0]
+        # With s = L L^T and g = P psi^T L^-T: K e = g L^-1 e and K psi P = g g^T. Every entry
+        # g_i g_j is computed as g_j g_i, so P stays exactly symmetric, and trace(P) follows
+        # from |g|^2 without a pass over the new P.
+        if psi.shape[0] == 1:  # no factorisation for a 1 x 1 system
+            root = jnp.sqrt(s[0, 0])
+            g, v = p_psi / root, e / root
+            outer = g[:, 0, None] * g[None, :, 0]
         else:
-            k = jnp.linalg.solve(s, p_psi.T).T
-        new = (cov - k @ p_psi.T) / lam
-        return k @ e, 0.5 * (new + new.T)  # symmetric against rounding
+            chol = jnp.linalg.cholesky(s)
+            g = jax.scipy.linalg.solve_triangular(chol, p_psi.T, lower=True).T
+            v = jax.scipy.linalg.solve_triangular(chol, e, lower=True)
+            outer = jnp.sum(g[:, None, :] * g[None, :, :], axis=-1)
+        trace = (_trace(cov) - jnp.sum(g * g)) / lam
+        return g @ v, (cov - outer) / lam, trace
 
 
 class OnlineGradient(AbstractOnlineRule):
@@ -79,7 +90,7 @@ class OnlineGradient(AbstractOnlineRule):
         step = jnp.asarray(self.learning_rate, psi.dtype) * (psi.T @ e)
         if self.normalised:
             step = step / (1.0 + jnp.sum(psi * psi))
-        return step, cov
+        return step, cov, jnp.zeros((), psi.dtype)
 
 
 def _check_safeguards(safeguards):

@@ -1,0 +1,177 @@
+"""Online identification: per-sample update time and memory, against re-fitting over a window.
+
+What each "per-sample update" costs, for a SISO DRN with m hidden neurons (P = 6 m + 1):
+- ``online_rls``: ``jaxdrn.fit_online``'s compiled scan (RLS with forgetting on the RTRL
+  sensitivities of eq. 14), its time over a record of ``Q_ONLINE`` samples divided by Q; and
+  ``online_gradient`` the same with the plain gradient rule;
+- ``stepwise_call``: one call of the jitted step-wise ``OnlineRLS.update`` from Python (what a
+  control loop pays, dispatch included);
+- (a) ``window_bptt``: after every sample, one reverse-mode gradient of F (eq. 12) over the last W
+  samples (``loss_and_grad(method="bptt")``);
+- (b) ``window_rtrl``: one batch-RTRL gradient over the window (``loss_and_grad(method="rtrl")``),
+  and ``window_rtrl_gn`` one Gauss-Newton pass (J^T J, J^T r, what one LM iteration needs).
+A re-fit needs many such passes per sample; one pass is the baselines' lower bound, so their
+ratios to the online update are lower bounds too.
+
+Memory: XLA's ``temp_size_in_bytes`` of each compiled function: the online scan for Q in
+``Q_MEMORY`` (flat: the carry holds one step), the window passes against W.
+
+Axes (around m = 10, W = 200): W in {50, 200, 1000}, m in {5, 10, 20, 40}. Compile first, then the
+median of repeats of ``block_until_ready``; float64. The machine may be shared: compare ratios.
+
+Run: ``python benchmarks/online.py [--quick]``; writes ``results/online.json``.
+"""
+
+from __future__ import annotations
+
+import _common as C
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+import jaxdrn as jd
+from jaxdrn._loss import as_dataset
+from jaxdrn._online_fit import _run
+from jaxdrn._rtrl import gauss_newton
+
+NAME = "online"
+
+
+def _data(q, seed=0):
+    u = jax.random.uniform(jax.random.PRNGKey(seed), (q,), minval=-1.0, maxval=1.0)
+    y = jd.DRN(10, key=jax.random.PRNGKey(seed + 1))(u)
+    return u, y
+
+
+def _online_case(m, q, rule, repeats):
+    model = jd.DRN(m, key=jax.random.PRNGKey(0))
+    u, y = _data(q)
+    state = rule.init(model)
+    fn = lambda st, uu, yy: _run(rule, st.model, st, uu, yy)[1]
+    compiled, rec = C.compile_stats(fn, state, u, y)
+    t = C.time_median(lambda: compiled(state, u, y), repeats=repeats)
+    return {**rec, **t, "per_sample_s": t["median_s"] / q, "Q": q, "m": m, "P": model.n_params}
+
+
+def _stepwise_case(m, repeats):
+    model = jd.DRN(m, key=jax.random.PRNGKey(0))
+    rule = jd.OnlineRLS()
+    update = eqx.filter_jit(rule.update)
+    state = rule.init(model)
+    u, y = jnp.asarray(0.3), jnp.asarray(0.1)
+    state, _ = update(state, u, y)
+    box = [state]
+
+    def call():
+        box[0], c = update(box[0], u, y)
+        return c
+
+    t = C.time_median(lambda: [call() for _ in range(100)][-1], repeats=repeats)
+    return {**t, "per_sample_s": t["median_s"] / 100, "m": m}
+
+
+def _window_case(m, w, kind, repeats):
+    model = jd.DRN(m, key=jax.random.PRNGKey(0))
+    u, y = _data(w)
+    if kind == "gn":
+        fn = lambda mm, uu, yy: gauss_newton(mm, as_dataset(mm, uu, yy))
+    else:
+        fn = lambda mm, uu, yy: jd.loss_and_grad(mm, uu, yy, method=kind)
+    compiled, rec = C.compile_stats(fn, model, u, y)
+    t = C.time_median(lambda: compiled(model, u, y), repeats=repeats)
+    return {**rec, **t, "per_sample_s": t["median_s"], "W": w, "m": m}
+
+
+def run(quick: bool) -> dict:
+    windows = (50, 200) if quick else (50, 200, 1000)
+    hiddens = (5, 10) if quick else (5, 10, 20, 40)
+    q_online = 1000 if quick else 20000
+    q_memory = (1000, 10000) if quick else (1000, 10000, 100000)
+    repeats = 3 if quick else 9
+    rls, grad = jd.OnlineRLS(), jd.OnlineGradient(1e-3)
+    out: dict = {"quick": quick, "Q_online": q_online, "cases": []}
+    add = lambda variant, **rec: out["cases"].append({"variant": variant, **rec})
+    for m in hiddens:
+        add("online_rls", **_online_case(m, q_online, rls, repeats))
+        add("online_gradient", **_online_case(m, q_online, grad, repeats))
+        add("stepwise_call", **_stepwise_case(m, repeats))
+        for kind, variant in (
+            ("bptt", "window_bptt"),
+            ("rtrl", "window_rtrl"),
+            ("gn", "window_rtrl_gn"),
+        ):
+            for w in windows if m == 10 else (200,):
+                add(variant, **_window_case(m, w, kind, repeats))
+        print(f"m = {m} done", flush=True)
+    for q in q_memory:
+        rec = _online_case(10, q, rls, 1)
+        add("online_rls_memory", **{k: rec[k] for k in ("Q", "m", "temp_bytes", "output_bytes")})
+    out["summary"] = _summary(out["cases"])
+    return out
+
+
+def _find(cases, variant, **keys):
+    for c in cases:
+        if c["variant"] == variant and all(c.get(k) == v for k, v in keys.items()):
+            return c
+    return None
+
+
+def _summary(cases) -> dict:
+    on = _find(cases, "online_rls", m=10)
+    mem = [c for c in cases if c["variant"] == "online_rls_memory"]
+    s = {
+        "online_rls_m10_per_sample_us": on["per_sample_s"] * 1e6,
+        "online_rls_m10_P": on["P"],
+        "stepwise_call_m10_us": _find(cases, "stepwise_call", m=10)["per_sample_s"] * 1e6,
+        "online_temp_bytes_by_Q": {str(c["Q"]): c.get("temp_bytes") for c in mem},
+        "online_temp_flat_in_Q": len({c.get("temp_bytes") for c in mem}) == 1,
+    }
+    for variant in ("window_bptt", "window_rtrl", "window_rtrl_gn"):
+        c = _find(cases, variant, m=10, W=200)
+        s[f"{variant}_W200_over_online"] = c["per_sample_s"] / on["per_sample_s"]
+    return s
+
+
+def markdown(result: dict) -> str:
+    """The RESULTS.md section: per-sample time and temp memory tables."""
+    cases = result["cases"]
+    lines = [
+        f"Per-sample cost of online identification (`fit_online`, record of "
+        f"{result['Q_online']} samples) against one pass over a sliding window of W samples after "
+        "every sample (a re-fit's lower bound). Median of repeats, float64; "
+        f"machine: {result['environment']['cpu_model']}, {result['environment']['cpu_cores']} "
+        "cores (possibly shared: compare ratios).",
+        "",
+        "| m | P | online RLS | online gradient | step-wise call | BPTT window W=200 "
+        "| RTRL window W=200 | RTRL Gauss-Newton W=200 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for m in sorted({c["m"] for c in cases if c["variant"] == "online_rls"}):
+        row = [_find(cases, v, m=m) for v in ("online_rls", "online_gradient", "stepwise_call")]
+        row += [
+            _find(cases, v, m=m, W=200) for v in ("window_bptt", "window_rtrl", "window_rtrl_gn")
+        ]
+        cells = [C.fmt_s(c["per_sample_s"]) if c else "—" for c in row]
+        lines.append(f"| {m} | {row[0]['P']} | " + " | ".join(cells) + " |")
+    lines += ["", "Against the window length (m = 10): time per sample and XLA temp memory.", ""]
+    lines += ["| W | BPTT | BPTT temp | RTRL | RTRL temp | RTRL GN | RTRL GN temp |"]
+    lines += ["|---|---|---|---|---|---|---|"]
+    for w in sorted({c["W"] for c in cases if c["variant"] == "window_bptt" and c["m"] == 10}):
+        cells = []
+        for v in ("window_bptt", "window_rtrl", "window_rtrl_gn"):
+            c = _find(cases, v, m=10, W=w)
+            cells += [C.fmt_s(c["per_sample_s"]), C.fmt_bytes(c.get("temp_bytes"))]
+        lines.append(f"| {w} | " + " | ".join(cells) + " |")
+    mem = result["summary"]["online_temp_bytes_by_Q"]
+    lines += [
+        "",
+        "Online scan temp memory against the record length Q (m = 10): "
+        + ", ".join(f"Q = {q}: {C.fmt_bytes(b)}" for q, b in mem.items())
+        + ".",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    C.main(NAME, __doc__, run)
