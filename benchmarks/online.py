@@ -19,10 +19,18 @@ Memory: XLA's ``temp_size_in_bytes`` of each compiled function: the online scan 
 Axes (around m = 10, W = 200): W in {50, 200, 1000}, m in {5, 10, 20, 40}. Compile first, then the
 median of repeats of ``block_until_ready``; float64. The machine may be shared: compare ratios.
 
+Tracking: ``examples/online_payload.py`` run as it is (a DRN trained off line at the nominal
+payload, then identified on line while the payload drifts from 0 to 2 kg, and after a 1.5 kg
+step); its per-quarter RMSE and forgetting-factor sweep go into the JSON, its figure to
+``docs/online_payload.png`` (full runs).
+
 Run: ``python benchmarks/online.py [--quick]``; writes ``results/online.json``.
 """
 
 from __future__ import annotations
+
+import importlib.util
+import shutil
 
 import _common as C
 import equinox as eqx
@@ -35,6 +43,9 @@ from jaxdrn._online_fit import _run
 from jaxdrn._rtrl import gauss_newton
 
 NAME = "online"
+TITLE = "Online identification (RTRL sample by sample)"
+EXAMPLE = C.HERE.parent / "examples" / "online_payload.py"
+FIGURE = C.HERE.parent / "docs" / "online_payload.png"
 
 
 def _data(q, seed=0):
@@ -106,8 +117,21 @@ def run(quick: bool) -> dict:
     for q in q_memory:
         rec = _online_case(10, q, rls, 1)
         add("online_rls_memory", **{k: rec[k] for k in ("Q", "m", "temp_bytes", "output_bytes")})
+    out["tracking"] = _tracking(quick)
     out["summary"] = _summary(out["cases"])
     return out
+
+
+def _tracking(quick: bool) -> dict:
+    """Run the payload-tracking example; copy its figure next to the docs page (full runs)."""
+    spec = importlib.util.spec_from_file_location("online_payload", EXAMPLE)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    folder = C.out_dir(quick)
+    result = example.main(["--out", str(folder)] + (["--quick"] if quick else []))
+    if not quick:
+        shutil.copyfile(folder / "online_payload.png", FIGURE)
+    return result
 
 
 def _find(cases, variant, **keys):
@@ -131,6 +155,91 @@ def _summary(cases) -> dict:
         c = _find(cases, variant, m=10, W=200)
         s[f"{variant}_W200_over_online"] = c["per_sample_s"] / on["per_sample_s"]
     return s
+
+
+def headline(result: dict) -> list[dict]:
+    """Headline rows: the per-sample update time, flat memory, and the tracking ratio."""
+    s = result["summary"]
+    rows = [
+        {
+            "target": "online update of a 10-neuron DRN (61 parameters) <= 20 µs per sample",
+            "measured": f"{s['online_rls_m10_per_sample_us']:.1f} µs (RLS, compiled scan)",
+            "verdict": s["online_rls_m10_per_sample_us"] <= 20.0,
+        },
+        {
+            "target": "online memory independent of the record length",
+            "measured": "XLA temp "
+            + ", ".join(
+                f"{C.fmt_bytes(b)} at Q = {q}" for q, b in s["online_temp_bytes_by_Q"].items()
+            ),
+            "verdict": s["online_temp_flat_in_Q"],
+        },
+    ]
+    drift = result["tracking"]["records"]["drift"]
+    for joint, entry in drift.items():
+        ratio = entry["last_quarter_ratio"]
+        rows.append(
+            {
+                "target": f"0-2 kg payload drift, {joint}: online last-quarter error <= 1/4 frozen",
+                "measured": f"{entry['online']['rmse'][3]:.4f} / {entry['frozen']['rmse'][3]:.4f}"
+                f" rad = {ratio:.2f}",
+                "verdict": ratio <= 0.25,
+            }
+        )
+    return rows
+
+
+def blocks(result: dict) -> dict[str, str]:
+    """Generated blocks of docs/online.md: timing and memory, tracking, forgetting sweep."""
+    return {
+        "online-cost": markdown(result),
+        "online-tracking": _tracking_table(result["tracking"]),
+        "online-forgetting": _sweep_table(result["tracking"]),
+    }
+
+
+def _tracking_table(tr: dict) -> str:
+    lines = [
+        "RMSE [rad] of the free-run error per quarter of the record, frozen DRN → DRN identified "
+        f"on line (OnlineRLS, forgetting {tr['settings']['forgetting']}, init_cov "
+        f"{tr['settings']['init_cov']}); {tr['settings']['samples']} samples at dt = 0.05 s. "
+        "Frozen networks' validation FIT at the nominal payload: "
+        + ", ".join(f"{v:.1f}%" for v in tr["validation_fit_nominal"])
+        + ".",
+        "",
+        "| record | joint | 1st quarter | 2nd | 3rd | 4th | 4th: online / frozen |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, joints in tr["records"].items():
+        for joint, e in joints.items():
+            pairs = zip(e["frozen"]["rmse"], e["online"]["rmse"], strict=True)
+            cells = [f"{f:.4f} → {o:.4f}" for f, o in pairs]
+            lines.append(
+                f"| {name} | {joint} | " + " | ".join(cells) + f" | {e['last_quarter_ratio']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+def _sweep_table(tr: dict) -> str:
+    sw = tr["forgetting_sweep"]
+    joints = [k for k in sw if k.startswith("joint")]
+    lines = [
+        "Last-quarter RMSE [rad] on the drift record against the forgetting factor "
+        "(frozen: "
+        + ", ".join(
+            f"{j} {v:.4f}" for j, v in zip(joints, sw["frozen_last_quarter_rmse"], strict=True)
+        )
+        + ").",
+        "",
+        "| forgetting | memory ≈ 1/(1-λ) [samples] | " + " | ".join(joints) + " |",
+        "|---|---|" + "---|" * len(joints),
+    ]
+    for i, lam in enumerate(sw["forgetting"]):
+        memory = "∞" if lam >= 1.0 else f"{1.0 / (1.0 - lam):.0f}"
+        lines.append(
+            f"| {lam} | {memory} | " + " | ".join(f"{sw[j][i]:.4f}" for j in joints) + " |"
+        )
+    return "\n".join(lines)
 
 
 def markdown(result: dict) -> str:

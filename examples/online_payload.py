@@ -10,8 +10,8 @@
    with forgetting on the RTRL sensitivities of eq. 14).
 
 Writes `online_payload.png` (payload, error of the frozen and the online model over time, and the
-tracked FIT% over sliding windows) and `online_payload.json` (per-quarter RMSE and FIT%) to
-`--out` (default `out/`).
+tracked FIT% over sliding windows) and `online_payload.json` (per-quarter RMSE and FIT%, and the
+last-quarter RMSE on the drift record for several forgetting factors) to `--out` (default `out/`).
 
     python examples/online_payload.py --out out/
 """
@@ -27,6 +27,7 @@ import jax
 if "--float32" not in sys.argv:  # a script may choose its precision; LM wants float64
     jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxdrn as jd  # noqa: E402
@@ -45,6 +46,13 @@ def parse_args(argv=None):
     p.add_argument("--forgetting", type=float, default=0.998, help="RLS forgetting factor")
     p.add_argument("--init-cov", type=float, default=0.01, help="initial RLS covariance")
     p.add_argument("--window", type=int, default=200, help="samples per tracked-FIT window")
+    p.add_argument(
+        "--sweep",
+        type=float,
+        nargs="*",
+        default=[0.99, 0.995, 0.998, 0.999, 0.9995, 1.0],
+        help="forgetting factors tried on the drift record (last-quarter RMSE)",
+    )
     p.add_argument("--quick", action="store_true", help="a small, fast run")
     p.add_argument("--float32", action="store_true", help="run in float32")
     args = p.parse_args(argv)
@@ -84,6 +92,11 @@ def quarters(err, y):
         out["rmse"].append(rmse)
         out["fit"].append(float(100.0 * (1.0 - rmse / np.std(yy))))
     return out
+
+
+def last_quarter_rmse(model, u, y, rule):
+    """RMSE [rad] of the on-line free-run error in the last quarter of the record."""
+    return quarters(jd.fit_online(model, u, y, rule=rule).history["error"], y)["rmse"][3]
 
 
 def windowed_fit(err, y, window):
@@ -137,20 +150,17 @@ def main(argv=None):
             entry["last_quarter_ratio"] = entry["online"]["rmse"][3] / entry["frozen"]["rmse"][3]
             results["records"].setdefault(name, {})[f"joint {joint + 1}"] = entry
             curves[(name, joint)] = (err_frozen, err_online, y)
-            print(
-                f"  {name}: RMSE per quarter frozen "
-                + " ".join(f"{v:.4f}" for v in entry["frozen"]["rmse"])
-                + " | online "
-                + " ".join(f"{v:.4f}" for v in entry["online"]["rmse"])
-                + f" | last-quarter ratio {entry['last_quarter_ratio']:.3f}",
-                flush=True,
-            )
+            if name == "drift":  # a new forgetting factor is a new value, not a new program
+                sweep = results.setdefault("forgetting_sweep", {"forgetting": args.sweep})
+                sweep.setdefault("frozen_last_quarter_rmse", []).append(entry["frozen"]["rmse"][3])
+                sweep[f"joint {joint + 1}"] = [
+                    last_quarter_rmse(frozen, u, y, jd.OnlineRLS(lam, init_cov=args.init_cov))
+                    for lam in args.sweep
+                ]
     results["wall_s"] = time.perf_counter() - t0
-    results["masses"] = {
-        name: [float(s.extra_mass(t)) for t in np.arange(args.samples) * DT]
-        for name, s in schedules.items()
-    }
-    plot(out / "online_payload.png", curves, results["masses"], args.window)
+    t = jnp.arange(args.samples) * DT
+    masses = {name: np.asarray(s.extra_mass(t)) for name, s in schedules.items()}
+    plot(out / "online_payload.png", curves, masses, args.window)
     (out / "online_payload.json").write_text(json.dumps(results, indent=1) + "\n")
     print(f"wrote {out / 'online_payload.png'} and {out / 'online_payload.json'}")
     return results
@@ -172,7 +182,11 @@ def plot(path, curves, masses, window):
         ax[0, col].set_ylabel("payload [kg]")
         for joint, color in ((0, "C0"), (1, "C1")):
             err_frozen, err_online, y = curves[(name, joint)]
-            rms = lambda e: np.sqrt(np.convolve(e * e, np.ones(window) / window, mode="same"))
+            # trailing window (causal, as a monitor on line would see it)
+            rms = lambda e: np.sqrt(
+                np.convolve(e * e, np.ones(window) / window)[: len(e)]
+                * window / np.minimum(np.arange(1, len(e) + 1), window)
+            )  # fmt: skip
             label = f"joint {joint + 1}"
             ax[1, col].plot(t, rms(err_frozen), color=color, ls="--", label=f"{label} frozen")
             ax[1, col].plot(t, rms(err_online), color=color, label=f"{label} online")
