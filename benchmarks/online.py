@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import importlib.util
 import shutil
+import tempfile
+from pathlib import Path
 
 import _common as C
 import equinox as eqx
@@ -123,14 +125,14 @@ def run(quick: bool) -> dict:
 
 
 def _tracking(quick: bool) -> dict:
-    """Run the payload-tracking example; copy its figure next to the docs page (full runs)."""
+    """Run the payload-tracking example; its figure goes next to the docs page (full runs)."""
     spec = importlib.util.spec_from_file_location("online_payload", EXAMPLE)
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    folder = C.out_dir(quick)
-    result = example.main(["--out", str(folder)] + (["--quick"] if quick else []))
-    if not quick:
-        shutil.copyfile(folder / "online_payload.png", FIGURE)
+    with tempfile.TemporaryDirectory() as folder:
+        result = example.main(["--out", folder] + (["--quick"] if quick else []))
+        figure = C.out_dir(True) / FIGURE.name if quick else FIGURE
+        shutil.copyfile(Path(folder) / FIGURE.name, figure)
     return result
 
 
@@ -217,6 +219,19 @@ def _tracking_table(tr: dict) -> str:
             lines.append(
                 f"| {name} | {joint} | " + " | ".join(cells) + f" | {e['last_quarter_ratio']:.2f} |"
             )
+    ref = tr.get("reference")
+    if ref:
+        kg = next(iter(ref.values()))["payload_kg"]
+        lines += [
+            "",
+            f"Reference at a constant {kg} kg payload (on top of the default M_u), RMSE [rad] on "
+            "a record of its own: the frozen DRN → the same DRN re-trained off line (LM) on "
+            "another record at that payload: "
+            + ", ".join(
+                f"{j} {r['frozen_rmse']:.4f} → {r['refit_rmse']:.4f}" for j, r in ref.items()
+            )
+            + ".",
+        ]
     return "\n".join(lines)
 
 

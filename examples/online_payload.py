@@ -3,7 +3,10 @@
 1. Off line: one SISO DRN per joint (m = 10, 61 parameters) trained with Levenberg-Marquardt on
    the default servo experiment at the nominal payload (`make_dataset`, dt = 0.05 s, the default
    M_u), stopped on a separate validation record; the best of a few initialisations is kept.
-2. On line: two further records of the same experiment, each simulated on its own, in which the
+2. Reference: the same network re-trained off line (LM, from the frozen one) on a record at a
+   constant heavy payload (1.75 kg on top of the default M_u) and scored on another such record:
+   what this network can reach at that payload.
+3. On line: two further records of the same experiment, each simulated on its own, in which the
    payload changes on top of the default M_u (`jaxdrn.PayloadSchedule`): a slow drift from 0 to
    2 kg over the record, and a 1.5 kg step at its middle. The frozen network runs in free run;
    `jaxdrn.fit_online` runs the same network in free run and updates it at every sample (RLS
@@ -53,6 +56,12 @@ def parse_args(argv=None):
         default=[0.99, 0.995, 0.998, 0.999, 0.9995, 1.0],
         help="forgetting factors tried on the drift record (last-quarter RMSE)",
     )
+    p.add_argument(
+        "--reference-payload",
+        type=float,
+        default=1.75,
+        help="payload [kg] of the reference: a DRN re-trained off line at that constant payload",
+    )
     p.add_argument("--quick", action="store_true", help="a small, fast run")
     p.add_argument("--float32", action="store_true", help="run in float32")
     args = p.parse_args(argv)
@@ -70,11 +79,12 @@ def robot_with(schedule):
     )  # fmt: skip
 
 
-def train_frozen(args, data, joint):
-    """The best of `args.seeds` LM runs by validation FIT (the validation record never trains)."""
+def train_frozen(args, data, joint, start=None):
+    """The best of `args.seeds` LM runs by validation FIT (the validation record never trains);
+    from `start` (one run) when given."""
     best = None
-    for seed in range(args.seeds):
-        model = jd.DRN(10, key=jax.random.PRNGKey(seed), **SCALING)
+    for seed in range(args.seeds if start is None else 1):
+        model = jd.DRN(10, key=jax.random.PRNGKey(seed), **SCALING) if start is None else start
         u, y = data.u_train[:, joint], data.y_train[:, joint]
         val = (data.u_val[:, joint], data.y_val[:, joint])
         result = jd.fit(model, u, y, method="lm", epochs=args.epochs, validation=val)
@@ -130,6 +140,10 @@ def main(argv=None):
         name: jd.make_dataset(robot_with(s), key=10 + i, n_train=args.samples, n_val=1)
         for i, (name, s) in enumerate(schedules.items())
     }
+    # what an off-line re-fit at a heavy payload reaches: the network's own limit there
+    heavy = robot_with(jd.PayloadSchedule((0.0,), (args.reference_payload,)))
+    heavy_train = jd.make_dataset(heavy, key=20, n_train=1000, n_val=1000)
+    heavy_test = jd.make_dataset(heavy, key=21, n_train=1000, n_val=1)
     rule = jd.OnlineRLS(args.forgetting, init_cov=args.init_cov)
     results = {"settings": {k: v for k, v in vars(args).items() if k != "out"}, "records": {}}
     curves = {}
@@ -137,6 +151,14 @@ def main(argv=None):
         val_fit, frozen = train_frozen(args, nominal, joint)
         results.setdefault("validation_fit_nominal", []).append(val_fit)
         print(f"joint {joint + 1}: frozen DRN, validation FIT {val_fit:.2f}%", flush=True)
+        refit = train_frozen(args, heavy_train, joint, start=frozen)[1]
+        u, y = heavy_test.u_train[:, joint], heavy_test.y_train[:, joint]
+        ref = {
+            "payload_kg": args.reference_payload,
+            "refit_rmse": float(jd.evaluate(refit, u, y)["rmse"][0]),
+            "frozen_rmse": float(jd.evaluate(frozen, u, y)["rmse"][0]),
+        }
+        results.setdefault("reference", {})[f"joint {joint + 1}"] = ref
         for name, rec in records.items():
             u, y = rec.u_train[:, joint], np.asarray(rec.y_train[:, joint])
             err_frozen = y - np.asarray(frozen(u))

@@ -166,8 +166,7 @@ class AbstractOnlineRule(eqx.Module):
 
         **Returns:** an `OnlineState`.
         """
-        if not isinstance(model, DRN):
-            raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")
+        _check_single(model, "model", "init")
         x = ravel_pytree(model)[0]
         dtype, n = x.dtype, x.shape[0]
         hist = model.max_input_delay
@@ -205,7 +204,10 @@ class AbstractOnlineRule(eqx.Module):
 
         **Returns:** (new state, c(t) physical, shape (n_out,), `OnlineInfo`).
         """
+        if not isinstance(state, OnlineState):
+            raise TypeError(f"`state` must be an OnlineState; got {type(state).__name__}.")
         model = state.model
+        _check_single(model, "state.model", "update")
         x, unravel = ravel_pytree(model)
         u_t = _sample("u_t", u_t, model.n_in, x.dtype)
         y_t = _sample("y_t", y_t, model.n_out, x.dtype)
@@ -224,6 +226,15 @@ class AbstractOnlineRule(eqx.Module):
             count=state.count + 1,
         )
         return new, c, info
+
+
+def _check_single(model, name: str, method: str) -> None:
+    if not isinstance(model, DRN):
+        raise TypeError(f"`{name}` must be a jaxdrn.DRN; got {type(model).__name__}.")
+    if model.w1.ndim != 2:
+        raise TypeError(
+            f"`{name}` is a stacked ensemble; vmap the rule: eqx.filter_vmap(rule.{method})."
+        )
 
 
 def _sample(name: str, v, n: int, dtype):

@@ -117,6 +117,8 @@ def fit_online(
     if state is not None:
         if not isinstance(state, OnlineState):
             raise TypeError(f"`state` must be an OnlineState; got {type(state).__name__}.")
+        if u_init is not None or y_init is not None:
+            raise ValueError("`u_init`/`y_init` come from `state` when it is given; pass neither.")
         model = state.model
     if not isinstance(model, DRN):
         raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")

@@ -250,3 +250,32 @@ def test_bad_input_is_named():
     state = jd.OnlineRLS().init(model)
     with pytest.raises(ValueError, match="u_t"):
         jd.OnlineRLS().update(state, jnp.zeros(3), 0.0)
+    with pytest.raises(TypeError, match="state"):
+        jd.OnlineRLS().update(model, 0.0, 0.0)
+    with pytest.raises(ValueError, match="state"):
+        jd.fit_online(model, u, u, state=state, y_init=jnp.zeros(2))
+    models = jd.init_ensemble(jax.random.split(jax.random.PRNGKey(0), 2), 2)
+    with pytest.raises(TypeError, match="filter_vmap"):
+        jd.OnlineRLS().init(models)
+
+
+@pytest.mark.slow
+def test_payload_example_runs(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "examples" / "online_payload.py"
+    spec = importlib.util.spec_from_file_location("online_payload", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = module.main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "online_payload.png").stat().st_size > 0
+    assert json.loads((tmp_path / "online_payload.json").read_text()) == json.loads(
+        json.dumps(result)
+    )
+    for joints in result["records"].values():
+        for entry in joints.values():
+            assert all(np.isfinite(entry["online"]["rmse"]))
+    drift = result["records"]["drift"]["joint 1"]
+    assert drift["online"]["rmse"][3] < drift["frozen"]["rmse"][3]  # it tracks
