@@ -4,8 +4,8 @@ What each "per-sample update" costs, for a SISO DRN with m hidden neurons (P = 6
 - ``online_rls``: ``jaxdrn.fit_online``'s compiled scan (RLS with forgetting on the RTRL
   sensitivities of eq. 14), its time over a record of ``Q_ONLINE`` samples divided by Q; and
   ``online_gradient`` the same with the plain gradient rule;
-- ``stepwise_call``: one call of the jitted step-wise ``OnlineRLS.update`` from Python (what a
-  control loop pays, dispatch included);
+- ``stepwise_call``: one call of the step-wise ``OnlineRLS.update`` under ``jax.jit`` from Python
+  (what a control loop pays, dispatch included);
 - (a) ``window_bptt``: after every sample, one reverse-mode gradient of F (eq. 12) over the last W
   samples (``loss_and_grad(method="bptt")``);
 - (b) ``window_rtrl``: one batch-RTRL gradient over the window (``loss_and_grad(method="rtrl")``),
@@ -35,7 +35,6 @@ import tempfile
 from pathlib import Path
 
 import _common as C
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -69,7 +68,9 @@ def _online_case(m, q, rule, repeats):
 def _stepwise_case(m, repeats):
     model = jd.DRN(m, key=jax.random.PRNGKey(0))
     rule = jd.OnlineRLS()
-    update = eqx.filter_jit(rule.update)
+    # the rule closed over (constants): a call then flattens only the state (the form the docs
+    # recommend; eqx.filter_jit(rule.update) also re-flattens the rule on every call)
+    update = jax.jit(lambda s, u_t, y_t: rule.update(s, u_t, y_t))
     state = rule.init(model)
     u, y = jnp.asarray(0.3), jnp.asarray(0.1)
     state, _ = update(state, u, y)
@@ -209,16 +210,20 @@ def _tracking_table(tr: dict) -> str:
         + ", ".join(f"{v:.1f}%" for v in tr["validation_fit_nominal"])
         + ".",
         "",
-        "| record | joint | 1st quarter | 2nd | 3rd | 4th | 4th: online / frozen |",
-        "|---|---|---|---|---|---|---|",
+        "| record | joint | 1st quarter | 2nd | 3rd | 4th | 4th: online / frozen "
+        "| 4th, a posteriori feedback |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, joints in tr["records"].items():
         for joint, e in joints.items():
             pairs = zip(e["frozen"]["rmse"], e["online"]["rmse"], strict=True)
             cells = [f"{f:.4f} → {o:.4f}" for f, o in pairs]
-            lines.append(
-                f"| {name} | {joint} | " + " | ".join(cells) + f" | {e['last_quarter_ratio']:.2f} |"
+            post = e.get("a_posteriori_last_quarter_rmse")
+            cells.append(f"{e['last_quarter_ratio']:.2f}")
+            cells.append(
+                "—" if post is None else f"{post:.4f} ({post / e['frozen']['rmse'][3]:.2f})"
             )
+            lines.append(f"| {name} | {joint} | " + " | ".join(cells) + " |")
     ref = tr.get("reference")
     if ref:
         kg = next(iter(ref.values()))["payload_kg"]

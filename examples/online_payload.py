@@ -170,6 +170,9 @@ def main(argv=None):
                 "interventions": online.interventions,
             }
             entry["last_quarter_ratio"] = entry["online"]["rmse"][3] / entry["frozen"]["rmse"][3]
+            # the same rule feeding back c(t) recomputed after each update
+            post = jd.OnlineRLS(args.forgetting, init_cov=args.init_cov, feedback="a posteriori")
+            entry["a_posteriori_last_quarter_rmse"] = last_quarter_rmse(frozen, u, y, post)
             results["records"].setdefault(name, {})[f"joint {joint + 1}"] = entry
             curves[(name, joint)] = (err_frozen, err_online, y)
             if name == "drift":  # a new forgetting factor is a new value, not a new program

@@ -129,9 +129,14 @@ class AbstractOnlineRule(eqx.Module):
     """An online update rule over the flat parameters x of `ravel_pytree(model)`.
 
     Subclasses give the initial covariance and `gain`; `init` and `update` are shared.
+    `feedback` says which c(t) is fed back to later samples: `"a priori"` (the prediction made
+    before the update, a plain free run of the network as it was) or `"a posteriori"` (c(t)
+    recomputed with the parameters just updated, as in output-error adaptive schemes: the fed-back
+    history then matches the current parameters better; one more cell evaluation per sample).
     """
 
     safeguards: Safeguards
+    feedback: str = eqx.field(static=True)
 
     def initial_cov(self, n_params: int, dtype) -> Array:
         """The covariance at the start (and after a reset)."""
@@ -228,6 +233,9 @@ class AbstractOnlineRule(eqx.Module):
         return new, c, info
 
 
+FEEDBACK = ("a priori", "a posteriori")
+
+
 def _check_single(model, name: str, method: str) -> None:
     if not isinstance(model, DRN):
         raise TypeError(f"`{name}` must be a jaxdrn.DRN; got {type(model).__name__}.")
@@ -288,4 +296,6 @@ def online_step(rule: AbstractOnlineRule, unravel, read, carry, xs):
     shist = tuple(jnp.where(ok, a, 0.0) for a in shist)
     flags = jnp.stack([s_clipped, dx_clipped, cov_limited & ok, ~ok])
     c_phys = model._scale_out(c)
+    if rule.feedback == "a posteriori":  # unchanged x after a reset gives c again
+        c = unravel(x).cell(z_in, z_fb)
     return (x, cov, (c,) + chist[:-1], (s,) + shist[:-1], phist), (c_phys, OnlineInfo(flags, trace))

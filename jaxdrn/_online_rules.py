@@ -7,7 +7,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
-from ._online import AbstractOnlineRule, Safeguards, _number, _trace
+from ._online import FEEDBACK, AbstractOnlineRule, Safeguards, _number, _trace
+from ._validate import check_choice
 
 
 class OnlineRLS(AbstractOnlineRule):
@@ -23,17 +24,22 @@ class OnlineRLS(AbstractOnlineRule):
     - `init_cov`: P at the start, `init_cov * I` (large: trust the data; small: trust the
         starting network).
     - `safeguards`: a `Safeguards`.
+    - `feedback`: `"a priori"` or `"a posteriori"` (see `AbstractOnlineRule`).
     """
 
     forgetting: Float[ArrayLike, ""]
     init_cov: Float[ArrayLike, ""]
 
-    def __init__(self, forgetting=0.999, init_cov=1.0, safeguards: Safeguards | None = None):
+    def __init__(
+        self, forgetting=0.999, init_cov=1.0, safeguards: Safeguards | None = None, *,
+        feedback: str = "a priori",
+    ):  # fmt: skip
         self.forgetting = _number("forgetting", forgetting)
         if not isinstance(self.forgetting, jax.Array) and not float(self.forgetting) <= 1.0:
             raise ValueError(f"`forgetting` must be in (0, 1]; got {forgetting!r}.")
         self.init_cov = _number("init_cov", init_cov)
         self.safeguards = _check_safeguards(safeguards)
+        self.feedback = check_choice("feedback", feedback, FEEDBACK)
 
     def initial_cov(self, n_params, dtype):
         return jnp.asarray(self.init_cov, dtype) * jnp.eye(n_params, dtype=dtype)
@@ -71,17 +77,21 @@ class OnlineGradient(AbstractOnlineRule):
     - `normalised`: divide the step by 1 + |psi|^2 (normalised LMS: scale-free and stable for
         eta < 2 on a linear model).
     - `safeguards`: a `Safeguards` (`max_cov` is not used).
+    - `feedback`: `"a priori"` or `"a posteriori"` (see `AbstractOnlineRule`).
     """
 
     learning_rate: Float[ArrayLike, ""]
     normalised: bool = eqx.field(static=True)
 
-    def __init__(self, learning_rate=1e-3, *, normalised=False, safeguards=None):
+    def __init__(
+        self, learning_rate=1e-3, *, normalised=False, safeguards=None, feedback="a priori"
+    ):
         self.learning_rate = _number("learning_rate", learning_rate, allow_zero=True)
         if not isinstance(normalised, bool):
             raise TypeError(f"`normalised` must be a bool; got {normalised!r}.")
         self.normalised = normalised
         self.safeguards = _check_safeguards(safeguards)
+        self.feedback = check_choice("feedback", feedback, FEEDBACK)
 
     def initial_cov(self, n_params, dtype):
         return jnp.zeros((0,), dtype)

@@ -29,7 +29,15 @@ def _rls(forgetting):
     return gain
 
 
-def _reference(model, u, y, gain, init_cov=1.0):
+def _cell(x, m, z_in, z_fb):
+    w1 = x[: 2 * m].reshape(m, 2)
+    w3 = x[2 * m : 4 * m].reshape(m, 2)
+    b1, w2, b2 = x[4 * m : 5 * m], x[5 * m : 6 * m], x[6 * m]
+    hid = np.tanh(w1 @ z_in + w3 @ z_fb + b1)
+    return w2 @ hid + b2, hid, w2, w3
+
+
+def _reference(model, u, y, gain, init_cov=1.0, posteriori=False):
     """Online updates on RTRL sensitivities written out in NumPy from eqs. (9)-(11) and (14), SISO
     only, without safeguards; `gain(cov, psi) -> (K, new cov)` gives x += K e."""
     x = np.asarray(ravel_pytree(model)[0], np.float64)
@@ -40,12 +48,8 @@ def _reference(model, u, y, gain, init_cov=1.0):
     c_hist, s_hist, p_prev = [0.0, 0.0], [np.zeros(x.size), np.zeros(x.size)], 0.0
     preds, states = [], []
     for u_t, y_t in zip(np.asarray(u), np.asarray(y), strict=True):
-        w1 = x[: 2 * m].reshape(m, 2)
-        w3 = x[2 * m : 4 * m].reshape(m, 2)
-        b1, w2, b2 = x[4 * m : 5 * m], x[5 * m : 6 * m], x[6 * m]
         z_in, z_fb = np.array([u_t, p_prev]), np.array(c_hist)
-        hid = np.tanh(w1 @ z_in + w3 @ z_fb + b1)
-        c = w2 @ hid + b2
+        c, hid, w2, w3 = _cell(x, m, z_in, z_fb)
         delta = w2 * (1 - hid**2)
         explicit = np.concatenate(
             [np.outer(delta, z_in).ravel(), np.outer(delta, z_fb).ravel(), delta, hid, [1.0]]
@@ -57,16 +61,18 @@ def _reference(model, u, y, gain, init_cov=1.0):
         x = x + k * e
         preds.append(off + sc * c)
         states.append((x.copy(), cov.copy()))
-        c_hist, s_hist, p_prev = [c, c_hist[0]], [s, s_hist[0]], u_t
+        c_fb = _cell(x, m, z_in, z_fb)[0] if posteriori else c
+        c_hist, s_hist, p_prev = [c_fb, c_hist[0]], [s, s_hist[0]], u_t
     return np.asarray(preds), states
 
 
-def test_one_step_is_a_hand_computed_rls_update():
+@pytest.mark.parametrize("feedback", ["a priori", "a posteriori"])
+def test_one_step_is_a_hand_computed_rls_update(feedback):
     model = jd.DRN(2, key=jax.random.PRNGKey(3), output_scaling=(0.1, 2.0))
     u, key = _record(6)
     y = 0.3 * jnp.sin(jnp.arange(6.0))
-    rule = jd.OnlineRLS(0.9, init_cov=0.5, safeguards=OFF)
-    preds, states = _reference(model, u, y, _rls(0.9), 0.5)
+    rule = jd.OnlineRLS(0.9, init_cov=0.5, safeguards=OFF, feedback=feedback)
+    preds, states = _reference(model, u, y, _rls(0.9), 0.5, feedback == "a posteriori")
     state = rule.init(model)
     update = eqx.filter_jit(rule.update)
     for t in range(6):  # the first step by hand; the next ones add the fed-back sensitivities
@@ -98,7 +104,8 @@ def test_stepwise_form_equals_scan_form():
     model = jd.DRN(4, key=jax.random.PRNGKey(0), input_scaling=(0.0, 2.0))
     u, key = _record(60)
     y = jd.DRN(4, key=key)(u)
-    for rule in (jd.OnlineRLS(0.98), jd.OnlineGradient(0.05, normalised=True)):
+    gradient = jd.OnlineGradient(0.05, normalised=True, feedback="a posteriori")
+    for rule in (jd.OnlineRLS(0.98), gradient):
         # the record in two scans, the second continuing from the first's state
         first = jd.fit_online(model, u[:30], y[:30], rule=rule)
         second = jd.fit_online(model, u[30:], y[30:], rule=rule, state=first.state)
@@ -233,6 +240,8 @@ def test_bad_input_is_named():
         jd.OnlineGradient(-1.0)
     with pytest.raises(ValueError, match="max_step"):
         jd.Safeguards(max_step=0.0)
+    with pytest.raises(ValueError, match="feedback"):
+        jd.OnlineRLS(0.9, feedback="posterior")
     with pytest.raises(TypeError, match="safeguards"):
         jd.OnlineRLS(0.9, safeguards={"max_step": 1.0})
     with pytest.raises(TypeError, match="rule"):
