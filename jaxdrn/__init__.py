@@ -64,7 +64,7 @@ from ._uncertainty import PayloadSchedule as PayloadSchedule
 from ._online import AbstractOnlineRule as AbstractOnlineRule
 from ._online import OnlineInfo as OnlineInfo
 from ._online import OnlineState as OnlineState
-from ._online import Safeguards as Safeguards
+from ._online_guard import Safeguards as Safeguards
 from ._online_rules import OnlineGradient as OnlineGradient
 from ._online_rules import OnlineRLS as OnlineRLS
 from ._online_fit import fit_online as fit_online

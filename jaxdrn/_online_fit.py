@@ -12,7 +12,8 @@ from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
 from ._loss import check_data, raw_sequences
-from ._online import FLAGS, AbstractOnlineRule, OnlineState, online_step
+from ._online import AbstractOnlineRule, OnlineState, online_step
+from ._online_guard import FLAGS
 from ._online_rules import OnlineRLS
 from ._rtrl import _stream
 

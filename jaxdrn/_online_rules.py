@@ -7,7 +7,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
-from ._online import FEEDBACK, AbstractOnlineRule, Safeguards, _number, _trace
+from ._online import FEEDBACK, AbstractOnlineRule
+from ._online_guard import Safeguards, _number, _trace
 from ._validate import check_choice
 
 
