@@ -70,3 +70,14 @@ from ._options import Stopping as Stopping
 from ._problem import AbstractProblem as AbstractProblem
 from ._stop import StopReason as StopReason
 from ._train import DRNProblem as DRNProblem
+
+# --- online identification: RTRL sample by sample, payload schedules ---
+from ._uncertainty import PayloadSchedule as PayloadSchedule
+from ._online import AbstractOnlineRule as AbstractOnlineRule
+from ._online import OnlineInfo as OnlineInfo
+from ._online import OnlineState as OnlineState
+from ._online_guard import Safeguards as Safeguards
+from ._online_rules import OnlineGradient as OnlineGradient
+from ._online_rules import OnlineRLS as OnlineRLS
+from ._online_fit import fit_online as fit_online
+from ._online_fit import OnlineResult as OnlineResult
