@@ -277,6 +277,17 @@ def _inputs(cfg: Config, u, j: int):
     return u[:, j] if cfg.structure == "siso" else u
 
 
+def optimiser(args):
+    """Levenberg-Marquardt with trainlm's defaults, or the optax optimiser of --method."""
+    import optax
+
+    if args.method == "lm":
+        return jd.LevenbergMarquardt()
+    return (
+        optax.adam(args.learning_rate) if args.method == "adam" else optax.sgd(args.learning_rate)
+    )
+
+
 def train_config(args, cfg: Config, recs, tag: str, key):
     """Train DRN 1 and DRN 2 of one configuration; each the best of an ensemble by stopping."""
     suffix = "" if tag == "default" else f"_{tag}"
@@ -300,10 +311,9 @@ def train_config(args, cfg: Config, recs, tag: str, key):
             _inputs(cfg, tr["u"], j),
             tr["y"][:, j],
             validation=(_inputs(cfg, st["u"], j), st["y"][:, j]),
-            method=args.method,
+            optimiser=optimiser(args),
             gradient=args.gradient,
-            epochs=args.epochs,
-            learning_rate=args.learning_rate,
+            stopping=jd.Stopping(epochs=args.epochs),  # trainlm's rules: 6 validation failures
         )
         nets[name] = res.best_model
         info[name] = {
@@ -311,7 +321,7 @@ def train_config(args, cfg: Config, recs, tag: str, key):
             "members": args.members,
             "best": int(res.best),
             "best_epoch": int(res.best_epoch[res.best]),
-            "stop_reasons": list(res.stop_reasons),
+            "stop_reasons": [str(r) for r in res.stop_reasons],
             "diverged": int(np.sum(res.diverged)),
         }
     return nets, info
