@@ -65,6 +65,7 @@ nav:
   - Getting started: index.md
   - The paper:
       - Reproducing the paper: reproducing.md
+      - Reproduction results: reproduce-results.md
       - Reading the paper: reading-the-paper.md
   - User guide:
       - The plant: plant.md
@@ -84,6 +85,4 @@ nav:
       - Training: api/training.md
       - Persistence: api/persistence.md
       - Metrics: api/metrics.md
-      # LEAD: when the identification names land (fit_online, fit_physics, IOData, identify,
-      # predict, residual_analysis, fit_arx ...), add their page here, e.g.
-      # - Identification: api/identification.md
+      - Identification: api/identification.md
