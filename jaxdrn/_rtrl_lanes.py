@@ -7,12 +7,22 @@ form with the explicit derivatives of eqs. (9)-(11), delta = w2 (1 - y^2):
 de c/dw1 = delta (x) z_in, de c/dw3 = delta (x) z_fb, de c/db1 = delta, de c/dw2 = y,
 de c/db2 = 1 and de c/dc(t-k) = sum_j delta_j w3[j, k]. Every step is then a few elementwise
 loops over (P, chunk) arrays that stay in cache; `lax.map` runs the chunks one after another.
-Measured at m = 10, K = 4096 on one core, that loop is bound by cache bandwidth: each step reads
-and writes a few (P, chunk) arrays (the sensitivities and the gradient), so float32 is twice as
-fast as float64.
+
+The same pass gives three results (`want`): F and its gradient (eq. 13), the Gauss-Newton terms
+J^T W J and J^T W r of Levenberg-Marquardt, or F alone (LM's trial points). For J^T W J the
+sensitivity rows of one loop iteration are stacked and multiplied in one matrix product per
+iteration, instead of one (P, P) outer product per step; the (Q, P) Jacobian never exists.
+
+Where the time goes (measured at m = 10 on the 2-core benchmark machine, see
+benchmarks/limits.py): each step reads and writes a few (P, chunk) arrays (the sensitivity ring
+and the gradient), so the gradient is bound by cache bandwidth, not by arithmetic, and float32
+is about twice as fast as float64. The chunks are split into `groups` that are independent loops
+in one compiled program, so that XLA:CPU can run them on different cores at the same time.
 """
 
 from __future__ import annotations
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -21,14 +31,31 @@ from jax.flatten_util import ravel_pytree
 from ._drn import DRN
 from ._loss import RawSeq
 
+WANTS = ("grad", "gn", "loss")
+
 
 def supported(models: DRN) -> bool:
     """Whether the lane layout handles this configuration (one output; any inputs and delays)."""
     return models.n_out == 1
 
 
-def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
-    """F (B,) and dF/dx (P, B) for one chunk of B members, flat weights xc (P, B)."""
+def default_groups() -> int:
+    """Independent member groups per call: one per CPU core the process may use (1 elsewhere).
+
+    On a GPU one group (all chunks in one loop, or one wide chunk) is the right layout; on a CPU
+    each group is a loop that XLA can run on a core of its own.
+    """
+    if jax.default_backend() != "cpu":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, int(cores or 1))
+
+
+def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
+    """One chunk of B members, flat weights xc (P, B): F (B,) and, by `want`, the derivatives.
+
+    **Returns:** `(F,)`, `(F, dF/dx (P, B))` or `(F, J^T W J (B, P, P), J^T W r (P, B))`.
+    """
     m, di, df = template.hidden, template.w1.shape[1], template.w3.shape[1]
     dtype = xc.dtype
     # rows of x in ravel_pytree order: w1 (m, di), w3 (m, df), b1, w2, b2 (row-major)
@@ -43,6 +70,7 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
     in_delays = template.input_delays
     out_sc = template.output_scaling
     wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
+    sens = want != "loss"
 
     # The sensitivities dc(t-k)/dx live in a ring of h slots, s(t) in slot t mod h. Rotating a
     # tuple history instead makes XLA copy every (P, B) slot each step (the while loop's carry
@@ -52,7 +80,8 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
     period = h * unroll
 
     def step(carry, u_t, y_t, phase):
-        phist, chist, slots, f, g = carry
+        """One time step; returns the new carry and (s(t), r(t)) for the J^T W J block."""
+        phist, chist, slots, acc = carry
         pt = template._scale_in(u_t.astype(dtype))  # (n_in,), shared by all members
         z_in = jnp.concatenate([pt if d == 0 else phist[d - 1] for d in in_delays])
         z_fb = [chist[d - 1] for d in delays]  # (B,) each
@@ -60,6 +89,10 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
         n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
         y = jnp.tanh(n)  # eq. (10)
         c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
+        r = c - template._unscale_out(y_t.astype(dtype))[0]
+        new = ((pt,) + phist[:-1] if phist else (), (c,) + chist[:-1])
+        if not sens:
+            return new + (slots, (acc[0] + wgt * r * r,)), None
         delta = w2 * (1.0 - y * y)  # (m, B)
         ex = jnp.concatenate(
             [
@@ -73,16 +106,29 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
         s = ex
         for k, d in enumerate(delays):  # eq. (14): de c/dc(t-d) = sum_j delta_j w3[j, k]
             s = s + jnp.sum(delta * w3[:, k], axis=0) * slots[(phase - d) % h]
-        r = c - template._unscale_out(y_t.astype(dtype))[0]
-        wr = wgt * r
         slots = slots[:phase] + (s,) + slots[phase + 1 :]  # s(t - h) is no longer needed
-        return (
-            (pt,) + phist[:-1] if phist else (),
-            (c,) + chist[:-1],
-            slots,
-            f + wr * r,
-            g + (2.0 * wr) * s,  # eq. (13)
-        )
+        wr = wgt * r
+        if want == "grad":
+            acc = (acc[0] + wr * r, acc[1] + (2.0 * wr) * s)  # eq. (13)
+        else:  # J^T W r here; J^T W J per block of steps in `flush`
+            acc = (acc[0] + wr * r, acc[1], acc[2] + wr * s)
+        return new + (slots, acc), s
+
+    def flush(acc, rows):
+        """Add sum_t w s(t) s(t)^T over a block of steps to J^T W J, as one matrix product."""
+        if want != "gn" or not rows:
+            return acc
+        blk = jnp.stack(rows).transpose(2, 0, 1)  # (B, T, P): the members are the batch
+        jtj = acc[1] + wgt * jnp.einsum("btp,btq->bpq", blk, blk)
+        return (acc[0], jtj, acc[2])
+
+    def run(carry, us, ys, phases):
+        rows = []
+        for j, ph in enumerate(phases):
+            carry, s = step(carry, us[j], ys[j], ph)
+            rows.append(s)
+        phist, chist, slots, acc = carry
+        return phist, chist, slots, flush(acc, rows if sens else [])
 
     def one(seq: RawSeq):
         q = seq.u.shape[0]
@@ -92,43 +138,77 @@ def _chunk_grad(template: DRN, xc, seqs: list[RawSeq], unroll: int):
             t0 = i * period
             us = jax.lax.dynamic_slice_in_dim(seq.u, t0, period)
             ys = jax.lax.dynamic_slice_in_dim(seq.y, t0, period)
-            for j in range(period):
-                carry = step(carry, us[j], ys[j], j % h)
-            return carry
+            return run(carry, us, ys, [j % h for j in range(period)])
 
         p0 = tuple(seq.p0[k] for k in range(seq.p0.shape[0]))
         c0 = tuple(jnp.broadcast_to(seq.c0[k, 0], (b,)) for k in range(h))
         # slot (-k) mod h holds s(-k) = 0: the initial conditions do not depend on x
-        s0 = tuple(jnp.zeros((p, b), dtype) for _ in range(h))
-        carry = (p0, c0, s0, jnp.zeros((b,), dtype), jnp.zeros((p, b), dtype))
-        carry = jax.lax.fori_loop(0, n_iter, body, carry)
-        for t in range(n_iter * period, q):  # the last q mod period steps (period | t0)
-            carry = step(carry, seq.u[t], seq.y[t], t % h)
-        return carry[3], carry[4]
+        s0 = tuple(jnp.zeros((p, b), dtype) for _ in range(h)) if sens else ()
+        zeros = jnp.zeros((b,), dtype), jnp.zeros((b, p, p), dtype), jnp.zeros((p, b), dtype)
+        acc = {"loss": zeros[:1], "grad": (zeros[0], zeros[2]), "gn": zeros}[want]
+        carry = jax.lax.fori_loop(0, n_iter, body, (p0, c0, s0, acc))
+        t0 = n_iter * period  # the last q mod period steps (period | t0)
+        carry = run(carry, seq.u[t0:], seq.y[t0:], [t % h for t in range(t0, q)])
+        return carry[3]
 
     parts = [one(seq) for seq in seqs]
-    return sum(f for f, _ in parts), sum(g for _, g in parts)
+    return tuple(sum(a) for a in zip(*parts, strict=True))
 
 
-def lanes_loss_and_flat_grad(models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1):
+def lanes_pass(
+    template: DRN, xs, seqs: list[RawSeq], *, want: str, chunk: int, unroll: int = 1, groups=1
+):
+    """F (and its derivatives) for K flat parameter vectors of one configuration, in lanes.
+
+    **Arguments:**
+    - `template`: a DRN of the configuration (gives the layout, delays and scaling).
+    - `xs`: flat parameters (K, P) in the order of `ravel_pytree(template)`.
+    - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
+    - `want`: `"grad"` (F, dF/dx), `"gn"` (F, J^T W J, J^T W r; dF/dx = 2 J^T W r) or `"loss"`.
+    - `chunk`: members per chunk (the lane width of every step's arrays). K need not be a
+      multiple: the last chunk is padded with copies of the last member and cut off again.
+    - `unroll`: rings of h = max feedback delay time steps per loop iteration (also the block
+      of rows per J^T W J product).
+    - `groups`: independent loops the chunks are split into (XLA:CPU may run them on different
+      cores at once); `None` for one per CPU core (`default_groups`).
+
+    **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
+    """
+    if want not in WANTS:
+        raise ValueError(f"`want` must be one of {WANTS}; got {want!r}.")
+    k, p = xs.shape
+    b = min(chunk, k)
+    n = -(-k // b)
+    groups = default_groups() if groups is None else groups
+    g = max(1, min(int(groups), n))
+    n = -(-n // g) * g  # whole chunks per group
+    if n * b > k:  # copies compute what the last member computes, so they cannot fail
+        xs = jnp.concatenate([xs, jnp.repeat(xs[-1:], n * b - k, axis=0)])
+    lanes = xs.reshape(g, n // g, b, p).transpose(0, 1, 3, 2)  # (groups, chunks, P, B)
+    fn = lambda xc: _chunk_pass(template, xc, seqs, unroll, want)
+    # one lax.map per group: the loops share no data, so nothing orders one after the other
+    outs = [jax.lax.map(fn, lanes[i]) for i in range(g)]
+    out = tuple(jnp.concatenate(a) for a in zip(*outs, strict=True))
+    f = out[0].reshape(n * b)[:k]
+    if want == "loss":
+        return (f,)
+    if want == "grad":
+        return f, out[1].transpose(0, 2, 1).reshape(n * b, p)[:k]
+    return f, out[1].reshape(n * b, p, p)[:k], out[2].transpose(0, 2, 1).reshape(n * b, p)[:k]
+
+
+def lanes_loss_and_flat_grad(
+    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1
+):
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
     **Arguments:**
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`: members per chunk (the lane width of every step's arrays). K need not be a
-      multiple: the last chunk is padded with copies of the last member and cut off again.
-    - `unroll`: rings of h = max feedback delay time steps per loop iteration.
+    - `chunk`, `unroll`, `groups`: as for `lanes_pass`.
 
     **Returns:** (F (K,), flat gradients (K, P) in the order of `ravel_pytree` of one member).
     """
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)
-    k, p = xs.shape
-    b = min(chunk, k)
-    n = -(-k // b)
-    if n * b > k:  # copies compute what the last member computes, so they cannot fail
-        xs = jnp.concatenate([xs, jnp.repeat(xs[-1:], n * b - k, axis=0)])
-    lanes = xs.reshape(n, b, p).transpose(0, 2, 1)  # (chunks, P, B): members last
-    f, g = jax.lax.map(lambda xc: _chunk_grad(template, xc, seqs, unroll), lanes)
-    return f.reshape(n * b)[:k], g.transpose(0, 2, 1).reshape(n * b, p)[:k]
+    return lanes_pass(template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups)
