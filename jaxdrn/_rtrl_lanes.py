@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
-from ._loss import RawSeq
+from ._loss import RawSeq, SeqData
 
 WANTS = ("grad", "gn", "loss")
 
@@ -51,7 +51,29 @@ def default_groups() -> int:
     return max(1, int(cores or 1))
 
 
-def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
+def _reader(template: DRN, seq: RawSeq | SeqData, dtype):
+    """What one step reads: (initial input history, per-step arrays, read(phist, xs_t)).
+
+    `read` returns (new input history, z_in(t) (di,), normalised target (), weight ()). A
+    `RawSeq` is delayed and scaled step by step (nothing of length Q is built); a `SeqData` is
+    read as prepared, with its per-sample weights (zero on padding).
+    """
+    if isinstance(seq, SeqData):
+        read = lambda phist, xs: ((), xs[0].astype(dtype), xs[1][0], xs[2][0])
+        return (), (seq.z_in, seq.yn.astype(dtype), seq.w.astype(dtype)), read
+    out_sc = template.output_scaling
+    wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
+
+    def read(phist, xs):
+        pt = template._scale_in(xs[0].astype(dtype))  # (n_in,), shared by all members
+        z_in = jnp.concatenate([pt if d == 0 else phist[d - 1] for d in template.input_delays])
+        hist = (pt,) + phist[:-1] if phist else ()
+        return hist, z_in, template._unscale_out(xs[1].astype(dtype))[0], wgt
+
+    return tuple(seq.p0[k] for k in range(seq.p0.shape[0])), (seq.u, seq.y), read
+
+
+def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
     """One chunk of B members, flat weights xc (P, B): F (B,) and, by `want`, the derivatives.
 
     **Returns:** `(F,)`, `(F, dF/dx (P, B))` or `(F, J^T W J (B, P, P), J^T W r (P, B))`.
@@ -67,9 +89,6 @@ def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
     p = xc.shape[0]
     h = template.max_feedback_delay
     delays = template.feedback_delays
-    in_delays = template.input_delays
-    out_sc = template.output_scaling
-    wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
     sens = want != "loss"
 
     # The sensitivities dc(t-k)/dx live in a ring of h slots, s(t) in slot t mod h. Rotating a
@@ -79,20 +98,19 @@ def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
     # roles fixed at trace time.
     period = h * unroll
 
-    def step(carry, u_t, y_t, phase):
-        """One time step; returns the new carry and (s(t), r(t)) for the J^T W J block."""
+    def step(carry, xs_t, phase, read):
+        """One time step; returns the new carry and (s(t), w(t)): a row of J and its weight."""
         phist, chist, slots, acc = carry
-        pt = template._scale_in(u_t.astype(dtype))  # (n_in,), shared by all members
-        z_in = jnp.concatenate([pt if d == 0 else phist[d - 1] for d in in_delays])
+        phist, z_in, yn, wgt = read(phist, xs_t)
         z_fb = [chist[d - 1] for d in delays]  # (B,) each
         n = b1 + sum(w1[:, i] * z_in[i] for i in range(di))  # eq. (11)
         n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
         y = jnp.tanh(n)  # eq. (10)
         c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
-        r = c - template._unscale_out(y_t.astype(dtype))[0]
-        new = ((pt,) + phist[:-1] if phist else (), (c,) + chist[:-1])
+        r = c - yn
+        new = (phist, (c,) + chist[:-1])
         if not sens:
-            return new + (slots, (acc[0] + wgt * r * r,)), None
+            return new + (slots, (acc[0] + wgt * r * r,)), (None, None)
         delta = w2 * (1.0 - y * y)  # (m, B)
         ex = jnp.concatenate(
             [
@@ -112,35 +130,35 @@ def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
             acc = (acc[0] + wr * r, acc[1] + (2.0 * wr) * s)  # eq. (13)
         else:  # J^T W r here; J^T W J per block of steps in `flush`
             acc = (acc[0] + wr * r, acc[1], acc[2] + wr * s)
-        return new + (slots, acc), s
+        return new + (slots, acc), (s, wgt)
 
-    def flush(acc, rows):
+    def flush(acc, rows, weights):
         """Add sum_t w s(t) s(t)^T over a block of steps to J^T W J, as one matrix product."""
         if want != "gn" or not rows:
             return acc
         blk = jnp.stack(rows).transpose(2, 0, 1)  # (B, T, P): the members are the batch
-        jtj = acc[1] + wgt * jnp.einsum("btp,btq->bpq", blk, blk)
-        return (acc[0], jtj, acc[2])
+        wblk = blk * jnp.reshape(jnp.stack([jnp.asarray(w, dtype) for w in weights]), (1, -1, 1))
+        return (acc[0], acc[1] + jnp.einsum("btp,btq->bpq", blk, wblk), acc[2])
 
-    def run(carry, us, ys, phases):
-        rows = []
+    def run(carry, xs, phases, read):
+        rows, weights = [], []
         for j, ph in enumerate(phases):
-            carry, s = step(carry, us[j], ys[j], ph)
+            xs_j = jax.tree_util.tree_map(lambda a, j=j: a[j], xs)
+            carry, (s, w) = step(carry, xs_j, ph, read)
             rows.append(s)
+            weights.append(w)
         phist, chist, slots, acc = carry
-        return phist, chist, slots, flush(acc, rows if sens else [])
+        return phist, chist, slots, flush(acc, rows if sens else [], weights)
 
-    def one(seq: RawSeq):
-        q = seq.u.shape[0]
+    def one(seq):
+        p0, xs, read = _reader(template, seq, dtype)
+        q = xs[0].shape[0]
         n_iter = q // period
 
         def body(i, carry):
-            t0 = i * period
-            us = jax.lax.dynamic_slice_in_dim(seq.u, t0, period)
-            ys = jax.lax.dynamic_slice_in_dim(seq.y, t0, period)
-            return run(carry, us, ys, [j % h for j in range(period)])
+            blk = lambda a: jax.lax.dynamic_slice_in_dim(a, i * period, period)
+            return run(carry, jax.tree_util.tree_map(blk, xs), [j % h for j in range(period)], read)
 
-        p0 = tuple(seq.p0[k] for k in range(seq.p0.shape[0]))
         c0 = tuple(jnp.broadcast_to(seq.c0[k, 0], (b,)) for k in range(h))
         # slot (-k) mod h holds s(-k) = 0: the initial conditions do not depend on x
         s0 = tuple(jnp.zeros((p, b), dtype) for _ in range(h)) if sens else ()
@@ -148,7 +166,8 @@ def _chunk_pass(template: DRN, xc, seqs: list[RawSeq], unroll: int, want: str):
         acc = {"loss": zeros[:1], "grad": (zeros[0], zeros[2]), "gn": zeros}[want]
         carry = jax.lax.fori_loop(0, n_iter, body, (p0, c0, s0, acc))
         t0 = n_iter * period  # the last q mod period steps (period | t0)
-        carry = run(carry, seq.u[t0:], seq.y[t0:], [t % h for t in range(t0, q)])
+        tail = jax.tree_util.tree_map(lambda a: a[t0:], xs)
+        carry = run(carry, tail, [t % h for t in range(t0, q)], read)
         return carry[3]
 
     parts = [one(seq) for seq in seqs]
@@ -212,3 +231,55 @@ def lanes_loss_and_flat_grad(
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)
     return lanes_pass(template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups)
+
+
+def _experiments(data: SeqData) -> list[SeqData]:
+    """The experiments of a stacked `SeqData` (leading experiment axis) as a list."""
+    return [jax.tree_util.tree_map(lambda a, i=i: a[i], data) for i in range(data.z_in.shape[0])]
+
+
+def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=None):
+    """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
+
+    For a training loop written for one network and vmapped over an ensemble: unbatched it is
+    the one-network pass; under `vmap` over x (data shared by the members) the batching rule
+    hands the whole batch to `lanes_pass`, so the vmapped loop gets the lane layout without
+    knowing about it. With the data batched too (one dataset per member), it falls back to
+    one member per lane chunk. Not differentiable (it returns derivatives).
+
+    **Arguments:**
+    - `template`: a single-output DRN of the configuration (`supported`).
+    - `want`: as for `lanes_pass`.
+    - `chunk`, `unroll`, `groups`: as for `lanes_pass` (used under `vmap`).
+
+    **Returns:** a function of (x, data) with data a `SeqData` with a leading experiment axis;
+    it returns `F`, `(F, grad)` or `(F, JtJ, Jtr)` for one member (grad = dF/dx = 2 Jtr).
+    """
+    if want not in WANTS:
+        raise ValueError(f"`want` must be one of {WANTS}; got {want!r}.")
+    if not supported(template):
+        raise ValueError("the lane layout needs a single-output DRN (`n_out == 1`).")
+
+    def single(x, data):
+        out = lanes_pass(template, x[None], _experiments(data), want=want, chunk=1, unroll=unroll)
+        out = tuple(a[0] for a in out)
+        return out[0] if want == "loss" else out
+
+    fn = jax.custom_batching.custom_vmap(single)
+
+    @fn.def_vmap
+    def _rule(axis_size, in_batched, x, data):
+        x_batched, data_batched = in_batched
+        if any(jax.tree_util.tree_leaves(data_batched)):
+            x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            out = jax.vmap(single)(x, data)
+        else:
+            x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            seqs = _experiments(data)
+            out = lanes_pass(
+                template, x, seqs, want=want, chunk=chunk, unroll=unroll, groups=groups
+            )
+            out = out[0] if want == "loss" else out
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return fn

@@ -1,0 +1,96 @@
+"""The lane kernels of jaxdrn._rtrl_lanes (gradient, Gauss-Newton terms, loss; member groups; the
+vmap hook) against the one-network RTRL of jaxdrn._rtrl, member by member, in float64."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from jaxdrn import DRN
+from jaxdrn._bptt import total_sse
+from jaxdrn._loss import as_dataset, raw_sequences
+from jaxdrn._rtrl import gauss_newton
+from jaxdrn._rtrl_lanes import lanes_pass, member_fn
+
+CONFIGS = [
+    dict(input_scaling=(0.2, 1.5), output_scaling=(0.1, 3.0)),
+    dict(n_in=2, input_delays=(0, 2), feedback_delays=(1, 3)),
+]
+
+
+def _case(cfg, k=5, q=23, seed=0):
+    rng = np.random.default_rng(seed)
+    template = DRN(3, key=jax.random.PRNGKey(seed), **cfg)
+    draw = lambda a: jnp.asarray(rng.uniform(-0.8, 0.8, (k,) + a.shape))
+    models = jax.tree_util.tree_map(draw, template)
+    xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
+    u = jnp.asarray(rng.normal(size=(q, template.n_in)))
+    y = jnp.asarray(rng.normal(size=(q,)))
+    return template, models, xs, u, y
+
+
+def _close(a, b):
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+
+
+@pytest.mark.parametrize("cfg, groups", [(CONFIGS[0], 2), (CONFIGS[1], 1)])
+def test_lanes_pass_equals_one_network_rtrl(cfg, groups):
+    # K = 5 in chunks of 2 over `groups` loops: padded chunks and groups; unroll 2 leaves a tail
+    template, models, xs, u, y = _case(cfg)
+    ref = jax.vmap(lambda mm: gauss_newton(mm, as_dataset(mm, u, y)))(models)
+    seqs = raw_sequences(template, u, y)
+    run = lambda want: lanes_pass(template, xs, seqs, want=want, chunk=2, unroll=2, groups=groups)
+    f, jtj, jtr = run("gn")
+    for a, b in zip((f, jtj, jtr), ref, strict=True):
+        _close(a, b)
+    f, g = run("grad")
+    _close(f, ref[0])
+    _close(g, 2.0 * ref[2])
+    _close(run("loss")[0], ref[0])
+
+
+def test_member_fn_vmap():
+    # prepared data with two experiments of different lengths (padding weighs zero), as the
+    # training engine holds it; the hook under vmap and unbatched
+    template, models, xs, u, y = _case(CONFIGS[0], k=4, q=19, seed=1)
+    data = as_dataset(template, [u, u[:8]], [y, y[:8]])
+    ref = jax.vmap(lambda mm: gauss_newton(mm, data))(models)
+    gn = member_fn(template, "gn", chunk=3)
+    for a, b in zip(jax.vmap(gn, (0, None))(xs, data), ref, strict=True):
+        _close(a, b)
+    for a, b in zip(gn(xs[1], data), ref, strict=True):
+        _close(a, b[1])
+    loss = member_fn(template, "loss", chunk=3)
+    _close(jax.vmap(loss, (0, None))(xs, data), jax.vmap(lambda mm: total_sse(mm, data))(models))
+
+
+@pytest.mark.slow
+def test_member_fn_per_member_data_and_while_loop():
+    # one dataset per member (the fallback), and the hook inside a vmapped while loop
+    template, models, xs, u, y = _case(CONFIGS[0], k=4, q=19, seed=1)
+    data = as_dataset(template, [u, u[:8]], [y, y[:8]])
+    ref = jax.vmap(lambda mm: gauss_newton(mm, data))(models)
+    grad = member_fn(template, "grad", chunk=3)
+    per_member_data = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 4), data)
+    _close(jax.vmap(grad)(xs, per_member_data)[1], 2.0 * ref[2])
+
+    def descend(x, step):
+        def body(c):
+            i, x = c
+            return i + 1, x - 1e-2 * step(x)
+
+        return jax.lax.while_loop(lambda c: c[0] < 3, body, (0, x))[1]
+
+    unravel = ravel_pytree(template)[1]
+    ours = jax.vmap(lambda x: descend(x, lambda z: grad(z, data)[1]))(xs)
+    theirs = jax.vmap(lambda x: descend(x, lambda z: 2.0 * gauss_newton(unravel(z), data)[2]))(xs)
+    _close(ours, theirs)
+
+
+def test_bad_arguments_are_named():
+    template, _, xs, u, y = _case(CONFIGS[0], k=2)
+    with pytest.raises(ValueError, match="want"):
+        lanes_pass(template, xs, raw_sequences(template, u, y), want="jac", chunk=2)
+    with pytest.raises(ValueError, match="n_out"):
+        member_fn(DRN(2, key=jax.random.PRNGKey(0), n_out=2), "grad", chunk=2)
