@@ -136,7 +136,9 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
         """Add sum_t w s(t) s(t)^T over a block of steps to J^T W J, as one matrix product."""
         if want != "gn" or not rows:
             return acc
-        blk = jnp.stack(rows).transpose(2, 0, 1)  # (B, T, P): the members are the batch
+        # members as the batch of one matrix product per block: (B, T, P)^T (B, T, P); on a
+        # GPU a batched GEMM, on a CPU no faster than the per-member outer products (measured)
+        blk = jnp.stack(rows).transpose(2, 0, 1)  # (B, T, P)
         wblk = blk * jnp.reshape(jnp.stack([jnp.asarray(w, dtype) for w in weights]), (1, -1, 1))
         return (acc[0], acc[1] + jnp.einsum("btp,btq->bpq", blk, wblk), acc[2])
 
@@ -217,14 +219,14 @@ def lanes_pass(
 
 
 def lanes_loss_and_flat_grad(
-    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1
+    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=None
 ):
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
     **Arguments:**
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`, `unroll`, `groups`: as for `lanes_pass`.
+    - `chunk`, `unroll`, `groups`: as for `lanes_pass` (default: one group per CPU core).
 
     **Returns:** (F (K,), flat gradients (K, P) in the order of `ravel_pytree` of one member).
     """

@@ -1,0 +1,436 @@
+"""Limits: each headline kernel's throughput next to the machine's peak, and the bound that applies.
+
+Measured in one run, m = 10 (the paper's SISO DRN, P = 61), float64 unless stated:
+- the machine's peaks: a matmul (FLOP/s, float64 and float32, all cores) and an in-loop
+  streaming update `y += a x` on cache-sized arrays (the bandwidth the lane kernel's per-step
+  loops can get), both compiled by XLA in this process;
+- `ensemble_loss_and_grad` at K = 4096, Q = 1000 (float64 and float32): the lane kernel with all
+  members in one loop (`groups=1`, the baseline) and split into one loop per core (the default);
+  network-steps/s by wall time and per CPU-second, the CPU/wall ratio (how many cores it used);
+- the training engine's per-epoch work under `vmap` for K = 4096: the per-member RTRL (what
+  `fit_ensemble` vmaps today) against the lane hook `jaxdrn._rtrl_lanes.member_fn`, for the
+  gradient (first-order) and the Gauss-Newton terms (LM);
+- `fit_ensemble` time per epoch from K = 1 to 4096 (LM and Adam);
+- one LM iteration of `fit` against pyrenn's `train_LM`, side by side; the first `fit` call in a
+  fresh process (compilation included);
+- LM on long records: time per epoch and the compiled temporaries of the Gauss-Newton pass for
+  Q = 1e3 .. 1e5 (J^T J is accumulated, the Q x P Jacobian never exists).
+
+FLOPs and cache bytes per network-step are counted by hand from the kernel (XLA's cost analysis
+counts a while loop's body once, not per iteration); the counts are in `per_step()`.
+
+Run: ``python benchmarks/limits.py [--quick]``; writes ``benchmarks/results/limits.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+import _common as C
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+import jaxdrn
+from jaxdrn._loss import as_dataset, raw_sequences
+from jaxdrn._rtrl import gauss_newton, rtrl_loss_and_flat_grad
+from jaxdrn._rtrl_lanes import default_groups, lanes_pass, member_fn
+
+NAME = "limits"
+M = 10
+
+
+def _signals(q: int, dtype):
+    t = np.arange(q)
+    u = np.sin(0.05 * t) + 0.3 * np.sin(0.011 * t)
+    y = 0.5 * np.cos(0.03 * t) + 0.1 * u
+    return jnp.asarray(u[:, None], dtype), jnp.asarray(y[:, None], dtype)
+
+
+def timed(fns: dict, repeats: int) -> dict:
+    """Wall and CPU seconds per call of each fn, interleaved (so load changes hit all alike)."""
+    rec = {k: ([], []) for k in fns}
+    for f in fns.values():
+        C.block(f())
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            C.block(f())
+            rec[k][0].append(time.perf_counter() - t0)
+            rec[k][1].append(time.process_time() - c0)
+    out = {}
+    for k, (w, c) in rec.items():
+        out[k] = {
+            "wall_s": statistics.median(w),
+            "wall_min_s": min(w),
+            "cpu_s": statistics.median(c),
+            "cpu_over_wall": statistics.median(c) / statistics.median(w),
+        }
+    return out
+
+
+# ---------------------------------------------------------------- peaks
+
+
+def peaks(quick: bool) -> dict:
+    """Matmul FLOP/s (float64, float32) and in-loop streaming bandwidth on cache-sized arrays."""
+    n = 512 if quick else 1536
+    out = {}
+    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+        a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), dt)
+        f = jax.jit(lambda x: x @ x)
+        t = timed({"mm": lambda a=a, f=f: f(a)}, 3 if quick else 7)["mm"]
+        out[f"matmul_gflops_{name}"] = 2 * n**3 / t["wall_min_s"] / 1e9
+        out[f"matmul_cpu_over_wall_{name}"] = t["cpu_over_wall"]
+        # per CPU-second: what one core delivers, robust to other processes on the machine
+        out[f"matmul_gflops_per_cpu_s_{name}"] = 2 * n**3 / t["cpu_s"] / 1e9
+        # the lane kernel's pattern: a few (P, B) arrays updated in place, step after step
+        p, b, steps = 61, 128, 2000
+        x0 = jnp.ones((p, b), dt)
+
+        def stream(x, y, steps=steps):
+            body = lambda i, c: (c[0], c[0] * 1.0001 + c[1] * 0.999)
+            return jax.lax.fori_loop(0, steps, body, (x, y))[1]
+
+        g = jax.jit(stream)
+        t = timed({"s": lambda g=g, x0=x0: g(x0, x0)}, 3 if quick else 7)["s"]
+        # per step: read x and y, write y
+        moved = 3 * p * b * x0.dtype.itemsize * steps
+        out[f"stream_gbs_{name}"] = moved / t["wall_min_s"] / 1e9
+        out[f"stream_gbs_per_cpu_s_{name}"] = moved / t["cpu_s"] / 1e9
+    out["matrix_n"] = n
+    return out
+
+
+def per_step(m: int = M, di: int = 2, df: int = 2) -> dict:
+    """FLOPs and cache bytes per network-step of the lane kernels, counted from the code."""
+    p = m * (di + df + 2) + 1
+    forward = 2 * m * (di + df) + m + 2 * m + 3 + 3 * m  # eq. (11), (9), r and F, delta
+    sens = m * (di + df) + 2 * m * df + 2 * p * df  # explicit part and eq. (14)
+    grad = forward + sens + 2 * p  # eq. (13)
+    gn = forward + sens + 2 * p + 2 * p * p  # J^T W r and J^T W J (full, one product per block)
+    # per step the fused loops read the two ring slots and the accumulator, write a slot and it
+    passes = 5
+    return {
+        "P": p,
+        "flops_grad": grad,
+        "flops_gn": gn,
+        "flops_loss": forward,
+        "tanh": m,
+        "bytes_grad_float64": passes * p * 8,
+        "bytes_grad_float32": passes * p * 4,
+    }
+
+
+# ---------------------------------------------------------------- ensemble gradient
+
+
+def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(0), k), M, dtype=dt)
+    u, y = _signals(q, dt)
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
+    seqs = raw_sequences(template, u, y)
+    one = jax.jit(lambda x: lanes_pass(template, x, seqs, want="grad", chunk=128, groups=1))
+    api = jax.jit(lambda mm: jaxdrn.ensemble_loss_and_grad(mm, u, y))
+    t = timed({"groups=1": lambda: one(xs), "default": lambda: api(models)}, repeats)
+    for v in t.values():
+        v["msteps_per_s"] = k * q / v["wall_s"] / 1e6
+        v["msteps_per_s_best"] = k * q / v["wall_min_s"] / 1e6
+        v["msteps_per_cpu_s"] = k * q / v["cpu_s"] / 1e6
+    return t
+
+
+def ensemble_gradient(k: int, q: int, repeats: int) -> dict:
+    """ensemble_loss_and_grad at K, Q: one loop (groups=1) against one loop per core."""
+    out = {"K": k, "Q": q, "groups_default": default_groups()}
+    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+        out[name] = _gradient_case(k, q, dt, repeats)
+    return out
+
+
+def engine_epoch(k: int, q: int, repeats: int) -> dict:
+    """One epoch's derivatives as the engine computes them (vmap over members), K members.
+
+    `per_member`: vmap of the one-network RTRL (`fit_ensemble` today, in blocks of 256 as
+    `blocked_vmap` runs them); `lanes`: vmap of `member_fn` (the batching rule runs lanes).
+    """
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(1), k), M)
+    u, y = _signals(q, jnp.float64)
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    unravel = ravel_pytree(template)[1]
+    xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
+    data = as_dataset(template, u, y)
+    blocks = lambda fn: jax.jit(lambda x: jax.lax.map(jax.vmap(fn), x.reshape(-1, min(k, 256), 61)))
+    fns = {
+        "grad_per_member": blocks(lambda x: rtrl_loss_and_flat_grad(unravel(x), data)),
+        "grad_lanes": jax.jit(jax.vmap(lambda x: member_fn(template, "grad", chunk=128)(x, data))),
+        "gn_per_member": blocks(lambda x: gauss_newton(unravel(x), data)),
+        "gn_lanes": jax.jit(
+            jax.vmap(lambda x: member_fn(template, "gn", chunk=64, unroll=8)(x, data))
+        ),
+    }
+    t = timed({n: (lambda f=f: f(xs)) for n, f in fns.items()}, repeats)
+    for v in t.values():
+        v["msteps_per_s"] = k * q / v["wall_s"] / 1e6
+        v["msteps_per_cpu_s"] = k * q / v["cpu_s"] / 1e6
+    return {"K": k, "Q": q, **t}
+
+
+def fit_ensemble_scaling(ks, q: int, epochs: int) -> list[dict]:
+    """fit_ensemble time per epoch against K (LM and Adam), compile excluded."""
+    u, y = _signals(q, jnp.float64)
+    rows = []
+    for k in ks:
+        models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M)
+        for method in ("lm", "adam"):
+            kw = dict(method=method, epochs=epochs, learning_rate=1e-2)
+            C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)  # compile
+            t0 = time.perf_counter()
+            res = jaxdrn.fit_ensemble(models, u, y, **kw)
+            C.block(res.models)
+            wall = time.perf_counter() - t0
+            done = int(np.nanmax(np.sum(np.isfinite(res.history["loss"]), axis=1)))
+            per = wall / max(done, 1)
+            rows.append(
+                {
+                    "K": k,
+                    "method": method,
+                    "epochs": done,
+                    "s_per_epoch": per,
+                    "msteps_per_s": k * q / per / 1e6,
+                }
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------- single network
+
+
+def lm_vs_pyrenn(quick: bool) -> dict:
+    """One LM iteration of fit against pyrenn's train_LM, and the first fit call (fresh process)."""
+    import _reference as R
+    import peers
+
+    q = 200 if quick else 1000
+    iterations = 3 if quick else 20
+    data = R.identification_data(q)
+    u, y = data["u"], data["y"]
+    p = R.random_params(M, seed=0)
+    out = {"Q": q, "iterations": iterations, "data": data["source"]}
+    out["jaxdrn"] = peers.time_jaxdrn_lm(p, u, y, iterations, repeats=3 if quick else 5)
+    out["first_fit_fresh_process"] = peers.time_jaxdrn_lm_fresh(p, u, y, iterations)
+    try:
+        import pyrenn  # noqa: F401
+    except ImportError:
+        out["pyrenn"] = {"skipped": "pyrenn not installed (pip install pyrenn)"}
+        return out
+    out["pyrenn"] = peers.time_pyrenn(p, u, y, iterations)
+    out["pyrenn_over_jaxdrn"] = out["pyrenn"]["per_iteration_s"] / out["jaxdrn"]["per_iteration_s"]
+    return out
+
+
+def long_records(qs, epochs: int) -> list[dict]:
+    """LM time per epoch and the Gauss-Newton pass's compiled temporaries against Q."""
+    model = jaxdrn.DRN(M, key=jax.random.key(3))
+    rows = []
+    for q in qs:
+        u, y = _signals(q, jnp.float64)
+        data = as_dataset(model, u, y)
+        _, rec = C.compile_stats(lambda mm, d: gauss_newton(mm, d), model, data)
+        # the lane pass streams the raw record (delayed and scaled step by step)
+        x = ravel_pytree(model)[0][None]
+        lane = lambda x, u, y: lanes_pass(model, x, raw_sequences(model, u, y), want="gn", chunk=1)
+        _, rec_lane = C.compile_stats(lane, x, u, y)
+        jaxdrn.fit(model, u, y, method="lm", epochs=epochs)  # compile
+        t0 = time.perf_counter()
+        res = jaxdrn.fit(model, u, y, method="lm", epochs=epochs)
+        wall = time.perf_counter() - t0
+        rows.append(
+            {
+                "Q": q,
+                "epochs": res.epochs,
+                "s_per_epoch": wall / max(res.epochs, 1),
+                "gn_temp_bytes": rec.get("temp_bytes"),
+                "gn_argument_bytes": rec.get("argument_bytes"),
+                "gn_lanes_raw_temp_bytes": rec_lane.get("temp_bytes"),
+                "jacobian_bytes_if_materialised": q * 61 * 8,
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+# ---------------------------------------------------------------- run and report
+
+
+def run(quick: bool = False) -> dict:
+    k = 256 if quick else 4096
+    q = 200 if quick else 1000
+    reps = 3 if quick else 5
+    res: dict = {"quick": quick, "m": M, "load_average_start": os.getloadavg()}
+    res["peaks"] = peaks(quick)
+    print(res["peaks"], flush=True)
+    res["per_step"] = per_step()
+    res["ensemble_gradient"] = ensemble_gradient(k, q, reps)
+    print(res["ensemble_gradient"], flush=True)
+    res["engine_epoch"] = engine_epoch(k, q, 3)
+    print(res["engine_epoch"], flush=True)
+    ks = (1, 16, 256) if quick else (1, 16, 256, 1024, 4096)
+    res["fit_ensemble_scaling"] = fit_ensemble_scaling(ks, q, 2 if quick else 3)
+    res["lm_vs_pyrenn"] = lm_vs_pyrenn(quick)
+    print({kk: v for kk, v in res["lm_vs_pyrenn"].items()}, flush=True)
+    qs = (1000, 10_000) if quick else (1000, 10_000, 100_000)
+    res["long_records"] = long_records(qs, 2)
+    res["load_average_end"] = os.getloadavg()
+    res["summary"] = summary(res)
+    return res
+
+
+def summary(res: dict) -> dict:
+    """Headline figures (what RESULTS.md shows)."""
+    s = {}
+    eg = res["ensemble_gradient"]
+    for name in ("float64", "float32"):
+        s[f"grad_{name}_msteps_per_s"] = eg[name]["default"]["msteps_per_s"]
+        s[f"grad_{name}_msteps_per_s_groups1"] = eg[name]["groups=1"]["msteps_per_s"]
+        s[f"grad_{name}_msteps_per_cpu_s"] = eg[name]["default"]["msteps_per_cpu_s"]
+    lm = res["lm_vs_pyrenn"]
+    if "pyrenn_over_jaxdrn" in lm:
+        s["lm_iteration_pyrenn_over_jaxdrn"] = lm["pyrenn_over_jaxdrn"]
+    s["first_fit_s"] = lm["first_fit_fresh_process"].get("first_call_s")
+    return s
+
+
+def _peak(pk: dict, key: str, name: str) -> float:
+    """A peak per CPU-second (older results: derived from the wall figure and CPU/wall)."""
+    got = pk.get(f"{key}_per_cpu_s_{name}")
+    if got is None:
+        ratio = pk.get(f"matmul_cpu_over_wall_{name}", 1.0) if key == "matmul_gflops" else 1.0
+        got = pk[f"{key}_{name}"] / ratio
+    return got
+
+
+def _roof_rows(res: dict) -> list[tuple]:
+    """Per CPU-second: kernel, M steps, GFLOP, % of matmul, GB, % of stream, bound."""
+    pk, ps = res["peaks"], res["per_step"]
+    rows = []
+    for name in ("float64", "float32"):
+        r = res["ensemble_gradient"][name]["default"]
+        sps = r["msteps_per_cpu_s"] * 1e6
+        fl = sps * ps["flops_grad"] / 1e9
+        by = sps * ps[f"bytes_grad_{name}"] / 1e9
+        rows.append(
+            (
+                f"ensemble gradient, {name}, K = {res['ensemble_gradient']['K']}",
+                r["msteps_per_cpu_s"],
+                fl,
+                100 * fl / _peak(pk, "matmul_gflops", name),
+                by,
+                100 * by / _peak(pk, "stream_gbs", name),
+                "cache bandwidth (per-step (P, chunk) loops)",
+            )
+        )
+    ee = res["engine_epoch"]
+    for key, label, fl_key in (
+        ("grad_lanes", "gradient, lane hook under vmap (engine)", "flops_grad"),
+        ("grad_per_member", "gradient, vmapped per member (fit_ensemble today)", "flops_grad"),
+        ("gn_lanes", "Gauss-Newton terms (LM), lane hook under vmap", "flops_gn"),
+        ("gn_per_member", "Gauss-Newton terms (LM), vmapped per member", "flops_gn"),
+    ):
+        sps = ee[key]["msteps_per_cpu_s"] * 1e6
+        fl = sps * ps[fl_key] / 1e9
+        bound = {
+            "grad_lanes": "cache bandwidth, as above",
+            "grad_per_member": "per-step op dispatch on (P,)-vectors",
+            "gn_lanes": "tiny batched matrix products (CPU)",
+            "gn_per_member": "FLOPs of J^T J (2 P^2 per step), far from peak",
+        }[key]
+        peak = _peak(pk, "matmul_gflops", "float64")
+        rows.append((label, ee[key]["msteps_per_cpu_s"], fl, 100 * fl / peak, None, None, bound))
+    return rows
+
+
+def markdown(res: dict) -> str:
+    """The "limits" section of RESULTS.md."""
+    pk, ps = res["peaks"], res["per_step"]
+    f = lambda v, d=1: "—" if v is None else f"{v:.{d}f}"
+    out = [
+        "Each headline kernel next to this machine's peaks, measured in the same run (m = 10, "
+        f"P = {ps['P']}). Peaks: matmul {f(pk['matmul_gflops_float64'])} GFLOP/s float64, "
+        f"{f(pk['matmul_gflops_float32'])} float32 (all cores); streaming update of cache-sized "
+        f"(P, 128) arrays in an XLA loop {f(pk['stream_gbs_float64'])} GB/s per loop (by wall "
+        f"time; per CPU-second {f(_peak(pk, 'matmul_gflops', 'float64'))} GFLOP float64, "
+        f"{f(_peak(pk, 'matmul_gflops', 'float32'))} float32). Nominal for 2 AVX-512 cores at "
+        "2.6 GHz: 166 GFLOP/s float64, 333 float32. Per "
+        f"network-step: gradient {ps['flops_grad']} FLOP and {ps['bytes_grad_float64']} B of "
+        f"cache traffic (float64), Gauss-Newton {ps['flops_gn']} FLOP. Load average at start "
+        f"{f(res['load_average_start'][0], 2)} on {os.cpu_count()} cores (the machine was shared: "
+        "ratios within the run are the figures to trust).",
+        "",
+        "Per CPU-second (one core's work, robust to the other processes; the default gradient "
+        "runs one loop per core, so on a quiet machine its wall throughput is up to "
+        f"{res['ensemble_gradient']['groups_default']}x this):",
+        "",
+        "| kernel | M network-steps | GFLOP | % of matmul | GB | % of stream | bound |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in _roof_rows(res):
+        out.append(
+            f"| {r[0]} | {f(r[1])} | {f(r[2])} | {f(r[3])} | {f(r[4])} | {f(r[5])} | {r[6]} |"
+        )
+    eg = res["ensemble_gradient"]
+    out += [
+        "",
+        f"Ensemble gradient (K = {eg['K']}, Q = {eg['Q']}): one loop against one loop per core",
+        "",
+    ]
+    out += [
+        "| dtype | groups | M steps/s (wall) | M steps/CPU-s | CPU/wall |",
+        "|---|---|---|---|---|",
+    ]
+    for name in ("float64", "float32"):
+        for g, v in eg[name].items():
+            out.append(
+                f"| {name} | {g} | {f(v['msteps_per_s'])} | {f(v['msteps_per_cpu_s'])} | "
+                f"{f(v['cpu_over_wall'], 2)} |"
+            )
+    out += ["", f"fit_ensemble time per epoch against K (Q = {eg['Q']})", ""]
+    out += ["| K | method | s/epoch | M steps/s |", "|---|---|---|---|"]
+    for r in res["fit_ensemble_scaling"]:
+        out.append(
+            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} |"
+        )
+    lm = res["lm_vs_pyrenn"]
+    out += ["", f"Single network (Q = {lm['Q']}): one LM iteration and the first fit call", ""]
+    jl = lm["jaxdrn"]["per_iteration_s"]
+    first = lm["first_fit_fresh_process"].get("first_call_s")
+    pr = lm.get("pyrenn", {}).get("per_iteration_s")
+    out.append(
+        f"jaxdrn {C.fmt_s(jl)} per iteration, pyrenn {C.fmt_s(pr)}"
+        + (f" ({f(lm['pyrenn_over_jaxdrn'])}x)" if pr else " (pyrenn not installed)")
+        + f"; first fit call in a fresh process {C.fmt_s(first)}."
+    )
+    out += [
+        "",
+        "LM on long records (`fit(method='lm')`; compiled temporaries of the Gauss-Newton pass: "
+        "the prepared-data path `fit` uses, and the lane pass on the raw record)",
+        "",
+        "| Q | s/epoch | GN temp (fit's path) | GN temp (lane pass, raw) | Q x P Jacobian |",
+        "|---|---|---|---|---|",
+    ]
+    for r in res["long_records"]:
+        out.append(
+            f"| {r['Q']} | {f(r['s_per_epoch'], 3)} | {C.fmt_bytes(r['gn_temp_bytes'])} | "
+            f"{C.fmt_bytes(r.get('gn_lanes_raw_temp_bytes'))} | "
+            f"{C.fmt_bytes(r['jacobian_bytes_if_materialised'])} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    C.main(NAME, __doc__, run)
