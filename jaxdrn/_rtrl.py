@@ -177,7 +177,10 @@ def rtrl_scan(
         carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc, extra)
         return carry, (s if want == "jac" else None)
 
-    (_, _, acc, _), rows = jax.lax.scan(step, (c_init, s_init, acc0, extra0), xs)
+    # h steps per loop iteration: the rotated histories are back in their carry positions after
+    # h steps, so XLA updates them in place instead of copying every (n_out, P) slot each step
+    carry0 = (c_init, s_init, acc0, extra0)
+    (_, _, acc, _), rows = jax.lax.scan(step, carry0, xs, unroll=max(h, 1))
     if want == "jac":
         sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
         return acc[0], rows * jnp.reshape(sc, (-1, 1))
