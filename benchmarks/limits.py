@@ -332,7 +332,7 @@ def _roof_rows(res: dict) -> list[tuple]:
                 100 * fl / _peak(pk, "matmul_gflops", name),
                 by,
                 100 * by / _peak(pk, "stream_gbs", name),
-                "cache bandwidth (per-step (P, chunk) loops)",
+                "per-step loop passes over (P, chunk) arrays: dispatch and cache traffic",
             )
         )
     ee = res["engine_epoch"]
@@ -345,7 +345,7 @@ def _roof_rows(res: dict) -> list[tuple]:
         sps = ee[key]["msteps_per_cpu_s"] * 1e6
         fl = sps * ps[fl_key] / 1e9
         bound = {
-            "grad_lanes": "cache bandwidth, as above",
+            "grad_lanes": "as the ensemble gradient (same kernel)",
             "grad_per_member": "per-step op dispatch on (P,)-vectors",
             "gn_lanes": "tiny batched matrix products (CPU)",
             "gn_per_member": "FLOPs of J^T J (2 P^2 per step), far from peak",
