@@ -180,19 +180,20 @@ def engine_epoch(k: int, q: int, repeats: int) -> dict:
     return {"K": k, "Q": q, **t}
 
 
-def fit_ensemble_scaling(ks, q: int, epochs: int) -> list[dict]:
+def fit_ensemble_scaling(ks, q: int, epochs: int, methods=("lm", "adam")) -> list[dict]:
     """fit_ensemble time per epoch against K (LM and Adam), compile excluded."""
     u, y = _signals(q, jnp.float64)
     rows = []
     for k in ks:
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M)
-        for method in ("lm", "adam"):
+        for method in methods:
             kw = dict(method=method, epochs=epochs, learning_rate=1e-2)
             C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)  # compile
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = jaxdrn.fit_ensemble(models, u, y, **kw)
             C.block(res.models)
             wall = time.perf_counter() - t0
+            cpu = time.process_time() - c0
             done = int(np.nanmax(np.sum(np.isfinite(res.history["loss"]), axis=1)))
             per = wall / max(done, 1)
             rows.append(
@@ -202,6 +203,7 @@ def fit_ensemble_scaling(ks, q: int, epochs: int) -> list[dict]:
                     "epochs": done,
                     "s_per_epoch": per,
                     "msteps_per_s": k * q / per / 1e6,
+                    "msteps_per_cpu_s": k * q * max(done, 1) / cpu / 1e6,
                 }
             )
             print(rows[-1], flush=True)
@@ -338,7 +340,7 @@ def _roof_rows(res: dict) -> list[tuple]:
     ee = res["engine_epoch"]
     for key, label, fl_key in (
         ("grad_lanes", "gradient, lane hook under vmap (engine)", "flops_grad"),
-        ("grad_per_member", "gradient, vmapped per member (fit_ensemble today)", "flops_grad"),
+        ("grad_per_member", "gradient, vmapped per member (fit_ensemble before)", "flops_grad"),
         ("gn_lanes", "Gauss-Newton terms (LM), lane hook under vmap", "flops_gn"),
         ("gn_per_member", "Gauss-Newton terms (LM), vmapped per member", "flops_gn"),
     ):
@@ -400,11 +402,20 @@ def markdown(res: dict) -> str:
                 f"{f(v['cpu_over_wall'], 2)} |"
             )
     out += ["", f"fit_ensemble time per epoch against K (Q = {eg['Q']})", ""]
-    out += ["| K | method | s/epoch | M steps/s |", "|---|---|---|---|"]
+    out += ["| K | method | s/epoch | M steps/s | M steps/CPU-s |", "|---|---|---|---|---|"]
     for r in res["fit_ensemble_scaling"]:
         out.append(
-            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} |"
+            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} "
+            f"| {f(r.get('msteps_per_cpu_s'), 2)} |"
         )
+    out += [
+        "",
+        "Where it saturates: first-order training runs the members in lanes (the vmap hook of "
+        "`jaxdrn._rtrl_lanes.member_fn`), so its throughput per CPU-second climbs with K while "
+        "each step's fixed cost (a few fused loops) is spread over more lanes, and levels off "
+        "once the lane chunks are full (K of a few hundred), at the lane kernel's rate above. LM "
+        "levels off already at small K: its per-member J^T J (2 P^2 FLOP a step) dominates.",
+    ]
     lm = res["lm_vs_pyrenn"]
     out += ["", f"Single network (Q = {lm['Q']}): one LM iteration and the first fit call", ""]
     jl = lm["jaxdrn"]["per_iteration_s"]

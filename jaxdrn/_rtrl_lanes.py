@@ -240,19 +240,23 @@ def _experiments(data: SeqData) -> list[SeqData]:
     return [jax.tree_util.tree_map(lambda a, i=i: a[i], data) for i in range(data.z_in.shape[0])]
 
 
-def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=None):
+def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=None, single=None):
     """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
 
     For a training loop written for one network and vmapped over an ensemble: unbatched it is
     the one-network pass; under `vmap` over x (data shared by the members) the batching rule
     hands the whole batch to `lanes_pass`, so the vmapped loop gets the lane layout without
-    knowing about it. With the data batched too (one dataset per member), it falls back to
-    one member per lane chunk. Not differentiable (it returns derivatives).
+    knowing about it. With the data batched too (one dataset per batch entry) the entries run
+    one after another. Not differentiable (it returns derivatives).
 
     **Arguments:**
     - `template`: a single-output DRN of the configuration (`supported`).
     - `want`: as for `lanes_pass`.
     - `chunk`, `unroll`, `groups`: as for `lanes_pass` (used under `vmap`).
+    - `single`: the function of (x, data) to use unbatched and with per-member data (the same
+      results, e.g. the one-network scan of `jaxdrn._rtrl`); default the lane pass on one lane.
+      Only the template's configuration and shapes are used, never its values, so neither it
+      nor `single` may close over traced arrays.
 
     **Returns:** a function of (x, data) with data a `SeqData` with a leading experiment axis;
     it returns `F`, `(F, grad)` or `(F, JtJ, Jtr)` for one member (grad = dF/dx = 2 Jtr).
@@ -262,21 +266,29 @@ def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=N
     if not supported(template):
         raise ValueError("the lane layout needs a single-output DRN (`n_out == 1`).")
 
-    def single(x, data):
+    def one_lane(x, data):
         out = lanes_pass(template, x[None], _experiments(data), want=want, chunk=1, unroll=unroll)
         out = tuple(a[0] for a in out)
         return out[0] if want == "loss" else out
 
+    single = one_lane if single is None else single
     fn = jax.custom_batching.custom_vmap(single)
 
     @fn.def_vmap
     def _rule(axis_size, in_batched, x, data):
         x_batched, data_batched = in_batched
+        x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
         if any(jax.tree_util.tree_leaves(data_batched)):
-            x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
-            out = jax.vmap(single)(x, data)
+            # one dataset per batch entry (e.g. an outer vmap over data variants, with the
+            # members in an inner vmap): one entry after another, so that the inner batching
+            # level still meets this rule with its data shared
+            data = jax.tree_util.tree_map(
+                lambda a, bt: a if bt else jnp.broadcast_to(a, (axis_size,) + a.shape),
+                data,
+                data_batched,
+            )
+            out = jax.lax.map(lambda xd: fn(*xd), (x, data))
         else:
-            x = x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
             seqs = _experiments(data)
             out = lanes_pass(
                 template, x, seqs, want=want, chunk=chunk, unroll=unroll, groups=groups

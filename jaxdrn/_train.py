@@ -9,17 +9,21 @@ import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import total_sse
 from ._drn import DRN
 from ._engine import train
-from ._grad import GRADIENT_METHODS, SENSITIVITY, flat_loss_and_grad
+from ._grad import GRADIENT_METHODS, LANE_CHUNK, SENSITIVITY, flat_loss_and_grad
 from ._io import model_config
 from ._loss import as_dataset, check_data, check_drn
 from ._options import Checkpoint, Stopping, keyword_options
 from ._problem import AbstractProblem
 from ._rtrl import gauss_newton
+from ._rtrl_lanes import member_fn
+from ._rtrl_lanes import supported as lanes_supported
 from ._validate import check_choice
 
 
@@ -49,7 +53,15 @@ class DRNProblem(AbstractProblem):
         return gauss_newton(self._unravel(x), data, sensitivity=SENSITIVITY[self.gradient])
 
     def loss_and_grad(self, x, data):
-        return flat_loss_and_grad(self._unravel(x), data, self.gradient)
+        if self.gradient != "rtrl" or not lanes_supported(self.model):
+            return flat_loss_and_grad(self._unravel(x), data, self.gradient)
+        # Under vmap (ensembles) the members run in lanes (jaxdrn._rtrl_lanes), the same numbers
+        # to rounding; one network runs the one-network scan. The layout comes from host zeros,
+        # so the hook closes over no traced arrays.
+        shape = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), self.model)
+        unravel = ravel_pytree(shape)[1]
+        one = lambda xx, d: flat_loss_and_grad(unravel(xx), d, "rtrl")
+        return member_fn(shape, "grad", chunk=LANE_CHUNK, single=one)(x, data)
 
     def fingerprint(self) -> dict:
         return {"model": model_config(self.model), "gradient": self.gradient}
