@@ -9,6 +9,7 @@ omega1_2j)` multiplies `[p(t), p(t-1)]` and `w3[j] = (omega3_1j, omega3_2j)` mul
 (n_out,).
 """
 
+import functools
 import math
 
 import equinox as eqx
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._convert import as_array
 from ._validate import check_choice, check_finite, check_positive_int, is_concrete
 
 Scaling = tuple[tuple[float, ...], tuple[float, ...]]
@@ -101,8 +103,7 @@ class DRN(eqx.Module):
 
         **Returns:** the network.
         """
-        if not hasattr(key, "dtype"):
-            raise TypeError(f"`key` must be a jax.random key; got {type(key).__name__}.")
+        _check_key("key", key)
         self.hidden = check_positive_int("hidden", hidden)
         self.n_in = check_positive_int("n_in", n_in)
         self.n_out = check_positive_int("n_out", n_out)
@@ -180,13 +181,14 @@ class DRN(eqx.Module):
 
     def _prepare(self, u, u_init):
         """The delayed-input regressors z_in(t) of every t, (Q, di), from normalised inputs."""
-        u = _as_signal("u", u, self.n_in)
+        u = _as_signal("u", u, self.n_in, self.w1.dtype)
         u = self._scale_in(u.astype(self.w1.dtype))
         hist = self.max_input_delay
         if u_init is None:
             pre = jnp.zeros((hist, self.n_in), u.dtype)
         else:
-            pre = self._scale_in(_as_init("u_init", u_init, hist, self.n_in).astype(u.dtype))
+            pre = _as_init("u_init", u_init, hist, self.n_in, u.dtype)
+            pre = self._scale_in(pre.astype(u.dtype))
         # padded[hist + t] = p(t); u_init[k - 1] = p(-k), so reverse it in front.
         padded = jnp.concatenate([pre[::-1], u], axis=0)
         q = u.shape[0]
@@ -197,7 +199,8 @@ class DRN(eqx.Module):
         hist = self.max_feedback_delay
         if y_init is None:
             return jnp.zeros((hist, self.n_out), dtype)
-        return self._unscale_out(_as_init("y_init", y_init, hist, self.n_out).astype(dtype))
+        y_init = _as_init("y_init", y_init, hist, self.n_out, dtype)
+        return self._unscale_out(y_init.astype(dtype))
 
     def cell(self, z_in, z_fb):
         """One step of eqs. (9)-(11) in normalised units: c(t) from z_in(t) and z_fb(t).
@@ -242,7 +245,7 @@ class DRN(eqx.Module):
         if mode == "series-parallel":
             if y is None:
                 raise ValueError("`y` (measured outputs) is required for mode='series-parallel'.")
-            yn = self._unscale_out(_as_signal("y", y, self.n_out).astype(dtype))
+            yn = self._unscale_out(_as_signal("y", y, self.n_out, dtype).astype(dtype))
             if yn.shape[0] != z_in.shape[0]:
                 raise ValueError(f"`y` has {yn.shape[0]} samples but `u` has {z_in.shape[0]}.")
             hist = self.max_feedback_delay
@@ -282,14 +285,34 @@ class DRN(eqx.Module):
         return c
 
 
-def _as_signal(name: str, x, n: int):
-    """A (Q, n) array from (Q,) / (Q, n) input, with a named error otherwise."""
-    try:
-        x = jnp.asarray(x)
-    except (TypeError, ValueError):  # None, strings, ragged lists
-        raise TypeError(f"`{name}` must be an array of numbers; got {type(x).__name__}.") from None
-    if not (jnp.issubdtype(x.dtype, jnp.number) or x.dtype == bool):
-        raise TypeError(f"`{name}` must be an array of numbers; got dtype {x.dtype}.")
+@functools.cache
+def _raw_key_shape() -> tuple[int, ...]:
+    # the default PRNG implementation's raw key shape ((2,) for threefry), without allocating
+    return tuple(jax.eval_shape(lambda: jax.random.PRNGKey(0)).shape)
+
+
+def _check_key(name: str, key) -> None:
+    """Raise naming `name` unless `key` is one PRNG key: typed, shape (), or raw uint32 data."""
+    if not hasattr(key, "dtype") or not hasattr(key, "shape"):
+        raise TypeError(f"`{name}` must be a jax.random key; got {type(key).__name__}.")
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        ok, want = key.shape == (), "shape ()"
+    else:
+        raw = _raw_key_shape()
+        ok, want = key.dtype == jnp.uint32 and key.shape == raw, f"raw uint32 of shape {raw}"
+    if not ok:
+        raise ValueError(
+            f"`{name}` must be one jax.random key ({want}); got dtype {key.dtype}, shape "
+            f"{tuple(key.shape)} (split a batch of keys and pass one, or use init_ensemble)."
+        )
+
+
+def _as_signal(name: str, x, n: int, dtype=None):
+    """A (Q, n) array from (Q,) / (Q, n) array-like input, with a named error otherwise.
+
+    `dtype`: the dtype the caller casts to (values overflowing it raise).
+    """
+    x = as_array(name, x, dtype=dtype)
     if x.ndim == 1 and n == 1:
         x = x[:, None]
     if x.ndim != 2 or x.shape[1] != n:
@@ -303,8 +326,8 @@ def _as_signal(name: str, x, n: int):
     return x
 
 
-def _as_init(name: str, x, rows: int, n: int):
-    x = jnp.asarray(x)
+def _as_init(name: str, x, rows: int, n: int, dtype=None):
+    x = as_array(name, x, dtype=dtype)
     if x.ndim == 1 and n == 1:
         x = x[:, None]
     if x.shape != (rows, n):

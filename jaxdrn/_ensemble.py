@@ -55,12 +55,20 @@ def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
 
     **Returns:** a `DRN` whose arrays have a leading axis of size K.
     """
-    keys = jnp.asarray(keys)
+    try:
+        keys = jnp.asarray(keys)
+    except TypeError:  # e.g. a DRN passed first: the keys come first, then `hidden`
+        raise TypeError(
+            f"`keys` must be an array of K PRNG keys (the first argument); got "
+            f"{type(keys).__name__}."
+        ) from None
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)  # jax.random.key vs PRNGKey
     if keys.ndim != (1 if typed else 2) or keys.shape[0] == 0:
         raise ValueError(
             f"`keys` must hold K >= 1 keys, shape (K,) typed or (K, 2) raw; got {keys.shape}."
         )
+    if not typed and keys.dtype != jnp.uint32:
+        raise TypeError(f"`keys` must be PRNG keys (typed, or raw uint32); got dtype {keys.dtype}.")
     return eqx.filter_vmap(lambda k: DRN(hidden, key=k, **kwargs))(keys)
 
 

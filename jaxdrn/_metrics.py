@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 
+from ._convert import as_array
 from ._drn import DRN, _as_signal
 from ._loss import check_data
 from ._validate import check_choice
@@ -19,7 +20,7 @@ def metrics(y, y_hat) -> dict:
     **Returns:** a dict of arrays of shape (n_out,) keyed by "sse", "mse", "rmse", "nrmse",
     "fit", "r2". A constant `y` gives infinite NRMSE and -inf R^2 (unless the fit is exact).
     """
-    y, y_hat = jnp.asarray(y), jnp.asarray(y_hat)
+    y, y_hat = as_array("y", y), as_array("y_hat", y_hat)
     if y.shape != y_hat.shape:
         raise ValueError(f"`y` has shape {y.shape} but `y_hat` has shape {y_hat.shape}.")
     n = 1 if y.ndim == 1 else y.shape[-1]
@@ -54,8 +55,14 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     **Returns:** the metrics dict, arrays of shape (n_out,).
     """
     check_choice("mode", mode, ("free-run", "one-step"))
-    if not isinstance(model, DRN) or model.w1.ndim != 2:
+    if not isinstance(model, DRN):
         raise TypeError(f"`model` must be a single jaxdrn.DRN; got {type(model).__name__}.")
+    if model.w1.ndim != 2:
+        raise TypeError(
+            f"`model` must be a single jaxdrn.DRN; got an ensemble of {model.w1.shape[0]} "
+            "stacked DRNs: evaluate one member (`EnsembleResult.member(k).model`), or "
+            "`jax.vmap` over the members."
+        )
     check_data(u, y)
     us, ys = (u, y) if isinstance(u, (list, tuple)) else ([u], [y])
     if not isinstance(ys, (list, tuple)) or len(us) != len(ys):

@@ -1,14 +1,24 @@
 """Sampled simulation of the robot: zero-order hold, fixed-step RK4 substeps inside `lax.scan`."""
 
+import functools
 from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
+from ._convert import as_array
 from ._robot import Robot, joint_acceleration, quasi_static_current
-from ._validate import check_finite, check_positive, check_positive_int, check_shape, is_concrete
+from ._validate import (
+    check_finite,
+    check_positive,
+    check_positive_int,
+    check_shape,
+    first_out_of_range,
+    is_concrete,
+)
 
 # Incremented each time the scan is traced; tests use it to show a second call does not retrace.
 TRACE_COUNT = 0
@@ -40,12 +50,16 @@ def _voltage(robot, servo, theta, dtheta, uk):
     return jnp.clip(v, -lim, lim)
 
 
+def _rhs_quasi_static(robot, servo, x, uk, t):
+    v = _voltage(robot, servo, x[0], x[1], uk)
+    i = quasi_static_current(robot, x[1], v)
+    return jnp.stack([x[1], joint_acceleration(robot, x[0], x[1], i, t)])
+
+
 def _rk4_quasi_static(robot, servo, x, uk, t, h):
     # L = 0 (eq. 4): the state is (theta, dtheta) stacked as one (2, 2) array, a single carry leaf.
     def f(x, s):
-        v = _voltage(robot, servo, x[0], x[1], uk)
-        i = quasi_static_current(robot, x[1], v)
-        return jnp.stack([x[1], joint_acceleration(robot, x[0], x[1], i, t + s)])
+        return _rhs_quasi_static(robot, servo, x, uk, t + s)
 
     k1 = f(x, 0.0)
     k2 = f(x + 0.5 * h * k1, 0.5 * h)
@@ -81,6 +95,99 @@ def _rk4_inductive(robot, servo, x, uk, t, h):
     xm = xm + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     i1 = i_ss + (i0 - i_ss) * full
     return jnp.concatenate([xm, i1[None]], axis=0)
+
+
+@eqx.filter_jit
+def _linear_modes(robot, servo, xs, uk, t):
+    # Jacobians of the mechanical right-hand side at a few states. With inductance the current
+    # has its own (unconditionally stable) exponential update; the quasi-static current's
+    # back-EMF damping is the fastest the mechanical modes can see, so its Jacobian bounds them.
+    jac = jax.jacfwd(lambda x: _rhs_quasi_static(robot, servo, x, uk, t))
+    return jax.vmap(lambda x: jac(x).reshape(4, 4))(xs)
+
+
+def _rk4_gain(z):
+    # the stability function of classical RK4 (the amplification of y' = lambda y per step)
+    return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
+
+
+@functools.lru_cache(maxsize=256)
+def _rk4_radius(angle: float) -> float:
+    # the largest r with |R(r e^{i angle})| <= 1 along a ray into the left half-plane (bisection
+    # from the origin; the RK4 region is connected along such rays, 2.785 on the negative axis)
+    lo, hi = 0.0, 4.0
+    ray = np.exp(1j * angle)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_gain(mid * ray) <= 1.0 else (lo, mid)
+    return lo
+
+
+def stable_step(robot: Robot, servo=None, x0=None, t0: float = 0.0, u=None) -> float:
+    """The largest RK4 step [s] that is stable for the robot's linearised dynamics.
+
+    The modes of eqs. (4), (6)-(8) linearised at rest (in three elbow configurations and at
+    `x0`): a decaying mode lambda needs |R(h lambda)| <= 1 for RK4's stability function R. The
+    back-EMF damping through the armature resistance makes one mode fast (about -260 1/s for the
+    default robot, so h < 0.0108 s); `simulate` refuses a `dt / substeps` above this limit.
+    Unstable physical modes (Re lambda >= 0, e.g. an arm balanced upright) do not restrict h.
+
+    **Arguments:**
+
+    - `robot`: the `Robot`.
+    - `servo`: the servo as for `simulate`, or None.
+    - `x0`: the initial state as for `simulate` (default at rest at theta = 0).
+    - `t0`: the start time (for M_u).
+    - `u`: a representative input, shape (2,) (default zero).
+
+    **Returns:**
+
+    The limit h_max in seconds (`inf` when no mode restricts it).
+    """
+    dtype = jnp.result_type(float)
+    x0 = jnp.zeros(4, dtype) if x0 is None else jnp.asarray(x0, dtype)[:4]
+    states = [x0.reshape(2, 2)] + [
+        jnp.array([[x0[0], th2], [0.0, 0.0]], dtype) for th2 in (0.0, np.pi / 2, np.pi)
+    ]
+    uk = jnp.zeros(2, dtype) if u is None else jnp.asarray(u, dtype)
+    jacs = np.asarray(_linear_modes(robot, servo, jnp.stack(states), uk, jnp.asarray(t0, dtype)))
+    h_max = np.inf
+    for lam in np.linalg.eigvals(jacs.astype(np.float64)).ravel():
+        if not np.isfinite(lam):
+            return 0.0
+        if lam.real < -1e-12 * max(1.0, abs(lam)):
+            h_max = min(h_max, _rk4_radius(float(np.angle(lam))) / abs(lam))
+    return float(h_max)
+
+
+def _check_stable(robot, servo, x0, t0, u0, dt, substeps) -> None:
+    h_max = stable_step(robot, servo, x0, t0, u0)
+    h = dt / substeps
+    if h <= h_max:
+        return
+    if h_max == 0.0:
+        raise ValueError(
+            "`x0`/`robot`: the dynamics are not finite at the initial state; check `x0` and "
+            "the robot's parameters."
+        )
+    need = int(np.floor(dt / h_max)) + 1
+    raise ValueError(
+        f"`substeps`={substeps} at `dt`={dt:g} s gives an RK4 step h = {h:.4g} s, beyond the "
+        f"stability limit h < {h_max:.4g} s of this robot's fastest mode (see "
+        f"`jaxdrn.simulate`'s notes); the trajectory would blow up. Use substeps >= {need}, or a "
+        "smaller `dt`."
+    )
+
+
+def _check_result(tr, dt, substeps, t0) -> None:
+    first = first_out_of_range(tr, np.inf)
+    if first is not None:
+        raise ValueError(
+            f"the simulated trajectory is non-finite from sample {first} (t = "
+            f"{t0 + (first + 1) * dt:.4g} s) on, with `dt`={dt:g} s and `substeps`={substeps}: "
+            "the state left the range the RK4 step can follow (a very large `x0` velocity, "
+            "extreme robot parameters or inputs). Check `x0` and the robot, or raise `substeps`."
+        )
 
 
 @eqx.filter_jit
@@ -129,7 +236,13 @@ def simulate(
     - `servo`: optional callable `servo(theta, dtheta, command) -> voltage` evaluated at every RK4
         stage (a continuous-time joint servo, e.g. `PDServo`); the amplifier then saturates the
         voltage at `robot.motors.u_max`.
-    - `substeps`: RK4 steps per sample (internal step `dt / substeps`).
+    - `substeps`: RK4 steps per sample (internal step `dt / substeps`). Explicit RK4 is stable
+        only below a step set by the fastest mode of the linearised dynamics (the back-EMF damping
+        of the armature: about -260 1/s for the default robot, so `dt / substeps` < 0.0108 s,
+        i.e. substeps >= 5 at dt = 0.05 s). A concrete call checks this before simulating and
+        raises a ValueError naming the limit and the smallest stable `substeps`; it also raises
+        if the trajectory becomes non-finite anyway (extreme `x0` or robot parameters).
+        Under `jit`/`vmap`/`grad` neither check runs.
     - `t0`: time of the first sample [s] (for M_u).
 
     **Returns:**
@@ -138,6 +251,7 @@ def simulate(
     """
     if not isinstance(robot, Robot):
         raise ValueError(f"`robot` must be a Robot; got {type(robot).__name__}.")
+    u = as_array("u", u)
     check_shape("u", u, (None, 2))
     if jnp.shape(u)[0] == 0:
         raise ValueError("`u` is empty; it needs at least one sample.")
@@ -158,6 +272,7 @@ def simulate(
     if x0 is None:
         x0 = jnp.zeros((rows, 2), dtype=dtype)
     else:
+        x0 = as_array("x0", x0)
         sizes = (4, 6) if robot.inductance else (4,)
         if jnp.ndim(x0) != 1 or jnp.shape(x0)[0] not in sizes:
             want = " or ".join(f"({s},)" for s in sizes)
@@ -166,9 +281,19 @@ def simulate(
         x0 = jnp.asarray(x0, dtype=dtype)
         pad = jnp.zeros(2 * rows - x0.shape[0], dtype)
         x0 = jnp.reshape(jnp.concatenate([x0, pad]), (rows, 2))
-    if is_concrete(dt):
+    # Stability and the result are checked only for concrete calls (not under jit/vmap/grad,
+    # where make_dataset and users check the outputs themselves).
+    concrete = is_concrete((robot, servo, u, dt, x0, t0))
+    if concrete:
         dt = float(dt)
+        _check_stable(robot, servo, x0[:2].reshape(4), float(t0), u[0], dt, substeps)
+    elif is_concrete(dt):
+        dt = float(dt)
+    t0_value = t0
     # t0 as an array, not a Python float: filter_jit would treat a float as static and compile
     # once per start time (every record of an experiment starts at another t0).
     t0 = jnp.asarray(t0, dtype=dtype)
-    return _simulate(robot, u, dt, x0, servo, substeps, t0)
+    tr = _simulate(robot, u, dt, x0, servo, substeps, t0)
+    if concrete:
+        _check_result(tr, dt, substeps, float(t0_value))
+    return tr
