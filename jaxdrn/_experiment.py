@@ -10,11 +10,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import with_payload
+from ._convert import as_array
 from ._motor import _per_joint
 from ._robot import Robot, default_robot, inverse_dynamics
 from ._sharding import gather_members, member_sharding, resolve_mesh, shard_members
 from ._signals import _key, aprbs, chirp, multisine, random_steps
-from ._simulate import simulate
+from ._simulate import check_rk4_step, simulate
 from ._validate import (
     check_choice,
     check_finite,
@@ -189,6 +190,7 @@ def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
 def _signal(arg, name, key, n, **kw):
     if isinstance(arg, str):
         return make_signal(arg, key, n, **kw)
+    arg = as_array(name, arg)
     check_shape(name, arg, (n, 2))
     check_finite(name, arg)
     return jnp.asarray(arg)
@@ -312,11 +314,14 @@ def make_dataset(
         y_tr, v_tr, y_va, v_va = both(robot)
         pl = None
     else:
-        pl = jnp.asarray(payloads)
+        pl = as_array("payloads", payloads)
         check_shape("payloads", pl, (None,))
         if pl.shape[0] == 0:
             raise ValueError("`payloads` is empty; give at least one payload, or None.")
         check_positive("payloads", pl, allow_zero=True)
+        # simulate cannot check the RK4 step under vmap: check the lightest and heaviest variant
+        for m in {float(jnp.min(pl)), float(jnp.max(pl))}:
+            check_rk4_step(with_payload(robot, m), servo, dt, substeps)
         y_tr, v_tr, y_va, v_va = _payload_runs(lambda m: both(with_payload(robot, m)), pl, mesh)
         u_tr = jnp.broadcast_to(u_tr, (pl.shape[0], n_train, 2))
         u_va = jnp.broadcast_to(u_va, (pl.shape[0], n_val, 2))

@@ -69,7 +69,7 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
         raise ValueError("`u` and `y` must hold the same number of experiments.")
     preds, meas = [], []
     for a, b in zip(us, ys, strict=True):
-        b = _as_signal("y", b, model.n_out)
+        a, b = as_array("u", a), _as_signal("y", b, model.n_out)
         if jnp.shape(a)[0] != b.shape[0]:
             raise ValueError(f"`u` has {jnp.shape(a)[0]} samples but `y` has {b.shape[0]}.")
         kw = {"y": b, "mode": "series-parallel"} if mode == "one-step" else {}

@@ -160,7 +160,8 @@ def stable_step(robot: Robot, servo=None, x0=None, t0: float = 0.0, u=None) -> f
     return float(h_max)
 
 
-def _check_stable(robot, servo, x0, t0, u0, dt, substeps) -> None:
+def check_rk4_step(robot, servo, dt, substeps, *, x0=None, t0=0.0, u0=None) -> None:
+    """Raise ValueError naming `substeps`/`dt` when `dt / substeps` exceeds `stable_step`."""
     h_max = stable_step(robot, servo, x0, t0, u0)
     h = dt / substeps
     if h <= h_max:
@@ -286,7 +287,7 @@ def simulate(
     concrete = is_concrete((robot, servo, u, dt, x0, t0))
     if concrete:
         dt = float(dt)
-        _check_stable(robot, servo, x0[:2].reshape(4), float(t0), u[0], dt, substeps)
+        check_rk4_step(robot, servo, dt, substeps, x0=x0[:2].reshape(4), t0=float(t0), u0=u[0])
     elif is_concrete(dt):
         dt = float(dt)
     t0_value = t0
