@@ -296,8 +296,10 @@ FAULTS = [
     ("make_dataset-payloads-masked", lambda: jaxdrn.make_dataset(
         payloads=np.ma.masked_array([0.0, 1.0], [0, 1])), ValueError, "`payloads` is a masked"),
     # case 11: the key and keys arguments named
-    ("DRN-key-shape", lambda: DRN(3, key=jnp.zeros(5, jnp.uint32)), ValueError, "`key` must be one"),
-    ("DRN-key-batch", lambda: DRN(3, key=jax.random.split(KEY, 2)), ValueError, "`key` must be one"),
+    ("DRN-key-shape", lambda: DRN(3, key=jnp.zeros(5, jnp.uint32)), ValueError,
+     "`key` must be one"),
+    ("DRN-key-batch", lambda: DRN(3, key=jax.random.split(KEY, 2)), ValueError,
+     "`key` must be one"),
     ("init_ensemble-model-first", lambda: jaxdrn.init_ensemble(M, 3), TypeError, "`keys`"),
     ("init_ensemble-float-keys", lambda: jaxdrn.init_ensemble(jnp.zeros((2, 2))), TypeError,
      "`keys`"),
