@@ -135,3 +135,28 @@ def as_array(name: str, x: Any, *, dtype=None):
     target = dtype if dtype is not None else jax.dtypes.canonicalize_dtype(arr.dtype)
     check_overflow(name, arr, target)
     return jnp.asarray(arr)
+
+
+def as_experiments(x: Any, *, label: str, dtype=None, name: str = ""):
+    """`as_array` for data in jaxdrn's experiments convention: one array-like, or a list/tuple.
+
+    An array-like is one experiment; a list or tuple is several (each converted on its own, named
+    e.g. "validation u[2]"), and stays a list. `None` stays `None`.
+
+    **Arguments:**
+
+    - `x`: the data.
+    - `label`: the argument's name ("u", "y").
+    - `dtype`: as for `as_array` (the model's dtype).
+    - `name`: a prefix for the messages (e.g. "validation").
+
+    **Returns:**
+
+    A JAX array, or a list of them.
+    """
+    if x is None:
+        return None
+    pre = f"{name} " if name else ""
+    if isinstance(x, (list, tuple)):
+        return [as_array(f"{pre}{label}[{i}]", a, dtype=dtype) for i, a in enumerate(x)]
+    return as_array(f"{pre}{label}", x, dtype=dtype)

@@ -495,6 +495,69 @@ def load_model(path):
 
 # --------------------------------------------------------------------------------------------------
 # training checkpoints
+def check_writable(path, *, name: str = "checkpoint") -> None:
+    """Probe, before any training, that a checkpoint can be written at `path`.
+
+    Creates and removes a temporary file in the target's folder (as the atomic write will), and
+    checks an existing target is a file; so a read-only folder or a bad name fails at once with
+    an error naming `name` instead of after the first chunk of training. Only process 0 probes in a
+    multi-process run (the only writer).
+
+    **Arguments:**
+
+    - `path`: the checkpoint path.
+    - `name`: the argument's name for the messages.
+
+    **Returns:**
+
+    None; raises TypeError, FileNotFoundError, IsADirectoryError or PermissionError.
+    """
+    if isinstance(path, (str, bytes)) and not os.fsdecode(path):
+        raise FileNotFoundError(f"`{name}`: the path is empty; give a file name.")
+    try:
+        path = _fspath(path)
+    except (TypeError, IsADirectoryError) as err:
+        raise type(err)(str(err).replace("`path`", f"`{name}`")) from None
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"`{name}`: folder {folder!r} does not exist.")
+    if not _writes_here():
+        return
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".jaxdrn", dir=folder)
+    except OSError as err:
+        raise PermissionError(
+            f"`{name}`: cannot write in folder {folder!r} ({err.strerror}); checked before "
+            "training so that no training is lost."
+        ) from err
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def data_fingerprint(*trees) -> str:
+    """A SHA-256 over the shapes, dtypes and values of every array leaf of `trees`.
+
+    Stored in checkpoints so that resuming with other training or validation data is refused:
+    the history and the best-model choice would otherwise compare losses across datasets.
+
+    **Arguments:**
+
+    - `trees`: the (prepared) training data, validation data, ... (PyTrees; `None` allowed).
+
+    **Returns:**
+
+    The hex digest.
+    """
+    h = hashlib.sha256()
+    for i, tree in enumerate(trees):
+        h.update(f"tree {i}\n".encode())
+        for leaf in jax.tree_util.tree_leaves(tree):
+            a = np.asarray(leaf)
+            h.update(f"{a.dtype.str} {a.shape}\n".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 def write_checkpoint(path, state, times: list, opts, model: DRN) -> None:
     """Write a training state, its best model and the settings to `path` atomically.
 

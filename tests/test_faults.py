@@ -362,3 +362,25 @@ def test_checks_skipped_under_jit():
     # under jit the step is not checked (tracers), so the values are what RK4 gives
     f = jax.jit(lambda u: jaxdrn.simulate(jaxdrn.default_robot(), u, dt=0.05, substeps=10).theta)
     assert np.all(np.isfinite(np.asarray(f(jnp.asarray(U_SIM)))))
+
+
+# --- helpers the training engine calls (cases 4 and 8) ------------------------------------------
+def test_check_writable(tmp_path):
+    _io.check_writable(tmp_path / "run.ckpt")
+    assert not os.listdir(tmp_path)  # the probe leaves nothing behind
+    with pytest.raises(PermissionError, match="`checkpoint`: cannot write"):
+        _io.check_writable("/proc/run.ckpt")  # not writable even as root
+    with pytest.raises(FileNotFoundError, match="`checkpoint`: the path is empty"):
+        _io.check_writable("")
+    with pytest.raises(IsADirectoryError, match="`checkpoint`"):
+        _io.check_writable(tmp_path)
+    with pytest.raises(FileNotFoundError, match="`checkpoint`: folder"):
+        _io.check_writable(tmp_path / "no" / "run.ckpt")
+
+
+def test_data_fingerprint():
+    a = (jnp.asarray(U), jnp.asarray(Y))
+    assert _io.data_fingerprint(a, None) == _io.data_fingerprint((U.copy(), Y.copy()), None)
+    assert _io.data_fingerprint(a, None) != _io.data_fingerprint((U, Y + 1e-12), None)
+    assert _io.data_fingerprint(a, None) != _io.data_fingerprint(a, a)
+    assert _io.data_fingerprint(a) != _io.data_fingerprint((U.astype(np.float32), Y))
