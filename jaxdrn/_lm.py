@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
+MAX_TRIALS = 100  # trial steps per LM iteration at most (see lm_step)
+
 
 def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float):
     """Raise mu until a trial step lowers F, then lower it (trainlm's inner loop).
@@ -21,22 +23,28 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
     - `mu_dec`, `mu_inc`, `mu_max`: trainlm's factors and limit.
 
     **Returns:** (new x, new F, new mu, accepted); x and F unchanged when no step was accepted
-    before mu exceeded `mu_max`.
+    before mu exceeded `mu_max` (or within `MAX_TRIALS` trials; the next iteration goes on from
+    the raised mu).
     """
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
 
+    # At most MAX_TRIALS trial steps per call, whatever the settings: with mu_inc close to 1 (or
+    # an inf mu_max) "raise mu until accepted or above mu_max" could take forever inside one
+    # compiled loop, where Ctrl-C does not reach. trainlm's defaults need at most ~31 trials.
     def cond(carry):
-        _, _, mu_c, accepted = carry
-        return (~accepted) & (mu_c <= mu_max)
+        _, _, mu_c, accepted, i = carry
+        return (~accepted) & (mu_c <= mu_max) & (i < MAX_TRIALS)
 
     def body(carry):
-        _, _, mu_c, _ = carry
+        _, _, mu_c, _, i = carry
         chol = jnp.linalg.cholesky(jtj + mu_c * eye)
         x_try = x - cho_solve((chol, True), jtr)
         f_try = loss_fn(x_try)
         ok = jnp.isfinite(f_try) & (f_try < f)
         # trainlm floors mu at 1e-20 after a decrease.
         mu_next = jnp.where(ok, jnp.maximum(mu_c * mu_dec, 1e-20), mu_c * mu_inc)
-        return jnp.where(ok, x_try, x), jnp.where(ok, f_try, f), mu_next.astype(mu_c.dtype), ok
+        x_new, f_new = jnp.where(ok, x_try, x), jnp.where(ok, f_try, f)
+        return x_new, f_new, mu_next.astype(mu_c.dtype), ok, i + 1
 
-    return jax.lax.while_loop(cond, body, (x, f, mu, jnp.asarray(False)))
+    init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    return jax.lax.while_loop(cond, body, init)[:4]

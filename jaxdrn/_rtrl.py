@@ -157,13 +157,18 @@ def rtrl_scan(
     extra0, xs, read = _stream(model, data)
 
     def step(carry, xs):
-        chist, shist, acc, extra = carry
+        chist, shist, acc, comp, extra = carry
         extra, z_in_t, y_t, w_t = read(extra, xs)
         z_fb = jnp.concatenate([chist[d - 1] for d in delays])
         s_fb = [shist[d - 1] for d in delays]
         c, s = _step_sensitivity(unravel, x, z_in_t, z_fb, s_fb, sensitivity)
         r = c - y_t
-        f = acc[0] + jnp.sum(w_t * r * r)
+        # F of eq. (12) by compensated (Kahan) summation: a plain running sum over 1e6 steps
+        # loses ~4e-4 relative in float32, and LM compares this F with the rollout's `sse`
+        # (an XLA reduction); compensated, both are accurate to a few ulps.
+        term = jnp.sum(w_t * r * r) - comp
+        f = acc[0] + term
+        comp = (f - acc[0]) - term
         if want == "grad":
             # eq. (13), with dF/dc(t) = -2 w e(t)
             wr = w_t * r
@@ -174,10 +179,11 @@ def rtrl_scan(
             acc = (f, acc[1] + s.T @ ws, acc[2] + ws.T @ r)
         else:
             acc = (f,)
-        carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc, extra)
+        carry = ((c,) + chist[:-1], (s,) + shist[:-1], acc, comp, extra)
         return carry, (s if want == "jac" else None)
 
-    (_, _, acc, _), rows = jax.lax.scan(step, (c_init, s_init, acc0, extra0), xs)
+    comp0 = jnp.zeros((), dtype)
+    (_, _, acc, _, _), rows = jax.lax.scan(step, (c_init, s_init, acc0, comp0, extra0), xs)
     if want == "jac":
         sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
         return acc[0], rows * jnp.reshape(sc, (-1, 1))

@@ -384,3 +384,35 @@ def test_data_fingerprint():
     assert _io.data_fingerprint(a, None) != _io.data_fingerprint((U, Y + 1e-12), None)
     assert _io.data_fingerprint(a, None) != _io.data_fingerprint(a, a)
     assert _io.data_fingerprint(a) != _io.data_fingerprint((U.astype(np.float32), Y))
+
+
+# --- case 1: the LM trial loop is bounded; case 13: one accurate summation -----------------------
+def test_lm_trial_loop_is_bounded():
+    # a loss that never decreases with mu_inc < 1 (mu falls forever, never reaching mu_max):
+    # without the bound this loops forever inside one compiled call, out of Ctrl-C's reach
+    out = _run_python(
+        """
+        import jax.numpy as jnp
+        from jaxdrn._lm import MAX_TRIALS, lm_step
+        x = jnp.zeros(2)
+        res = lm_step(lambda z: 1.0 + jnp.sum(z * z), x, jnp.asarray(1.0), jnp.eye(2),
+                      jnp.ones(2), jnp.asarray(1e-3), mu_dec=0.1, mu_inc=0.5, mu_max=1e10)
+        print("DONE", bool(res[3]), abs(float(res[2]) / (1e-3 * 0.5**MAX_TRIALS) - 1) < 1e-5)
+    """,
+        timeout=60,
+    )
+    assert "DONE False True" in out.stdout, out.stderr[-2000:]
+
+
+def test_rtrl_loss_matches_evaluate_in_float32():
+    # 2e5 steps: a plain running sum was off by ~1e-4 relative; compensated it agrees with the
+    # rollout's reduction (LM's accept test compares the two)
+    m = DRN(3, key=KEY, dtype=jnp.float32)
+    q = 200_000
+    u = np.sin(np.linspace(0.0, 400.0, q)).astype(np.float32)
+    y = (0.5 * np.sin(3 * u + 0.1)).astype(np.float32)
+    f, _ = jaxdrn.loss_and_grad(m, u, y)
+    c = np.asarray(m(u), np.float64)
+    exact = np.sum((c - y.astype(np.float64)) ** 2)
+    assert abs(float(f) - exact) / exact < 1e-6
+    np.testing.assert_allclose(float(f), float(jaxdrn.evaluate(m, u, y)["sse"][0]), rtol=1e-6)
