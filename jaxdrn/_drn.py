@@ -397,3 +397,44 @@ def paper_drn(which: int, *, dtype=None) -> DRN:
             jnp.asarray(b2, dt),
         ),
     )
+
+
+_CONFIG_FIELDS = ("hidden", "n_in", "n_out", "input_delays", "feedback_delays", "input_scaling",
+                  "output_scaling")  # fmt: skip
+
+
+def stack_drns(models, *, name: str = "models") -> DRN:
+    """Stack a list of DRNs of one configuration on a leading member axis.
+
+    **Arguments:**
+
+    - `models`: a non-empty list or tuple of single (unbatched) `DRN`s.
+    - `name`: the argument's name for the messages.
+
+    **Returns:**
+
+    A `DRN` whose arrays have a leading axis of size `len(models)`. Raises TypeError for a
+    non-DRN or batched entry, and ValueError naming the first field (hidden size, delays,
+    scaling, dtype, ...) in which a member differs from `models[0]`.
+    """
+    if not isinstance(models, (list, tuple)) or not models:
+        raise TypeError(f"`{name}` must be a non-empty list of jaxdrn.DRN or a batched DRN.")
+    for i, m in enumerate(models):
+        if not isinstance(m, DRN) or m.w1.ndim != 2:
+            what = "a batched DRN" if isinstance(m, DRN) else type(m).__name__
+            raise TypeError(f"`{name}[{i}]` must be a single jaxdrn.DRN; got {what}.")
+    first = models[0]
+    for i, m in enumerate(models[1:], start=1):
+        for field in _CONFIG_FIELDS:
+            a, b = getattr(first, field), getattr(m, field)
+            if a != b:
+                raise ValueError(
+                    f"`{name}[{i}]` differs from `{name}[0]` in `{field}` ({b!r} vs {a!r}); "
+                    "the members of an ensemble must share one configuration."
+                )
+        if m.w1.dtype != first.w1.dtype:
+            raise ValueError(
+                f"`{name}[{i}]` differs from `{name}[0]` in dtype ({m.w1.dtype} vs "
+                f"{first.w1.dtype})."
+            )
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *models)

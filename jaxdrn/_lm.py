@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import cho_solve
 
 MAX_TRIALS = 100  # trial steps per LM iteration at most (see lm_step)
@@ -48,3 +49,44 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
 
     init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32))
     return jax.lax.while_loop(cond, body, init)[:4]
+
+
+def check_lm_settings(*, mu, mu_dec, mu_inc, mu_max, dtype) -> None:
+    """Raise ValueError naming the setting unless the LM settings can terminate in `dtype`.
+
+    `mu_inc > 1` (else raising mu never reaches `mu_max`), `0 < mu_dec < 1`, `mu > 0`, and `mu` and
+    `mu_max` finite in the parameters' dtype (1e39 is inf in float32, and `inf <= inf` never
+    stops).
+
+    **Arguments:**
+
+    - `mu`, `mu_dec`, `mu_inc`, `mu_max`: the settings (Python or NumPy numbers).
+    - `dtype`: the dtype the loop runs in (the model's).
+
+    **Returns:**
+
+    None.
+    """
+    for name, v in (("mu", mu), ("mu_dec", mu_dec), ("mu_inc", mu_inc), ("mu_max", mu_max)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise TypeError(f"`{name}` must be a real number; got {v!r}.")
+        if not np.isfinite(v):
+            raise ValueError(f"`{name}` must be finite; got {v!r}.")
+    if not mu > 0:
+        raise ValueError(f"`mu` must be positive; got {mu!r}.")
+    if not 0 < mu_dec < 1:
+        raise ValueError(
+            f"`mu_dec` must lie in (0, 1) (it lowers mu after a success); got {mu_dec!r}."
+        )
+    if not mu_inc > 1:
+        raise ValueError(
+            f"`mu_inc` must be > 1 (it raises mu after a failed trial step, until `mu_max`); "
+            f"got {mu_inc!r}."
+        )
+    big = float(jnp.finfo(dtype).max)
+    for name, v in (("mu", mu), ("mu_max", mu_max)):
+        if abs(float(v)) > big:
+            raise ValueError(
+                f"`{name}`={v!r} is not finite in the model's dtype {jnp.dtype(dtype)} (largest "
+                f"{big:.3g}); LM could then never stop. Use a smaller value."
+            )

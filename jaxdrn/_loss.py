@@ -28,19 +28,22 @@ class SeqData(NamedTuple):
     w: Float[Array, "Q n_out"]
 
 
-def _signals(model: DRN, u, y, name: str):
+def _signals(model: DRN, u, y, name: str, prefix: str = ""):
     """(Q, n_in) inputs and (Q, n_out) targets of equal length, with named errors otherwise."""
-    u_arr = _as_signal(f"u{name}", u, model.n_in)
-    y_arr = _as_signal(f"y{name}", y, model.n_out)
+    pre = f"{prefix} " if prefix else ""  # e.g. "validation `u` has ..."
+    u_arr = _as_signal(f"{pre}u{name}", u, model.n_in)
+    y_arr = _as_signal(f"{pre}y{name}", y, model.n_out)
     if u_arr.shape[0] != y_arr.shape[0]:
         raise ValueError(
-            f"`u{name}` has {u_arr.shape[0]} samples but `y{name}` has {y_arr.shape[0]}; "
-            "they must have the same length."
+            f"{pre}`u{name}` has {u_arr.shape[0]} samples but {pre}`y{name}` has "
+            f"{y_arr.shape[0]}; they must have the same length."
         )
     return u_arr, y_arr
 
 
-def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> SeqData:
+def prepare(
+    model: DRN, u, y, *, u_init=None, y_init=None, name: str = "", prefix: str = ""
+) -> SeqData:
     """Validate one input/target pair and bring it to the network's normalised units.
 
     **Arguments:**
@@ -48,10 +51,11 @@ def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> Se
     - `u`, `y`: inputs (Q,)/(Q, n_in) and targets (Q,)/(Q, n_out).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
     - `name`: suffix for error messages (e.g. "[2]" for the third experiment).
+    - `prefix`: prefix for error messages (e.g. "validation").
 
     **Returns:** a `SeqData`.
     """
-    u_arr, y_arr = _signals(model, u, y, name)
+    u_arr, y_arr = _signals(model, u, y, name, prefix)
     dtype = model.w1.dtype
     z_in = model._prepare(u_arr, u_init)
     c0 = model._c_init(y_init, dtype)
@@ -134,7 +138,9 @@ def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") ->
     **Returns:** a `SeqData` with a leading experiment axis.
     """
     pairs = _experiments(u, y, u_init, y_init, name)
-    return stack([prepare(model, a, b, u_init=ui, y_init=yi, name=n) for a, b, ui, yi, n in pairs])
+    kw = dict(prefix=name)
+    seqs = [prepare(model, a, b, u_init=ui, y_init=yi, name=n, **kw) for a, b, ui, yi, n in pairs]
+    return stack(seqs)
 
 
 class RawSeq(NamedTuple):
