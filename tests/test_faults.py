@@ -416,3 +416,46 @@ def test_rtrl_loss_matches_evaluate_in_float32():
     exact = np.sum((c - y.astype(np.float64)) ** 2)
     assert abs(float(f) - exact) / exact < 1e-6
     np.testing.assert_allclose(float(f), float(jaxdrn.evaluate(m, u, y)["sse"][0]), rtol=1e-6)
+
+
+# --- helpers of the trainer cases (cases 2 and 11) ----------------------------------------------
+@pytest.mark.parametrize(
+    ("kw", "exc", "pattern"),
+    [
+        (dict(mu_inc=0.5), ValueError, "`mu_inc` must be > 1"),
+        (dict(mu_inc=1.0), ValueError, "`mu_inc` must be > 1"),
+        (dict(mu_dec=1.0), ValueError, r"`mu_dec` must lie in \(0, 1\)"),
+        (dict(mu_dec=0.0), ValueError, "`mu_dec`"),
+        (dict(mu=0.0), ValueError, "`mu` must be positive"),
+        (dict(mu_max=np.inf), ValueError, "`mu_max` must be finite"),
+        (dict(mu_max=1e39, dtype=jnp.float32), ValueError, "`mu_max`=1e\\+39 is not finite in"),
+        (dict(mu=1e40, mu_max=1e50, dtype=jnp.float32), ValueError, "`mu`=1e\\+40"),
+        (dict(mu="big"), TypeError, "`mu`"),
+    ],
+)
+def test_check_lm_settings(kw, exc, pattern):
+    from jaxdrn._lm import check_lm_settings
+
+    args = dict(mu=1e-3, mu_dec=0.1, mu_inc=10.0, mu_max=1e10, dtype=jnp.float64) | kw
+    with pytest.raises(exc, match=pattern):
+        check_lm_settings(**args)
+    check_lm_settings(mu=1e-3, mu_dec=0.1, mu_inc=10.0, mu_max=1e10, dtype=jnp.float32)
+
+
+def test_stack_drns_names_the_field():
+    from jaxdrn._drn import stack_drns
+
+    k1, k2 = jax.random.split(KEY)
+    same = stack_drns([DRN(3, key=k1), DRN(3, key=k2)])
+    assert same.w1.shape == (2, 3, 2)
+    for other, f in (
+        (DRN(4, key=k2), "`hidden` \\(4 vs 3\\)"),
+        (DRN(3, key=k2, feedback_delays=(1, 3)), "`feedback_delays`"),
+        (DRN(3, key=k2, output_scaling=(0.0, 2.0)), "`output_scaling`"),
+        (DRN(3, key=k2, n_out=2), "`n_out`"),
+        (DRN(3, key=k2, dtype=jnp.float32), "dtype"),
+    ):
+        with pytest.raises(ValueError, match=r"`models\[1\]` differs from `models\[0\]` in " + f):
+            stack_drns([DRN(3, key=k1), other])
+    with pytest.raises(TypeError, match=r"`models\[1\]`"):
+        stack_drns([DRN(3, key=k1), "net"])
