@@ -97,13 +97,28 @@ def _rk4_inductive(robot, servo, x, uk, t, h):
     return jnp.concatenate([xm, i1[None]], axis=0)
 
 
-@eqx.filter_jit
-def _linear_modes(robot, servo, xs, uk, t):
-    # Jacobians of the mechanical right-hand side at a few states. With inductance the current
-    # has its own (unconditionally stable) exponential update; the quasi-static current's
-    # back-EMF damping is the fastest the mechanical modes can see, so its Jacobian bounds them.
-    jac = jax.jacfwd(lambda x: _rhs_quasi_static(robot, servo, x, uk, t))
-    return jax.vmap(lambda x: jac(x).reshape(4, 4))(xs)
+def _linear_modes(robot, servo, x0, uk, t):
+    # Jacobians of the mechanical right-hand side at rest in three elbow configurations and at
+    # x0 (rows theta, dtheta[, current]). With inductance the current has its own
+    # (unconditionally stable) exponential update; the quasi-static current's back-EMF damping
+    # is the fastest the mechanical modes can see, so its Jacobian bounds them.
+    # By central differences: one vmapped right-hand side in the simulation's program (jacfwd
+    # doubled its compile time), accurate to well under 1 % for a bound on the step.
+    x0 = x0[:2]
+    elbows = (0.0, np.pi / 2, np.pi)
+    rest = [jnp.stack([x0[0].at[1].set(th2), jnp.zeros_like(x0[1])]) for th2 in elbows]
+    states = jnp.stack([x0] + rest)  # (4, 2, 2)
+    eps = (1e-6 if x0.dtype == jnp.float64 else 1e-3) * jnp.maximum(1.0, jnp.abs(states))
+    eye = jnp.eye(4, dtype=x0.dtype).reshape(4, 2, 2)
+    steps = eye[None] * eps[:, None]  # (state, direction, 2, 2)
+    pts = jnp.concatenate([states[:, None] + steps, states[:, None] - steps], axis=1)
+    f = jax.vmap(jax.vmap(lambda x: _rhs_quasi_static(robot, servo, x, uk, t)))(pts)
+    diff = (f[:, :4] - f[:, 4:]).reshape(4, 4, 4)  # (state, direction j, output i)
+    h2 = 2.0 * jnp.sum(steps, axis=(2, 3))  # (state, direction)
+    return jnp.swapaxes(diff / h2[:, :, None], 1, 2)  # J[state, i, j] = d f_i / d x_j
+
+
+_linear_modes_jit = eqx.filter_jit(_linear_modes)
 
 
 def _rk4_gain(z):
@@ -146,13 +161,14 @@ def stable_step(robot: Robot, servo=None, x0=None, t0: float = 0.0, u=None) -> f
     """
     dtype = jnp.result_type(float)
     x0 = jnp.zeros(4, dtype) if x0 is None else jnp.asarray(x0, dtype)[:4]
-    states = [x0.reshape(2, 2)] + [
-        jnp.array([[x0[0], th2], [0.0, 0.0]], dtype) for th2 in (0.0, np.pi / 2, np.pi)
-    ]
     uk = jnp.zeros(2, dtype) if u is None else jnp.asarray(u, dtype)
-    jacs = np.asarray(_linear_modes(robot, servo, jnp.stack(states), uk, jnp.asarray(t0, dtype)))
+    t0 = jnp.asarray(t0, dtype)
+    return _h_max(_linear_modes_jit(robot, servo, x0.reshape(2, 2), uk, t0))
+
+
+def _h_max(jacs) -> float:
     h_max = np.inf
-    for lam in np.linalg.eigvals(jacs.astype(np.float64)).ravel():
+    for lam in np.linalg.eigvals(np.asarray(jacs, np.float64)).ravel():
         if not np.isfinite(lam):
             return 0.0
         if lam.real < -1e-12 * max(1.0, abs(lam)):
@@ -160,9 +176,9 @@ def stable_step(robot: Robot, servo=None, x0=None, t0: float = 0.0, u=None) -> f
     return float(h_max)
 
 
-def check_rk4_step(robot, servo, dt, substeps, *, x0=None, t0=0.0, u0=None) -> None:
+def check_rk4_step(robot, servo, dt, substeps, *, h_max=None) -> None:
     """Raise ValueError naming `substeps`/`dt` when `dt / substeps` exceeds `stable_step`."""
-    h_max = stable_step(robot, servo, x0, t0, u0)
+    h_max = stable_step(robot, servo) if h_max is None else h_max
     h = dt / substeps
     if h <= h_max:
         return
@@ -192,7 +208,7 @@ def _check_result(tr, dt, substeps, t0) -> None:
 
 
 @eqx.filter_jit
-def _simulate(robot, u, dt, x0, servo, substeps, t0):
+def _simulate(robot, u, dt, x0, servo, substeps, t0, with_modes=False):
     global TRACE_COUNT
     TRACE_COUNT += 1
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static
@@ -209,7 +225,9 @@ def _simulate(robot, u, dt, x0, servo, substeps, t0):
 
     _, (xs, vs) = jax.lax.scan(sample, x0, (u, ks))
     current = xs[:, 2] if robot.inductance else None
-    return Trajectory(theta=xs[:, 0], dtheta=xs[:, 1], voltage=vs, current=current)
+    tr = Trajectory(theta=xs[:, 0], dtheta=xs[:, 1], voltage=vs, current=current)
+    # the linearised modes for the step-size check, in the same program (one compilation)
+    return tr, (_linear_modes(robot, servo, x0, u[0], t0) if with_modes else None)
 
 
 def simulate(
@@ -285,16 +303,14 @@ def simulate(
     # Stability and the result are checked only for concrete calls (not under jit/vmap/grad,
     # where make_dataset and users check the outputs themselves).
     concrete = is_concrete((robot, servo, u, dt, x0, t0))
-    if concrete:
-        dt = float(dt)
-        check_rk4_step(robot, servo, dt, substeps, x0=x0[:2].reshape(4), t0=float(t0), u0=u[0])
-    elif is_concrete(dt):
+    if is_concrete(dt):
         dt = float(dt)
     t0_value = t0
     # t0 as an array, not a Python float: filter_jit would treat a float as static and compile
     # once per start time (every record of an experiment starts at another t0).
     t0 = jnp.asarray(t0, dtype=dtype)
-    tr = _simulate(robot, u, dt, x0, servo, substeps, t0)
+    tr, modes = _simulate(robot, u, dt, x0, servo, substeps, t0, concrete)
     if concrete:
+        check_rk4_step(robot, servo, dt, substeps, h_max=_h_max(modes))
         _check_result(tr, dt, substeps, float(t0_value))
     return tr
