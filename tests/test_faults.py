@@ -284,7 +284,7 @@ FAULTS = [
     ("evaluate-masked", lambda: jaxdrn.evaluate(M, MASKED, Y), ValueError, "`u` is a masked"),
     ("evaluate-ensemble", lambda: jaxdrn.evaluate(jaxdrn.init_ensemble(jax.random.split(KEY, 2),
                                                                        3), U, Y),
-     TypeError, "ensemble of 2 stacked"),
+     TypeError, "got a batched DRN"),
     ("simulate-complex", lambda: jaxdrn.simulate(jaxdrn.default_robot(), np.zeros((5, 2)) + 0j,
                                                  dt=0.05), TypeError, "`u` is complex"),
     ("simulate-x0-masked", lambda: jaxdrn.simulate(jaxdrn.default_robot(), np.zeros((5, 2)),
