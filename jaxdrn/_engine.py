@@ -16,9 +16,9 @@ objects reaches the program as an array (`Hyper`), so sweeping them does not rec
 """
 
 import dataclasses
-import os
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -29,12 +29,13 @@ import numpy as np
 import optax
 
 from . import _io
-from ._lm import lm_step
+from ._lm import check_lm_settings, lm_step
 from ._options import (
     Checkpoint,
     FirstOrderShorthand,
     LevenbergMarquardt,
     Stopping,
+    check_count,
     check_optimiser,
     check_option,
 )
@@ -44,8 +45,28 @@ from ._stop import StopReason, stop_reason
 
 def history_length(epochs: int) -> int:
     """Length of the history buffers: epochs + 1 rounded up to a power of two (>= 16), so that
-    runs with different `epochs` mostly share one compiled program."""
-    return max(16, 1 << (int(epochs)).bit_length())
+    runs with different `epochs` mostly share one compiled program. At most `HISTORY_START` to
+    begin with: `drive` grows the buffers (doubling) as the epochs actually run, so a huge
+    `epochs` with an early stop never allocates its whole history."""
+    return max(16, 1 << min(int(epochs), HISTORY_START - 1).bit_length())
+
+
+HISTORY_START = 2**16
+
+
+def grow_history(state, need: int):
+    """`state` with history buffers (last axis) of at least `need` entries (NaN-padded)."""
+    length = state.loss.shape[-1]
+    if need <= length:
+        return state
+    new = max(16, 1 << (int(need) - 1).bit_length())
+    pad = lambda a: jnp.concatenate(
+        [a, jnp.full(a.shape[:-1] + (new - length,), jnp.nan, a.dtype)], -1
+    )
+    return eqx.tree_at(
+        lambda s: (s.loss, s.val_loss, s.mu_hist), state,
+        (pad(state.loss), pad(state.val_loss), pad(state.mu_hist)),
+    )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,6 +124,9 @@ def make_plan(optimiser, stopping: Stopping, has_val: bool, dtype) -> tuple[Plan
     lr = 1.0
     if isinstance(optimiser, LevenbergMarquardt):
         kind, transform = "lm", None
+        check_lm_settings(
+            mu=lm.mu, mu_dec=lm.mu_dec, mu_inc=lm.mu_inc, mu_max=lm.mu_max, dtype=dtype
+        )
     elif isinstance(optimiser, FirstOrderShorthand):
         kind, lr = "shorthand", optimiser.learning_rate
         transform = optax.adam if optimiser.method == "adam" else optax.sgd
@@ -277,7 +301,9 @@ def spread_times(times: list, n_recorded: int, t_start: float, t_now: float) -> 
         times.append(t_start + (t_now - t_start) * (i + 1) / new)
 
 
-def drive(run, state, *, n_recorded, chunk, times, progress, summary, save=None, every=None):
+def drive(
+    run, state, *, n_recorded, chunk, times, progress, summary, save=None, every=None, epochs=None
+):
     """The host loop: run chunks until done, reporting progress and writing checkpoints between.
 
     **Arguments:**
@@ -291,7 +317,9 @@ def drive(run, state, *, n_recorded, chunk, times, progress, summary, save=None,
         each chunk's summary dict.
     - `summary`: (state, seconds) -> summary dict with a "text" entry.
     - `save`: optional callable(state, times) writing a checkpoint, every `every` epochs and at
-        the end.
+        the end. A failed write (full disk, permissions) warns and training goes on, so the
+        result is never lost to it.
+    - `epochs`: the epoch limit (sizes the history buffers; see `grow_history`).
 
     **Returns:**
 
@@ -302,6 +330,8 @@ def drive(run, state, *, n_recorded, chunk, times, progress, summary, save=None,
     n = jnp.asarray(chunk, jnp.int32)
     while not np.all(np.asarray(state.done)):
         t_start = times[-1] if times else 0.0
+        reach = int(np.max(np.asarray(state.epoch))) + chunk
+        state = grow_history(state, (reach if epochs is None else min(reach, epochs)) + 1)
         state = run(state, n)
         jax.block_until_ready(state)
         spread_times(times, n_recorded(state), t_start, time.perf_counter() - t0)
@@ -312,7 +342,14 @@ def drive(run, state, *, n_recorded, chunk, times, progress, summary, save=None,
         if save is not None:
             rec = n_recorded(state)
             if rec - last_saved >= every or np.all(np.asarray(state.done)):
-                save(state, times)
+                try:
+                    save(state, times)
+                except OSError as err:  # the trained state matters more than this file
+                    warnings.warn(
+                        f"`checkpoint`: writing the checkpoint failed ({err}); training goes on "
+                        "and its result is returned, but the checkpoint is not up to date.",
+                        stacklevel=3,
+                    )
                 last_saved = rec
     return state
 
@@ -330,15 +367,12 @@ def prepare_checkpoint(checkpoint: Checkpoint | None, chunk):
 
     (path to write or None, epochs between checkpoints, resume path or None, epochs per chunk).
     """
-    from ._validate import check_positive_int
 
     check_option("checkpoint", checkpoint, Checkpoint)
     path = None if checkpoint is None else checkpoint.path
-    if path is not None:
-        folder = os.path.dirname(os.path.abspath(os.fspath(path)))
-        if not os.path.isdir(folder):
-            raise FileNotFoundError(f"`checkpoint`: folder {folder!r} does not exist.")
-    chunk = check_positive_int("chunk", chunk) if chunk is not None else None
+    if path is not None:  # fail now, not after the first chunk of training
+        _io.check_writable(path, name="checkpoint")
+    chunk = check_count("chunk", chunk) if chunk is not None else None
     every = 10 if checkpoint is None else checkpoint.every
     resume = None if checkpoint is None else checkpoint.resume_path()
     return path, every, resume, chunk or (every if path is not None else 20)
@@ -399,10 +433,11 @@ def _summary(plan: Plan, epochs: int):
     return summary
 
 
-def checkpoint_saver(path, problem: AbstractProblem, opts: dict, full=lambda s: s):
+def checkpoint_saver(path, problem: AbstractProblem, opts: dict, full=lambda s: s, data=None):
     """A callable(state, times) writing `problem`'s checkpoint to `path` (None: no saving).
 
-    `full` maps the state as it lies in the loop to the one written (e.g. unpadded members).
+    `full` maps the state as it lies in the loop to the one written (e.g. unpadded members);
+    `data` is the data fingerprint stored with it (see `data_check`).
     """
     if path is None:
         return None
@@ -412,9 +447,20 @@ def checkpoint_saver(path, problem: AbstractProblem, opts: dict, full=lambda s: 
         best = state.best_x
         best = best if best.ndim == 1 else best[int(np.argmin(np.asarray(state.best_val)))]
         model = problem.checkpoint_model(best)
-        _io.write_checkpoint(path, state, times, opts, problem.fingerprint(), model)
+        _io.write_checkpoint(path, state, times, opts, problem.fingerprint(), model, data=data)
 
     return save
+
+
+def data_check(checkpoint, data, validation) -> tuple[str | None, bool]:
+    """(fingerprint of the training and validation data, whether a resume must match it).
+
+    Computed only when a checkpoint is written or read: resuming on other data would mix two
+    datasets in one history and compare their losses in the choice of the best model.
+    """
+    if checkpoint is None or (checkpoint.path is None and checkpoint.resume_path() is None):
+        return None, False
+    return _io.data_fingerprint(data, validation), bool(checkpoint.check_data)
 
 
 def train(
@@ -456,13 +502,17 @@ def train(
     state = _init_state(x0, plan, mu)
     opts = settings(optimiser, stopping, has_val)
     times: list = []
+    fp, same_data = data_check(checkpoint, data, validation)
     if resume is not None:
-        state, times = _io.read_checkpoint(resume, state, opts, problem.fingerprint())
+        state, times = _io.read_checkpoint(
+            resume, state, opts, problem.fingerprint(), data=fp, check_data=same_data
+        )
     state = drive(
         lambda s, n: _run_chunk(s, problem, data, validation, plan, hp, n), state,
         n_recorded=lambda s: int(s.epoch) + int(bool(s.done)), chunk=chunk, times=times,
         progress=progress, summary=_summary(plan, int(stopping.epochs)),
-        save=checkpoint_saver(path, problem, opts), every=every,
+        save=checkpoint_saver(path, problem, opts, data=fp), every=every,
+        epochs=int(stopping.epochs),
     )  # fmt: skip
     return TrainOutcome(
         x_best=state.best_x, x_final=state.x, history=history_of(state, plan, times),

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._drn import DRN
+from ._drn import DRN, stack_drns
 from ._loss import SeqData, check_drn
 from ._members import train_ensemble
 from ._options import Checkpoint, Stopping
@@ -204,9 +204,7 @@ def fit_ensemble(
     An `EnsembleResult`.
     """
     if isinstance(models, (list, tuple)):
-        if not models or not all(isinstance(m, DRN) for m in models):
-            raise TypeError("`models` must be a non-empty list of jaxdrn.DRN or a batched DRN.")
-        models = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *models)
+        models = stack_drns(models)  # names the field in which members differ
     check_drn(models, batched=True, name="models")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     optimiser, stopping, checkpoint = options(

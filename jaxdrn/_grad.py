@@ -8,6 +8,7 @@ import jax
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
+from ._convert import as_experiments
 from ._drn import DRN
 from ._loss import as_dataset, check_data, check_drn, raw_sequences
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
@@ -149,9 +150,17 @@ def ensemble_loss_and_grad(
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
     check_drn(models, batched=True, name="models")
+    u, y = _convert_data(models, u, y)
     check_data(u, y)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
+
+
+def _convert_data(model, u, y):
+    # array-likes (pandas, array.array, ...) to arrays before the jitted code sees them (it would
+    # take them for static arguments), refusing complex/masked data and model-dtype overflow
+    dtype = model.w1.dtype
+    return as_experiments(u, label="u", dtype=dtype), as_experiments(y, label="y", dtype=dtype)
 
 
 def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init=None):
@@ -170,6 +179,7 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
     """
     check_choice("method", method, GRADIENT_METHODS)
     check_drn(model)
+    u, y = _convert_data(model, u, y)
     check_data(u, y)
     check_finite("u_init", u_init)  # traced inside the jit below, so checked here
     check_finite("y_init", y_init)
@@ -215,6 +225,7 @@ def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "str
     """
     check_choice("sensitivity", sensitivity, SENSITIVITIES)
     check_drn(model)
+    u, _ = _convert_data(model, u, None)
     check_data(u)
     check_finite("u_init", u_init)
     check_finite("y_init", y_init)

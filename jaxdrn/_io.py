@@ -558,7 +558,7 @@ def data_fingerprint(*trees) -> str:
 
 
 def write_checkpoint(
-    path, state, times: list, options: dict, fingerprint: dict, model=None
+    path, state, times: list, options: dict, fingerprint: dict, model=None, *, data=None
 ) -> None:
     """Write a training state, the settings and (optionally) the best model to `path` atomically.
 
@@ -571,26 +571,36 @@ def write_checkpoint(
     - `fingerprint`: the problem's `fingerprint()` (compared on resume).
     - `model`: None, or a (config, model) pair (`AbstractProblem.checkpoint_model`): stored so
         that `load_model` reads the best model of the checkpoint.
+    - `data`: the `data_fingerprint` of the training and validation data, or None.
 
     **Returns:**
 
-    None.
+    None. In a multi-process run only process 0 writes.
     """
     header = {
         "kind": "checkpoint",
         "problem": fingerprint,
         "options": options,
         "shape": list(state.x.shape),
+        "history_length": int(state.loss.shape[-1]),
         "times": list(times),
     }
     sections = {"state": _serialise(state)}
+    if data is not None:
+        header["data"] = data
     if model is not None:
         header["model"] = model[0]
+        try:  # registered kinds (e.g. a hybrid) load back through their own template
+            header["model_kind"] = _kind_of(model[1]).name
+        except TypeError:
+            pass
         sections = {"model": _serialise(model[1]), **sections}
     _atomic_write(path, _pack(header, sections))
 
 
-def read_checkpoint(path, like_state, options: dict, fingerprint: dict):
+def read_checkpoint(
+    path, like_state, options: dict, fingerprint: dict, *, data=None, check_data: bool = True
+):
     """Read a checkpoint for resuming, checking it was written for this problem and settings.
 
     **Arguments:**
@@ -599,6 +609,8 @@ def read_checkpoint(path, like_state, options: dict, fingerprint: dict):
     - `like_state`: a `TrainState` of the expected structure (the fresh initial state).
     - `options`: the settings of the resumed run (as for `write_checkpoint`).
     - `fingerprint`: the problem's `fingerprint()`.
+    - `data`: the `data_fingerprint` of the resumed run's data, or None (not compared).
+    - `check_data`: refuse a checkpoint written for other data (False: allow it deliberately).
 
     **Returns:**
 
@@ -612,6 +624,14 @@ def read_checkpoint(path, like_state, options: dict, fingerprint: dict):
             f"`resume`: checkpoint was written for problem {header.get('problem')}, "
             f"not {fingerprint}."
         )
+    stored_data = header.get("data")
+    if check_data and data is not None and stored_data is not None and stored_data != data:
+        raise ValueError(
+            f"`resume`: {os.fspath(path)!r} was written for other training or validation data "
+            f"(fingerprint {stored_data[:12]}..., now {data[:12]}...): resuming would mix two "
+            "datasets in one history and in the choice of the best model. Pass the same data, "
+            "or `Checkpoint(..., check_data=False)` to continue on this data deliberately."
+        )
     stored = header.get("options", {})
     if stored != options:
         keys = sorted(set(stored) | set(options))
@@ -619,4 +639,9 @@ def read_checkpoint(path, like_state, options: dict, fingerprint: dict):
         raise ValueError(f"`resume`: checkpoint options differ (stored, given): {diff}.")
     if header["shape"] != list(like_state.x.shape):
         raise ValueError(f"`resume`: checkpoint holds state of shape {header['shape']}.")
+    length = header.get("history_length")
+    if _is_int(length) and 0 < length <= 2**31:  # buffers grown during a long run
+        from ._engine import grow_history
+
+        like_state = grow_history(like_state, length)
     return _deserialise(path, sections["state"], like_state, "state"), list(header["times"])

@@ -51,42 +51,49 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
     return jax.lax.while_loop(cond, body, init)[:4]
 
 
-def check_lm_settings(*, mu, mu_dec, mu_inc, mu_max, dtype) -> None:
-    """Raise ValueError naming the setting unless the LM settings can terminate in `dtype`.
+def check_lm_settings(*, mu, mu_dec, mu_inc, mu_max, dtype=None) -> None:
+    """Raise naming the setting unless the LM settings let the loop terminate (in `dtype`).
 
-    `mu_inc > 1` (else raising mu never reaches `mu_max`), `0 < mu_dec < 1`, `mu > 0`, and `mu` and
-    `mu_max` finite in the parameters' dtype (1e39 is inf in float32, and `inf <= inf` never
-    stops).
+    `mu_inc > 1` (else raising mu never reaches `mu_max`), `0 < mu_dec < 1`, `mu > 0`, all finite,
+    and `mu` and `mu_max` finite in the parameters' dtype (1e39 is inf in float32, and
+    `inf <= inf` never stops). Traced values are skipped.
 
     **Arguments:**
 
-    - `mu`, `mu_dec`, `mu_inc`, `mu_max`: the settings (Python or NumPy numbers).
-    - `dtype`: the dtype the loop runs in (the model's).
+    - `mu`, `mu_dec`, `mu_inc`, `mu_max`: the settings (real scalars).
+    - `dtype`: the dtype the loop runs in (the model's), or None to skip that check.
 
     **Returns:**
 
     None.
     """
-    for name, v in (("mu", mu), ("mu_dec", mu_dec), ("mu_inc", mu_inc), ("mu_max", mu_max)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+    values = {"mu": mu, "mu_dec": mu_dec, "mu_inc": mu_inc, "mu_max": mu_max}
+    if any(isinstance(v, jax.core.Tracer) for v in values.values()):
+        return
+    for name, v in values.items():
+        a = np.asarray(v) if not isinstance(v, (str, bytes)) else np.asarray(None)
+        if isinstance(v, bool) or a.shape != () or a.dtype.kind not in "iuf":
             raise TypeError(f"`{name}` must be a real number; got {v!r}.")
-        if not np.isfinite(v):
+        if not np.isfinite(a):
             raise ValueError(f"`{name}` must be finite; got {v!r}.")
-    if not mu > 0:
+        values[name] = float(a)
+    if not values["mu"] > 0:
         raise ValueError(f"`mu` must be positive; got {mu!r}.")
-    if not 0 < mu_dec < 1:
-        raise ValueError(
-            f"`mu_dec` must lie in (0, 1) (it lowers mu after a success); got {mu_dec!r}."
-        )
-    if not mu_inc > 1:
+    if not 0 < values["mu_dec"] < 1:
+        raise ValueError(f"`mu_dec` must lie in (0, 1) (it lowers mu on success); got {mu_dec!r}.")
+    if not values["mu_inc"] > 1:
         raise ValueError(
             f"`mu_inc` must be > 1 (it raises mu after a failed trial step, until `mu_max`); "
             f"got {mu_inc!r}."
         )
+    if not values["mu_max"] > 0:
+        raise ValueError(f"`mu_max` must be positive; got {mu_max!r}.")
+    if dtype is None:
+        return
     big = float(jnp.finfo(dtype).max)
-    for name, v in (("mu", mu), ("mu_max", mu_max)):
-        if abs(float(v)) > big:
+    for name in ("mu", "mu_max"):
+        if values[name] > big:
             raise ValueError(
-                f"`{name}`={v!r} is not finite in the model's dtype {jnp.dtype(dtype)} (largest "
-                f"{big:.3g}); LM could then never stop. Use a smaller value."
+                f"`{name}`={values[name]!r} is not finite in the model's dtype {jnp.dtype(dtype)} "
+                f"(largest {big:.3g}); LM could then never stop. Use a smaller value."
             )

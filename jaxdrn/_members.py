@@ -25,6 +25,7 @@ from ._engine import (
     TrainState,
     check_progress,
     checkpoint_saver,
+    data_check,
     drive,
     history_of,
     init_state,
@@ -161,6 +162,13 @@ class EnsembleOutcome:
 
         A `TrainOutcome`.
         """
+        n = int(self.state.done.shape[0])
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+            raise TypeError(f"`i` must be an integer member index; got {i!r}.")
+        if not -n <= i < n:
+            raise IndexError(
+                f"`i` = {i} is out of range for an ensemble of {n} members (0..{n - 1})."
+            )
         s = jax.tree_util.tree_map(lambda a: a[i], self.state)
         return TrainOutcome(
             x_best=s.best_x, x_final=s.x, history=history_of(s, self.plan, self.times),
@@ -226,8 +234,11 @@ def train_ensemble(
     state = _init_states(x0s, plan, mu, n_var)
     opts = settings(optimiser, stopping, has_val)
     times: list = []
+    fp, same_data = data_check(checkpoint, data, validation)
     if resume is not None:
-        state, times = _io.read_checkpoint(resume, state, opts, problem.fingerprint())
+        state, times = _io.read_checkpoint(
+            resume, state, opts, problem.fingerprint(), data=fp, check_data=same_data
+        )
     k = x0s.shape[0]
     members = state.done.shape[0]
     if mesh is None:
@@ -255,10 +266,10 @@ def train_ensemble(
         return {**out, "members": members, "time": seconds, "text": f"{text}  {seconds:.2f}s"}
 
     # written unpadded, so a sharded run and an unsharded one can resume each other's
-    save = checkpoint_saver(path, problem, opts, full)
+    save = checkpoint_saver(path, problem, opts, full, data=fp)
     state = drive(
         run, state, n_recorded=n_rec, chunk=chunk, times=times, progress=progress,
-        summary=summary, save=save, every=every,
+        summary=summary, save=save, every=every, epochs=int(stopping.epochs),
     )  # fmt: skip
     sharded_state = None if mesh is None else state
     state = full(state)

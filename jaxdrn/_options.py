@@ -12,6 +12,7 @@ import os
 import equinox as eqx
 import optax
 
+from ._lm import check_lm_settings
 from ._validate import check_choice, check_positive, check_positive_int
 
 METHODS = ("lm", "adam", "gd")
@@ -25,10 +26,11 @@ class LevenbergMarquardt(eqx.Module):
 
     **Arguments:**
 
-    - `mu`: the initial damping.
-    - `mu_dec`: factor applied to mu after an accepted step (< 1 in trainlm, any > 0 here).
-    - `mu_inc`: factor applied to mu after a rejected trial step.
-    - `mu_max`: the largest damping; beyond it training stops with `StopReason.mu_max`.
+    - `mu`: the initial damping, > 0.
+    - `mu_dec`: factor applied to mu after an accepted step, in (0, 1).
+    - `mu_inc`: factor applied to mu after a rejected trial step, > 1.
+    - `mu_max`: the largest damping; beyond it training stops with `StopReason.mu_max`. `mu` and
+        `mu_max` must be finite in the model's dtype (checked when training starts).
     """
 
     mu: float = 1e-3
@@ -39,6 +41,8 @@ class LevenbergMarquardt(eqx.Module):
     def __check_init__(self):
         for name in ("mu", "mu_dec", "mu_inc", "mu_max"):
             check_positive(name, getattr(self, name))
+        # the trial loop terminates only with these (see check_lm_settings)
+        check_lm_settings(mu=self.mu, mu_dec=self.mu_dec, mu_inc=self.mu_inc, mu_max=self.mu_max)
 
 
 class Stopping(eqx.Module):
@@ -59,10 +63,21 @@ class Stopping(eqx.Module):
     max_fail: int = 6
 
     def __check_init__(self):
-        check_positive_int("epochs", self.epochs)
-        check_positive_int("max_fail", self.max_fail)
+        for name in ("epochs", "max_fail"):
+            check_count(name, getattr(self, name))
         check_positive("goal", self.goal, allow_zero=True)
         check_positive("min_grad", self.min_grad, allow_zero=True)
+
+
+INT32_MAX = 2**31 - 1  # counters are int32 in the compiled loop
+
+
+def check_count(name: str, value) -> int:
+    """`check_positive_int`, and at most `INT32_MAX` (the compiled loop counts in int32)."""
+    value = check_positive_int(name, value)
+    if value > INT32_MAX:
+        raise ValueError(f"`{name}` must be at most 2**31 - 1 = {INT32_MAX}; got {value}.")
+    return value
 
 
 def _check_path(name: str, path) -> None:
@@ -84,16 +99,22 @@ class Checkpoint(eqx.Module):
     - `resume`: `False` (start afresh, overwriting `path`), `True` (continue from `path` when it
         exists, else start afresh: a job script can simply be run again after it was killed) or a
         path (continue from that checkpoint, which must exist).
+    - `check_data`: the checkpoint stores a fingerprint of the training and validation data, and
+        resuming with other data is refused; `False` allows it deliberately (the history then
+        mixes both datasets).
     """
 
     path: str | os.PathLike | None
     every: int = 10
     resume: bool | str | os.PathLike = False
+    check_data: bool = True
 
     def __check_init__(self):
         if self.path is not None:
             _check_path("checkpoint", self.path)
-        check_positive_int("checkpoint_every", self.every)
+        check_count("checkpoint_every", self.every)
+        if not isinstance(self.check_data, bool):
+            raise TypeError(f"`check_data` must be True or False; got {self.check_data!r}.")
         if not isinstance(self.resume, bool):
             _check_path("resume", self.resume)
         elif self.path is None and self.resume:

@@ -12,6 +12,7 @@ import equinox as eqx
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import total_sse
+from ._convert import as_experiments
 from ._drn import DRN
 from ._engine import train
 from ._grad import GRADIENT_METHODS, SENSITIVITY, flat_loss_and_grad
@@ -99,12 +100,17 @@ def prepare_data(model: DRN, u, y, validation):
 
     (training `SeqData`, validation `SeqData` or None).
     """
+    u, y = (as_experiments(a, label=k, dtype=model.w1.dtype) for k, a in (("u", u), ("y", y)))
     check_data(u, y)
     data = _as_dataset(model, u, y)
     val = None
     if validation is not None:
         if not isinstance(validation, (tuple, list)) or len(validation) != 2:
             raise TypeError("`validation` must be a pair (u_val, y_val).")
+        validation = [
+            as_experiments(a, label=k, dtype=model.w1.dtype, name="validation")
+            for k, a in zip(("u", "y"), validation, strict=True)
+        ]
         check_data(*validation, name="validation")
         val = _as_dataset(model, *validation, name="validation")
     return data, val

@@ -459,3 +459,131 @@ def test_stack_drns_names_the_field():
             stack_drns([DRN(3, key=k1), other])
     with pytest.raises(TypeError, match=r"`models\[1\]`"):
         stack_drns([DRN(3, key=k1), "net"])
+
+
+# --- the trainer cases, through fit / fit_ensemble ----------------------------------------------
+def test_lm_settings_that_hung_are_refused():
+    # each of these looped forever (or until mu_max = inf) in 0.1; run in a child with a timeout
+    out = _run_python(
+        """
+        import jax, jax.numpy as jnp, numpy as np
+        import jaxdrn
+        m = jaxdrn.DRN(3, key=jax.random.PRNGKey(0), dtype=jnp.float32)
+        u = np.linspace(-1, 1, 50); y = np.sin(3 * u)
+        for kw in (dict(mu_inc=0.5), dict(mu_inc=1.0), dict(mu_dec=1.5),
+                   dict(mu_max=1e39, min_grad=0.0, epochs=500), dict(mu=1e40, mu_max=1e50)):
+            try:
+                jaxdrn.fit(m, u, y, **kw)
+                print("TRAINED", kw)
+            except ValueError as err:
+                print("REFUSED", str(err).split(";")[0][:60])
+    """,
+        timeout=120,
+    )
+    assert out.stdout.count("REFUSED") == 5, out.stdout + out.stderr[-2000:]
+    for name in ("`mu_inc` must be > 1", "`mu_dec` must lie in", "`mu_max`=1e+39", "`mu`=1e+40"):
+        assert name in out.stdout
+
+
+def test_int32_limits_named():
+    for kw, name in ((dict(chunk=2**31), "`chunk`"), (dict(max_fail=2**40), "`max_fail`"),
+                     (dict(epochs=2**40), "`epochs`")):  # fmt: skip
+        with pytest.raises(ValueError, match=name + " must be at most 2"):
+            jaxdrn.fit(M, U, Y, **kw)
+
+
+def test_history_sized_by_what_runs():
+    # epochs=1e9 allocated three 1e9-entry buffers before the first epoch (killed for memory)
+    out = _run_python(
+        """
+        import resource
+        resource.setrlimit(resource.RLIMIT_AS, (8 * 2**30, 8 * 2**30))
+        import jax, numpy as np
+        import jaxdrn
+        m = jaxdrn.DRN(3, key=jax.random.PRNGKey(0))
+        u = np.linspace(-1, 1, 5); y = np.sin(3 * u)
+        r = jaxdrn.fit(m, u, y, epochs=10**9, goal=1e9)
+        print("DONE", r.epochs, len(r.history["loss"]), str(r.stop_reason))
+    """,
+        timeout=120,
+    )
+    assert "DONE 0 1 goal" in out.stdout, out.stderr[-2000:]
+    from jaxdrn import _engine
+
+    assert _engine.history_length(10**9) == 2**16 and _engine.history_length(100) == 128
+
+
+def test_history_grows_with_the_epochs_run(monkeypatch):
+    # buffers start small and double as epochs run (here from 16, as 2**16 would from 65536)
+    ref = jaxdrn.fit(M, U, Y, method="gd", epochs=100, chunk=20, min_grad=0.0)
+    from jaxdrn import _engine
+
+    monkeypatch.setattr(_engine, "HISTORY_START", 16)
+    got = jaxdrn.fit(M, U, Y, method="gd", epochs=100, chunk=20, min_grad=0.0)
+    assert got.epochs == 100 and len(got.history["loss"]) == 101
+    assert got.history["loss"] == ref.history["loss"]
+
+
+def test_checkpoint_probe_and_failed_writes_keep_the_result(tmp_path, monkeypatch):
+    with pytest.raises(PermissionError, match="`checkpoint`: cannot write"):
+        jaxdrn.fit(M, U, Y, epochs=5, checkpoint="/proc/run.ckpt")
+    with pytest.raises(FileNotFoundError, match="`checkpoint`: the path is empty"):
+        jaxdrn.fit(M, U, Y, epochs=5, checkpoint="")
+    real, calls = _io._atomic_write, []
+
+    def failing(path, blob):  # the disk fills up after the first checkpoint
+        calls.append(path)
+        if len(calls) > 1:
+            raise OSError(28, "No space left on device")
+        real(path, blob)
+
+    monkeypatch.setattr(_io, "_atomic_write", failing)
+    with pytest.warns(UserWarning, match="writing the checkpoint failed"):
+        res = jaxdrn.fit(M, U, Y, epochs=30, checkpoint=str(tmp_path / "run.ckpt"),
+                         checkpoint_every=10)  # fmt: skip
+    monkeypatch.undo()
+    ref = jaxdrn.fit(M, U, Y, epochs=30)
+    assert res.epochs == 30 and res.history["loss"] == ref.history["loss"]
+    assert len(calls) == 3 and isinstance(load_model(tmp_path / "run.ckpt"), DRN)
+
+
+def test_resume_with_other_data_refused(tmp_path):
+    path = tmp_path / "run.ckpt"
+    jaxdrn.fit(M, U, Y, epochs=4, checkpoint=str(path), validation=(U, Y))
+    with pytest.raises(ValueError, match="`resume`: .* other training or validation data"):
+        jaxdrn.fit(M, U, Y + 0.1, epochs=8, resume=str(path), validation=(U, Y))
+    with pytest.raises(ValueError, match="other training or validation data"):
+        jaxdrn.fit(M, U, Y, epochs=8, resume=str(path), validation=(U, Y * 2))
+    same = jaxdrn.fit(M, U, Y, epochs=8, resume=str(path), validation=(U, Y))
+    assert same.epochs == 8
+    ck = jaxdrn.Checkpoint(None, resume=str(path), check_data=False)
+    assert jaxdrn.fit(M, U, Y + 0.1, epochs=8, checkpoint=ck, validation=(U, Y)).epochs == 8
+
+
+def test_fit_accepts_array_likes_and_names_faults():
+    ref = jaxdrn.fit(M, U, Y, epochs=3, validation=(U, Y))
+    got = jaxdrn.fit(M, pd.Series(U), pd.Series(Y), epochs=3,
+                     validation=(array.array("d", U), pd.DataFrame({"y": Y})))  # fmt: skip
+    assert got.history == {**ref.history, "time": got.history["time"]}
+    f, g = jaxdrn.loss_and_grad(M, pd.Series(U), array.array("d", Y))
+    assert float(f) == float(jaxdrn.loss_and_grad(M, U, Y)[0])
+    assert jaxdrn.jacobian(M, pd.Series(U)).shape == (50, M.n_params)
+    ms = jaxdrn.init_ensemble(jax.random.split(KEY, 2), 3)
+    assert jaxdrn.ensemble_loss_and_grad(ms, pd.Series(U), pd.Series(Y))[0].shape == (2,)
+    m32 = DRN(3, key=KEY, dtype=jnp.float32)
+    with pytest.raises(ValueError, match=r"y\[5, 0\] = 1e\+300 overflows float32|y\[5\] = 1e\+300"):
+        jaxdrn.fit(m32, U, np.where(np.arange(50) == 5, 1e300, Y), epochs=2)
+    with pytest.raises(TypeError, match="`u` is complex"):
+        jaxdrn.fit(M, U + 1j, Y, epochs=2)
+    with pytest.raises(ValueError, match="validation `u` has 10 samples but validation `y` has 12"):
+        jaxdrn.fit(M, U, Y, validation=(U[:10], Y[:12]))
+
+
+def test_ensemble_faults_named():
+    k1, k2 = jax.random.split(KEY)
+    with pytest.raises(ValueError, match=r"`models\[1\]` differs from `models\[0\]` in `hidden`"):
+        jaxdrn.fit_ensemble([DRN(3, key=k1), DRN(4, key=k2)], U, Y, epochs=2)
+    res = jaxdrn.fit_ensemble([DRN(3, key=k1), DRN(3, key=k2)], U, Y, epochs=2)
+    with pytest.raises(IndexError, match="`i` = 5 is out of range for an ensemble of 2"):
+        res.member(5)
+    assert res.member(-1).epochs == res.member(1).epochs
