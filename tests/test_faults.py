@@ -544,7 +544,7 @@ def test_checkpoint_probe_and_failed_writes_keep_the_result(tmp_path, monkeypatc
     monkeypatch.undo()
     ref = jaxdrn.fit(M, U, Y, epochs=30)
     assert res.epochs == 30 and res.history["loss"] == ref.history["loss"]
-    assert len(calls) == 3 and isinstance(load_model(tmp_path / "run.ckpt"), DRN)
+    assert len(calls) == 4 and isinstance(load_model(tmp_path / "run.ckpt"), DRN)  # 10, 20, 30, end
 
 
 def test_resume_with_other_data_refused(tmp_path):
