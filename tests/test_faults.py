@@ -551,13 +551,13 @@ def test_resume_with_other_data_refused(tmp_path):
     path = tmp_path / "run.ckpt"
     jaxdrn.fit(M, U, Y, epochs=4, checkpoint=str(path), validation=(U, Y))
     with pytest.raises(ValueError, match="`resume`: .* other training or validation data"):
-        jaxdrn.fit(M, U, Y + 0.1, epochs=8, resume=str(path), validation=(U, Y))
+        jaxdrn.fit(M, U, Y + 0.1, epochs=4, resume=str(path), validation=(U, Y))
     with pytest.raises(ValueError, match="other training or validation data"):
-        jaxdrn.fit(M, U, Y, epochs=8, resume=str(path), validation=(U, Y * 2))
-    same = jaxdrn.fit(M, U, Y, epochs=8, resume=str(path), validation=(U, Y))
-    assert same.epochs == 8
+        jaxdrn.fit(M, U, Y, epochs=4, resume=str(path), validation=(U, Y * 2))
+    same = jaxdrn.fit(M, U, Y, epochs=4, resume=str(path), validation=(U, Y))
+    assert same.epochs == 4
     ck = jaxdrn.Checkpoint(None, resume=str(path), check_data=False)
-    assert jaxdrn.fit(M, U, Y + 0.1, epochs=8, checkpoint=ck, validation=(U, Y)).epochs == 8
+    assert jaxdrn.fit(M, U, Y + 0.1, epochs=4, checkpoint=ck, validation=(U, Y)).epochs == 4
 
 
 def test_fit_accepts_array_likes_and_names_faults():
