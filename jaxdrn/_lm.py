@@ -2,7 +2,10 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import cho_solve
+
+MAX_TRIALS = 100  # trial steps per LM iteration at most (see lm_step)
 
 
 def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float):
@@ -21,22 +24,76 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
     - `mu_dec`, `mu_inc`, `mu_max`: trainlm's factors and limit.
 
     **Returns:** (new x, new F, new mu, accepted); x and F unchanged when no step was accepted
-    before mu exceeded `mu_max`.
+    before mu exceeded `mu_max` (or within `MAX_TRIALS` trials; the next iteration goes on from
+    the raised mu).
     """
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
 
+    # At most MAX_TRIALS trial steps per call, whatever the settings: with mu_inc close to 1 (or
+    # an inf mu_max) "raise mu until accepted or above mu_max" could take forever inside one
+    # compiled loop, where Ctrl-C does not reach. trainlm's defaults need at most ~31 trials.
     def cond(carry):
-        _, _, mu_c, accepted = carry
-        return (~accepted) & (mu_c <= mu_max)
+        _, _, mu_c, accepted, i = carry
+        return (~accepted) & (mu_c <= mu_max) & (i < MAX_TRIALS)
 
     def body(carry):
-        _, _, mu_c, _ = carry
+        _, _, mu_c, _, i = carry
         chol = jnp.linalg.cholesky(jtj + mu_c * eye)
         x_try = x - cho_solve((chol, True), jtr)
         f_try = loss_fn(x_try)
         ok = jnp.isfinite(f_try) & (f_try < f)
         # trainlm floors mu at 1e-20 after a decrease.
         mu_next = jnp.where(ok, jnp.maximum(mu_c * mu_dec, 1e-20), mu_c * mu_inc)
-        return jnp.where(ok, x_try, x), jnp.where(ok, f_try, f), mu_next.astype(mu_c.dtype), ok
+        x_new, f_new = jnp.where(ok, x_try, x), jnp.where(ok, f_try, f)
+        return x_new, f_new, mu_next.astype(mu_c.dtype), ok, i + 1
 
-    return jax.lax.while_loop(cond, body, (x, f, mu, jnp.asarray(False)))
+    init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    return jax.lax.while_loop(cond, body, init)[:4]
+
+
+def check_lm_settings(*, mu, mu_dec, mu_inc, mu_max, dtype=None) -> None:
+    """Raise naming the setting unless the LM settings let the loop terminate (in `dtype`).
+
+    `mu_inc > 1` (else raising mu never reaches `mu_max`), `0 < mu_dec < 1`, `mu > 0`, all finite,
+    and `mu` and `mu_max` finite in the parameters' dtype (1e39 is inf in float32, and
+    `inf <= inf` never stops). Traced values are skipped.
+
+    **Arguments:**
+
+    - `mu`, `mu_dec`, `mu_inc`, `mu_max`: the settings (real scalars).
+    - `dtype`: the dtype the loop runs in (the model's), or None to skip that check.
+
+    **Returns:**
+
+    None.
+    """
+    values = {"mu": mu, "mu_dec": mu_dec, "mu_inc": mu_inc, "mu_max": mu_max}
+    if any(isinstance(v, jax.core.Tracer) for v in values.values()):
+        return
+    for name, v in values.items():
+        a = np.asarray(v) if not isinstance(v, (str, bytes)) else np.asarray(None)
+        if isinstance(v, bool) or a.shape != () or a.dtype.kind not in "iuf":
+            raise TypeError(f"`{name}` must be a real number; got {v!r}.")
+        if not np.isfinite(a):
+            raise ValueError(f"`{name}` must be finite; got {v!r}.")
+        values[name] = float(a)
+    if not values["mu"] > 0:
+        raise ValueError(f"`mu` must be positive; got {mu!r}.")
+    if not 0 < values["mu_dec"] < 1:
+        raise ValueError(f"`mu_dec` must lie in (0, 1) (it lowers mu on success); got {mu_dec!r}.")
+    if not values["mu_inc"] > 1:
+        raise ValueError(
+            f"`mu_inc` must be > 1 (it raises mu after a failed trial step, until `mu_max`); "
+            f"got {mu_inc!r}."
+        )
+    if not values["mu_max"] > 0:
+        raise ValueError(f"`mu_max` must be positive; got {mu_max!r}.")
+    if dtype is None:
+        return
+    big = float(jnp.finfo(dtype).max)
+    for name in ("mu", "mu_max"):
+        if values[name] > big:
+            raise ValueError(
+                f"`{name}`={values[name]!r} is not finite in the model's dtype {jnp.dtype(dtype)} "
+                f"(largest {big:.3g}); LM could then never stop. Use a smaller value."
+            )

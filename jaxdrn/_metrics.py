@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 
+from ._convert import as_array
 from ._drn import DRN, _as_signal
 from ._loss import check_data, check_drn
 from ._validate import check_choice
@@ -19,7 +20,7 @@ def metrics(y, y_hat) -> dict:
     **Returns:** a dict of arrays of shape (n_out,) keyed by "sse", "mse", "rmse", "nrmse",
     "fit", "r2". A constant `y` gives infinite NRMSE and -inf R^2 (unless the fit is exact).
     """
-    y, y_hat = jnp.asarray(y), jnp.asarray(y_hat)
+    y, y_hat = as_array("y", y), as_array("y_hat", y_hat)
     if y.shape != y_hat.shape:
         raise ValueError(f"`y` has shape {y.shape} but `y_hat` has shape {y_hat.shape}.")
     n = 1 if y.ndim == 1 else y.shape[-1]
@@ -61,7 +62,7 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
         raise ValueError("`u` and `y` must hold the same number of experiments.")
     preds, meas = [], []
     for a, b in zip(us, ys, strict=True):
-        b = _as_signal("y", b, model.n_out)
+        a, b = as_array("u", a), _as_signal("y", b, model.n_out)
         if jnp.shape(a)[0] != b.shape[0]:
             raise ValueError(f"`u` has {jnp.shape(a)[0]} samples but `y` has {b.shape[0]}.")
         kw = {"y": b, "mode": "series-parallel"} if mode == "one-step" else {}
