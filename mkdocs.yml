@@ -74,6 +74,7 @@ nav:
       - Grey-box identification: grey-box.md
       - Online identification: online.md
       - Reliability: reliability.md
+      - Faults and guarantees: reliability-faults.md
       - Running bigger: running-bigger.md
   - Benchmarks: benchmarks.md
   - Development: development.md
