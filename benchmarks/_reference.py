@@ -282,7 +282,8 @@ def jaxdrn_api() -> dict[str, Any]:
     """What jaxdrn exports today among the names the benchmarks use (issue 3)."""
     import jaxdrn
 
-    names = ("DRN", "loss_and_grad", "jacobian", "fit", "fit_ensemble", "make_dataset", "paper_drn")
+    names = ("DRN", "loss_and_grad", "jacobian", "fit", "fit_ensemble", "make_dataset", "paper_drn",
+             "LevenbergMarquardt", "Stopping")  # fmt: skip
     return {n: getattr(jaxdrn, n) for n in names if hasattr(jaxdrn, n)}
 
 

@@ -9,9 +9,8 @@ Measured:
   eqs. (9)–(11): its weight layout mapped onto w1/w3/b1/w2/b2, its forward output against a plain
   NumPy
   implementation (and jaxdrn's model) with the same weights, its RTRL Jacobian against jaxdrn's;
-- Levenberg–Marquardt: pyrenn's ``train_LM`` and jaxdrn's ``fit(method="lm")`` for 50 iterations,
-  per
-  iteration and end to end including compilation, and one Jacobian (RTRL) each;
+- Levenberg–Marquardt: pyrenn's ``train_LM`` and jaxdrn's ``fit`` (``LevenbergMarquardt()``) for 50
+  iterations, per iteration and end to end including compilation, and one Jacobian (RTRL) each;
 - one gradient: jaxdrn (RTRL and BPTT), PyTorch eager BPTT, ``torch.compile`` (of the step cell)
   where it works, and Adam steps per gradient.
 
@@ -178,13 +177,15 @@ def time_pyrenn(p, u, y, iterations: int, *, limit_s: float = 300) -> dict:
 
 
 def time_jaxdrn_lm(p, u, y, iterations: int, repeats: int) -> dict:
-    """jaxdrn's ``fit(method="lm")``: first call (with compilation), later calls, per iteration."""
+    """jaxdrn's ``fit`` with ``LevenbergMarquardt()``: first call (with compilation), later calls,
+    per iteration."""
     api = R.jaxdrn_api()
     uj, yj = jnp.asarray(u), jnp.asarray(y)
     if "fit" in api:
         model = R.jaxdrn_model(p)
-        run = lambda: api["fit"](model, uj, yj, method="lm", epochs=iterations)
-        impl = "jaxdrn.fit(method='lm', gradient='rtrl')"
+        kw = dict(optimiser=api["LevenbergMarquardt"](), stopping=api["Stopping"](iterations))
+        run = lambda: api["fit"](model, uj, yj, **kw)
+        impl = "jaxdrn.fit(optimiser=LevenbergMarquardt(), gradient='rtrl')"
     else:
         f = jax.jit(R.lm_reference, static_argnums=3)
         run = lambda: f(R.jax_params(p), uj, yj, iterations)
@@ -222,7 +223,8 @@ d = np.load({path!r})
 u, y = jnp.asarray(d["u"]), jnp.asarray(d["y"])
 model = R.jaxdrn_model({{k: d[k] for k in R.FIELDS}})
 t0 = time.perf_counter()
-res = jaxdrn.fit(model, u, y, method="lm", epochs={iterations})
+res = jaxdrn.fit(model, u, y, optimiser=jaxdrn.LevenbergMarquardt(),
+                 stopping=jaxdrn.Stopping(epochs={iterations}))
 jax_done = time.perf_counter() - t0
 print(json.dumps({{"first_call_s": jax_done, "epochs": int(res.epochs)}}))
 """
@@ -256,7 +258,7 @@ def jaxdrn_grad_fns(p, u, y) -> dict:
     if "loss_and_grad" in api:
         model = R.jaxdrn_model(p)
         for method in ("rtrl", "bptt"):
-            fn = lambda mod, a, b, method=method: api["loss_and_grad"](mod, a, b, method=method)
+            fn = lambda mod, a, b, method=method: api["loss_and_grad"](mod, a, b, gradient=method)
             compiled, rec = C.compile_stats(fn, model, uj, yj)
             out[method] = (
                 lambda c=compiled, mod=model: c(mod, uj, yj),
@@ -406,7 +408,9 @@ def run(quick: bool = False) -> dict:
         model, uj, yj = R.jaxdrn_model(p), jnp.asarray(u), jnp.asarray(y)
         lg = R.jaxdrn_api()["loss_and_grad"]
         res["jaxdrn_grad_direct_call"] = {
-            m: C.time_median(lambda m=m: lg(model, uj, yj, method=m), repeats=repeats * 5, warmup=2)
+            m: C.time_median(
+                lambda m=m: lg(model, uj, yj, gradient=m), repeats=repeats * 5, warmup=2
+            )
             for m in ("rtrl", "bptt")
         }
     print("jaxdrn grad:", {k: v["time"]["median_s"] for k, v in grads.items()})

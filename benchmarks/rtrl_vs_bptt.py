@@ -6,11 +6,11 @@ m in {5, 10, 40, 160}, ensemble size K in {1, 16, 256, 4096} (K networks vmapped
 data).
 
 Variants, per gradient of F (eq. 12):
-- ``rtrl``: jaxdrn's eq. (14) recursion through the public ``loss_and_grad(method="rtrl")`` (the
+- ``rtrl``: jaxdrn's eq. (14) recursion through the public ``loss_and_grad(gradient="rtrl")`` (the
   hand-derived explicit derivatives; the raw data are streamed, delayed and scaled inside the scan,
   so the compiled gradient builds nothing of length Q);
 - ``rtrl_vjp``: the same recursion with the explicit derivatives from one reverse pass per step
-  (``method="vjp"``); ``rtrl_jvp``: with ``jax.jvp`` tangents (``method="jvp"``);
+  (``gradient="vjp"``); ``rtrl_jvp``: with ``jax.jvp`` tangents (``gradient="jvp"``);
 - ``rtrl_ensemble`` (K > 1): jaxdrn's ``ensemble_loss_and_grad(models, u, y)``: members on the last
   (lane) axis, eq. (14) in closed form, chunks of members run by ``lax.map``
   (``jaxdrn._rtrl_lanes``); ``rtrl_ensemble_f32`` the same in float32;
@@ -26,7 +26,7 @@ Variants, per gradient of F (eq. 12):
 - ``rtrl_blocked`` (K > 128 only): the same, vmapped over blocks of 128 networks that ``lax.map``
   runs one after another (as ``fit_ensemble(block=...)`` does), so each block's state stays in
   cache;
-- ``bptt``: jaxdrn's reverse mode through the scan (``method="bptt"``, i.e. ``jax.grad``);
+- ``bptt``: jaxdrn's reverse mode through the scan (``gradient="bptt"``, i.e. ``jax.grad``);
 - yardsticks, not jaxdrn: ``rtrl_ref`` (a 30-line eq. (14) scan over u, y, ``_reference.jax_rtrl``)
   and ``rtrl_ens_ref`` (closed-form eq. (14) with the ensemble axis last, in chunks of 128,
   ``_reference.rtrl_ensemble``), to tell what XLA:CPU can reach from what jaxdrn reaches.
@@ -106,7 +106,7 @@ def grad_fn(variant: str):
 
     if variant in ("rtrl", "rtrl_vjp", "rtrl_jvp", "bptt"):
         method = {"rtrl": "rtrl", "rtrl_vjp": "vjp", "rtrl_jvp": "jvp", "bptt": "bptt"}[variant]
-        return lambda mod, u, y: jaxdrn.loss_and_grad(mod, u, y, method=method)
+        return lambda mod, u, y: jaxdrn.loss_and_grad(mod, u, y, gradient=method)
     if variant == "rtrl_ref":
         return lambda mod, u, y: R.jax_rtrl({k: getattr(mod, k) for k in R.FIELDS}, u, y)
     if variant == "fwd":

@@ -29,6 +29,7 @@ import json, os, time
 import _common as C
 import jax
 import numpy as np
+import optax
 import jaxdrn
 
 K, Q, EPOCHS, REPEATS = {K}, {Q}, {epochs}, {repeats}
@@ -38,7 +39,8 @@ y = np.asarray(true(u))
 models = jaxdrn.init_ensemble(jax.random.split(jax.random.PRNGKey(0), K), 10)
 out = {{"devices": len(jax.devices()), "K": K, "Q": Q}}
 for method, epochs in (("adam", EPOCHS),):
-    kw = dict(method=method, epochs=epochs, chunk=epochs, learning_rate=1e-2, mesh="auto")
+    stop = jaxdrn.Stopping(epochs=epochs)
+    kw = dict(optimiser=optax.adam(1e-2), stopping=stop, chunk=epochs, mesh="auto")
     call = lambda: jaxdrn.fit_ensemble(models, u, y, **kw).sharded_state
     t0 = time.perf_counter()
     jax.block_until_ready(call())

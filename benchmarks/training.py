@@ -29,6 +29,7 @@ import _reference as R
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 NAME = "training"
 # label: (method, gradient, epochs, quick epochs, learning rate)
@@ -59,13 +60,12 @@ def run_one(label, seed, data, *, quick):
     epochs = q_epochs if quick else epochs
     u, y, uv, yv = (jnp.asarray(data[k]) for k in ("u", "y", "u_val", "y_val"))
     model = jaxdrn.DRN(10, key=jax.random.key(seed))
+    factory = {"adam": optax.adam, "gd": optax.sgd}.get(method)
     kw = dict(
-        method=method,
+        optimiser=jaxdrn.LevenbergMarquardt() if method == "lm" else factory(lr),
         gradient=gradient,
-        epochs=epochs,
+        stopping=jaxdrn.Stopping(epochs=epochs, max_fail=epochs),
         validation=(uv, yv),
-        learning_rate=lr,
-        max_fail=epochs,
     )
     t0 = time.perf_counter()
     jaxdrn.fit(model, u, y, **kw)
@@ -123,14 +123,15 @@ def fit_first_call(data) -> dict:
     model = jaxdrn.DRN(10, key=jax.random.key(123))
     out = {}
     for label, kw in (
-        ("lm", dict(method="lm")),
-        ("adam_bptt", dict(method="adam", gradient="bptt")),
+        ("lm", dict(optimiser=jaxdrn.LevenbergMarquardt())),
+        ("adam_bptt", dict(optimiser=optax.adam(1e-3), gradient="bptt")),
     ):
+        kw["stopping"] = jaxdrn.Stopping(epochs=1)
         t0 = time.perf_counter()
-        jaxdrn.fit(model, u, y, epochs=1, **kw)
+        jaxdrn.fit(model, u, y, **kw)
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        jaxdrn.fit(model, u, y, epochs=1, **kw)
+        jaxdrn.fit(model, u, y, **kw)
         second = time.perf_counter() - t0
         out[label] = {"first_call_s": first, "second_call_s": second, "compile_s": first - second}
     return out
@@ -149,7 +150,8 @@ def ensemble_throughput(data, *, quick: bool) -> list[dict]:
         epochs = 3 if quick else (5 if K >= 4096 else 10)
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(7), K), 10)
         for gradient in ("rtrl", "bptt"):
-            kw = dict(method="adam", gradient=gradient, epochs=epochs, learning_rate=1e-2)
+            stop = jaxdrn.Stopping(epochs=epochs)
+            kw = dict(optimiser=optax.adam(1e-2), gradient=gradient, stopping=stop)
             t0 = time.perf_counter()
             jaxdrn.fit_ensemble(models, u, y, **kw)
             first = time.perf_counter() - t0

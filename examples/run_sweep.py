@@ -66,8 +66,15 @@ def main(argv=None):
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)  # the application's choice; jaxdrn never sets it
+    import optax
+
     import jaxdrn
 
+    optimisers = {
+        "adam": lambda: optax.adam(1e-2),
+        "gd": lambda: optax.sgd(1e-2),
+        "lm": jaxdrn.LevenbergMarquardt,
+    }
     mesh = jax.make_mesh((len(jax.devices()),), ("members",))
     seeds = args.seeds or (4 if args.quick else 64)
     payloads = [0.0, 0.5, 1.0, 2.0] if args.quick else list(np.linspace(0.0, 2.0, 9))
@@ -81,8 +88,8 @@ def main(argv=None):
     )
     res = jaxdrn.fit_ensemble(
         models, u, y, variants=True, validation=list(zip(uv, yv, strict=True)),
-        method=args.method, learning_rate=1e-2, epochs=args.epochs or (20 if args.quick else 300),
-        mesh=mesh,
+        optimiser=optimisers[args.method](), mesh=mesh,
+        stopping=jaxdrn.Stopping(epochs=args.epochs or (20 if args.quick else 300)),
     )  # fmt: skip
     summary = {}
     for p, mass in enumerate(payloads):

@@ -14,10 +14,13 @@ def total_sse(model: DRN, data: SeqData):
     """F of eq. (12) summed over a batch of sequences (leading axis), closed loop.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
 
-    **Returns:** the scalar F.
+    **Returns:**
+
+    The scalar F.
     """
     return jnp.sum(jax.vmap(lambda d: sse(model, d))(data))
 
@@ -26,9 +29,12 @@ def bptt_loss_and_grad(model: DRN, data: SeqData):
     """F and its gradient (shaped like the model) by reverse mode through the scan.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
 
-    **Returns:** (F, gradient as a DRN).
+    **Returns:**
+
+    (F, gradient as a DRN).
     """
     return jax.value_and_grad(total_sse)(model, data)

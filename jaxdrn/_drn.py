@@ -89,17 +89,20 @@ class DRN(eqx.Module):
         """Build a DRN with weights drawn uniformly in +-1/sqrt(fan-in) (as `eqx.nn.Linear`).
 
         **Arguments:**
+
         - `hidden`: number m of tanh hidden neurons.
         - `key`: PRNG key for the initial weights.
         - `n_in`, `n_out`: number of input and output channels (one MIMO DRN for both joints: 2, 2).
         - `input_delays`: delays d >= 0 of the inputs p(t - d) fed to the hidden layer
-          (paper: (0, 1)).
+            (paper: (0, 1)).
         - `feedback_delays`: delays d >= 1 of the fed-back outputs c(t - d) (paper: (1, 2)).
         - `input_scaling`, `output_scaling`: optional `(offset, scale)` per channel, not trained:
-          the network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
+            the network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
         - `dtype`: floating dtype of the weights (default: JAX's default float).
 
-        **Returns:** the network.
+        **Returns:**
+
+        The network.
         """
         if not hasattr(key, "dtype"):
             raise TypeError(f"`key` must be a jax.random key; got {type(key).__name__}.")
@@ -154,62 +157,82 @@ class DRN(eqx.Module):
         """Largest feedback delay (rows of `y_init`)."""
         return max(self.feedback_delays)
 
-    def _scale_in(self, u):
+    def normalise_input(self, u):
+        """Inputs in the network's normalised units: (u - offset) / scale."""
         if self.input_scaling is None:
             return u
         off, sc = (jnp.asarray(s, u.dtype) for s in self.input_scaling)
         return (u - off) / sc
 
-    def _scale_out(self, c):
+    def physical_output(self, c):
+        """Outputs in physical units: offset + scale * c (c normalised)."""
         if self.output_scaling is None:
             return c
         off, sc = (jnp.asarray(s, c.dtype) for s in self.output_scaling)
         return off + sc * c
 
-    def _unscale_out(self, y):
+    def normalise_output(self, y):
+        """Targets in the network's normalised units: (y - offset) / scale."""
         if self.output_scaling is None:
             return y
         off, sc = (jnp.asarray(s, y.dtype) for s in self.output_scaling)
         return (y - off) / sc
 
-    def _w2(self):
+    def output_weights(self):
+        """`w2` as an (n_out, m) matrix, whatever the number of outputs."""
         return self.w2.reshape(self.n_out, self.hidden)
 
-    def _b2(self):
+    def output_biases(self):
+        """`b2` as an (n_out,) vector, whatever the number of outputs."""
         return self.b2.reshape(self.n_out)
 
-    def _prepare(self, u, u_init):
+    def input_regressors(self, u, u_init):
         """The delayed-input regressors z_in(t) of every t, (Q, di), from normalised inputs."""
-        u = _as_signal("u", u, self.n_in)
-        u = self._scale_in(u.astype(self.w1.dtype))
+        u = as_signal("u", u, self.n_in)
+        u = self.normalise_input(u.astype(self.w1.dtype))
         hist = self.max_input_delay
         if u_init is None:
             pre = jnp.zeros((hist, self.n_in), u.dtype)
         else:
-            pre = self._scale_in(_as_init("u_init", u_init, hist, self.n_in).astype(u.dtype))
+            pre = self.normalise_input(
+                as_history("u_init", u_init, hist, self.n_in).astype(u.dtype)
+            )
         # padded[hist + t] = p(t); u_init[k - 1] = p(-k), so reverse it in front.
         padded = jnp.concatenate([pre[::-1], u], axis=0)
         q = u.shape[0]
         cols = [jax.lax.dynamic_slice_in_dim(padded, hist - d, q, 0) for d in self.input_delays]
         return jnp.concatenate(cols, axis=1)
 
-    def _c_init(self, y_init, dtype):
+    def initial_outputs(self, y_init, dtype):
+        """The normalised output history c(-1..-h), (h, n_out), from `y_init` (None: zeros)."""
         hist = self.max_feedback_delay
         if y_init is None:
             return jnp.zeros((hist, self.n_out), dtype)
-        return self._unscale_out(_as_init("y_init", y_init, hist, self.n_out).astype(dtype))
+        return self.normalise_output(as_history("y_init", y_init, hist, self.n_out).astype(dtype))
+
+    # jaxdrn 0.1's private names, kept for code that used them
+    _scale_in = normalise_input
+    _scale_out = physical_output
+    _unscale_out = normalise_output
+    _w2 = output_weights
+    _b2 = output_biases
+    _c_init = initial_outputs
+    _prepare = input_regressors
 
     def cell(self, z_in, z_fb):
         """One step of eqs. (9)-(11) in normalised units: c(t) from z_in(t) and z_fb(t).
 
         **Arguments:**
+
         - `z_in`: delayed inputs, shape (n_in * len(input_delays),).
         - `z_fb`: delayed outputs, shape (n_out * len(feedback_delays),).
 
-        **Returns:** c(t), shape (n_out,).
+        **Returns:**
+
+        C(t), shape (n_out,).
         """
         n = self.w1 @ z_in + self.w3 @ z_fb + self.b1  # eq. (11)
-        return self._w2() @ jnp.tanh(n) + self._b2()  # eqs. (10), (9)
+        return self.output_weights() @ jnp.tanh(n) + self.output_biases()  # eqs. (10), (9)
 
     def __call__(
         self,
@@ -223,26 +246,29 @@ class DRN(eqx.Module):
         """Run the network over an input sequence.
 
         **Arguments:**
+
         - `u`: inputs, (Q,) or (Q, 1) for one input, (Q, n_in) otherwise.
         - `u_init`: inputs before t = 0, shape (max input delay, n_in) with `u_init[k-1] = p(-k)`;
-          default zeros.
+            default zeros.
         - `y_init`: outputs before t = 0, shape (max feedback delay, n_out) with
-          `y_init[k-1] = c(-k)`; default zeros (the paper's p(-1) = c(-1) = c(-2) = 0).
+            `y_init[k-1] = c(-k)`; default zeros (the paper's p(-1) = c(-1) = c(-2) = 0).
         - `y`: measured outputs; required for `mode="series-parallel"`.
-        - `mode`: `"parallel"` (closed loop: the network's own outputs are fed back, a free-run
-          simulation) or `"series-parallel"` (teacher forcing: measured outputs are fed back, giving
-          one-step-ahead predictions).
+        - `mode`: `"parallel"` (closed loop: the network's own outputs are fed back, a
+            free-run simulation) or `"series-parallel"` (teacher forcing: measured outputs are
+            fed back, giving one-step-ahead predictions).
 
-        **Returns:** outputs c(t), (Q,) for one output, (Q, n_out) otherwise.
+        **Returns:**
+
+        Outputs c(t), (Q,) for one output, (Q, n_out) otherwise.
         """
         check_choice("mode", mode, ("parallel", "series-parallel"))
-        z_in = self._prepare(u, u_init)
+        z_in = self.input_regressors(u, u_init)
         dtype = z_in.dtype
-        c0 = self._c_init(y_init, dtype)
+        c0 = self.initial_outputs(y_init, dtype)
         if mode == "series-parallel":
             if y is None:
                 raise ValueError("`y` (measured outputs) is required for mode='series-parallel'.")
-            yn = self._unscale_out(_as_signal("y", y, self.n_out).astype(dtype))
+            yn = self.normalise_output(as_signal("y", y, self.n_out).astype(dtype))
             if yn.shape[0] != z_in.shape[0]:
                 raise ValueError(f"`y` has {yn.shape[0]} samples but `u` has {z_in.shape[0]}.")
             hist = self.max_feedback_delay
@@ -254,22 +280,25 @@ class DRN(eqx.Module):
             c = jax.vmap(self.cell)(z_in, jnp.concatenate(cols, axis=1))
         else:
             c = self.rollout(z_in, c0)
-        c = self._scale_out(c)
+        c = self.physical_output(c)
         return c[:, 0] if self.n_out == 1 else c
 
     def rollout(self, z_in, c0):
         """Closed-loop rollout in normalised units from prepared regressors.
 
         **Arguments:**
+
         - `z_in`: delayed-input regressors, (Q, n_in * len(input_delays)).
         - `c0`: normalised output history, (max feedback delay, n_out), row k-1 = c(-k).
 
-        **Returns:** normalised outputs, (Q, n_out).
+        **Returns:**
+
+        Normalised outputs, (Q, n_out).
         """
         # The input part of eq. (11) does not depend on the recurrence: one matmul for all t, so the
         # scan carries only the output history and does m * (df + n_out) work per step.
         a = z_in @ self.w1.T + self.b1
-        w3, w2, b2 = self.w3, self._w2(), self._b2()
+        w3, w2, b2 = self.w3, self.output_weights(), self.output_biases()
         delays = self.feedback_delays
 
         def step(chist, a_t):
@@ -282,7 +311,7 @@ class DRN(eqx.Module):
         return c
 
 
-def _as_signal(name: str, x, n: int):
+def as_signal(name: str, x, n: int):
     """A (Q, n) array from (Q,) / (Q, n) input, with a named error otherwise."""
     try:
         x = jnp.asarray(x)
@@ -303,7 +332,8 @@ def _as_signal(name: str, x, n: int):
     return x
 
 
-def _as_init(name: str, x, rows: int, n: int):
+def as_history(name: str, x, rows: int, n: int):
+    """A (rows, n) initial history from (rows,) / (rows, n) input, with a named error otherwise."""
     x = jnp.asarray(x)
     if x.ndim == 1 and n == 1:
         x = x[:, None]
@@ -312,6 +342,9 @@ def _as_init(name: str, x, rows: int, n: int):
     check_finite(name, x)
     return x
 
+
+_as_signal = as_signal  # jaxdrn 0.1's private names
+_as_init = as_history
 
 _TABLES = {
     # columns: w1_1j, w1_2j, w3_1j, w3_2j, b1_j, w2_j (Tables 1 and 2, as printed)
@@ -352,10 +385,13 @@ def paper_drn(which: int, *, dtype=None) -> DRN:
     """The paper's trained networks, Tables 1 and 2, exactly as printed (no scaling).
 
     **Arguments:**
+
     - `which`: 1 for DRN 1 (Table 1, b2 = 0.2658) or 2 for DRN 2 (Table 2, b2 = 0.4903).
     - `dtype`: floating dtype of the weights (default: JAX's default float).
 
-    **Returns:** a SISO `DRN` with m = 10, input delays (0, 1) and feedback delays (1, 2).
+    **Returns:**
+
+    A SISO `DRN` with m = 10, input delays (0, 1) and feedback delays (1, 2).
     """
     if which not in _TABLES:
         raise ValueError(f"`which` must be 1 or 2 (Table 1 or 2); got {which!r}.")

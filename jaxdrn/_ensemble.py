@@ -26,11 +26,14 @@ def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
     """K freshly initialised DRNs stacked on a leading axis (member k equals `DRN(key=keys[k])`).
 
     **Arguments:**
+
     - `keys`: K PRNG keys (e.g. `jax.random.split(key, K)`; typed or raw).
     - `hidden`: hidden neurons per network.
     - `kwargs`: further `DRN` options (n_in, n_out, delays, scaling, dtype).
 
-    **Returns:** a `DRN` whose arrays have a leading axis of size K.
+    **Returns:**
+
+    A `DRN` whose arrays have a leading axis of size K.
     """
     keys = jnp.asarray(keys)
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)  # jax.random.key vs PRNGKey
@@ -130,8 +133,10 @@ def _variant_data(template, u, y, validation):
     if not u:
         raise ValueError("`u` holds no dataset variants.")
     vals = [None] * len(u) if validation is None else validation
-    if not isinstance(vals, (list, tuple)) or len(vals) != len(u):
-        raise ValueError("with `variants=True`, `validation` must be a list of V (u, y) pairs.")
+    if not isinstance(vals, (list, tuple)):
+        raise TypeError("with `variants=True`, `validation` must be a list of V (u, y) pairs.")
+    if len(vals) != len(u):
+        raise ValueError(f"`validation` holds {len(vals)} pairs for {len(u)} dataset variants.")
     pairs = [prepare_data(template, a, b, v) for a, b, v in zip(u, y, vals, strict=True)]
     data = _pad_variants([p[0] for p in pairs])
     return data, None if validation is None else _pad_variants([p[1] for p in pairs])

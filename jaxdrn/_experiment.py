@@ -75,7 +75,7 @@ class DataReport:
     - `saturated_fraction`: fraction of samples with the armature voltage at its limit.
     - `messages`: human-readable notes.
     - `first_clipped_train`, `first_clipped_val`: the first sample index at which an output
-      left the range (see `first_out_of_range`), or `None`.
+        left the range (see `first_out_of_range`), or `None`.
     """
 
     theta_limit: float
@@ -97,7 +97,7 @@ class Dataset(eqx.Module):
     **Arguments:**
 
     - `u_train`, `y_train`: commands p [V] and joint angles [rad], (Q_train, 2); column j is the
-      input and output of DRN j+1.
+        input and output of DRN j+1.
     - `u_val`, `y_val`: the same for the validation record, driven by a different signal.
     - `v_train`, `v_val`: the armature voltages applied [V].
     - `dt`: sample time [s].
@@ -157,7 +157,7 @@ def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
     - `dt`: sample time [s].
     - `amplitude`: peak magnitude [V].
     - `hold_min`, `hold_max`: hold times in samples (APRBS; random steps use their mean); the
-      multisine and chirp span 0.5 / (hold_max dt) ... 1 / (hold_min dt) Hz.
+        multisine and chirp span 0.5 / (hold_max dt) ... 1 / (hold_min dt) Hz.
 
     **Returns:**
 

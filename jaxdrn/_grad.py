@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
@@ -15,6 +16,7 @@ from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
+JACOBIAN = ("rtrl", "vjp", "jvp")  # the forward-in-time ways; reverse mode has no Jacobian here
 # RTRL variants by the way they get the per-step derivatives (see jaxdrn._rtrl).
 SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "structured"}
 # Members per chunk of the lane layout: (P, chunk) sensitivity arrays that stay in L1/L2 (tuned
@@ -29,13 +31,16 @@ def flat_loss_and_grad(model: DRN, data, method: str):
     """F and the flat gradient dF/dx for prepared (stacked) data; used by the trainers.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: a `SeqData` with a leading experiment axis.
     - `method`: `"rtrl"` (RTRL, hand-derived explicit derivatives), `"vjp"` (RTRL, explicit
-      derivatives by one reverse pass per step), `"jvp"` (RTRL with `jax.jvp` forward tangents)
-      or `"bptt"`.
+        derivatives by one reverse pass per step), `"jvp"` (RTRL with `jax.jvp` forward tangents)
+        or `"bptt"`.
 
-    **Returns:** (F, gradient (P,)) over the flat x of `ravel_pytree(model)`.
+    **Returns:**
+
+    (F, gradient (P,)) over the flat x of `ravel_pytree(model)`.
     """
     if method == "bptt":
         f, g = bptt_loss_and_grad(model, data)
@@ -63,10 +68,13 @@ def block_size(k: int, block: int) -> int:
     """The largest divisor of k that is <= block, or 0 when blocking is not worth doing.
 
     **Arguments:**
+
     - `k`: number of members.
     - `block`: wanted block size.
 
-    **Returns:** the block size to use (0: one vmap over all k).
+    **Returns:**
+
+    The block size to use (0: one vmap over all k).
     """
     if k <= block:
         return 0
@@ -81,11 +89,14 @@ def blocked_vmap(fn, k: int, block: int):
     through memory; blocks of a few hundred keep it in cache (several times faster on a CPU).
 
     **Arguments:**
+
     - `fn`: function of one member's arguments (all arguments carry the member axis).
     - `k`: number of members.
     - `block`: wanted block size (see `block_size`).
 
-    **Returns:** a function of the batched arguments.
+    **Returns:**
+
+    A function of the batched arguments.
     """
     members = jax.vmap(fn)
     b = block_size(k, block)
@@ -115,12 +126,34 @@ def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll):
     return f, jax.vmap(unravel)(g)
 
 
+def derivative_choice(gradient, alias: str, alias_value, choices=GRADIENT_METHODS) -> str:
+    """The derivative chosen by `gradient=` or by its older name (`method=`, `sensitivity=`).
+
+    **Arguments:**
+
+    - `gradient`: the value of `gradient=` (None: not given).
+    - `alias`: the older keyword's name.
+    - `alias_value`: its value (None: not given).
+    - `choices`: the accepted values.
+
+    **Returns:**
+
+    The choice (default `"rtrl"`); raises TypeError when both keywords are given.
+    """
+    if alias_value is not None:
+        if gradient is not None:
+            raise TypeError(f"give `gradient` only; `{alias}` is its older name.")
+        return check_choice(alias, alias_value, choices)
+    return check_choice("gradient", "rtrl" if gradient is None else gradient, choices)
+
+
 def ensemble_loss_and_grad(
     models: DRN,
     u,
     y,
     *,
-    method: str = "rtrl",
+    gradient: str | None = None,
+    method: str | None = None,
     block: int = 256,
     lanes: bool = True,
     chunk: int = LANE_CHUNK,
@@ -129,22 +162,25 @@ def ensemble_loss_and_grad(
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
     Equal to `vmap(loss_and_grad)` over the members (to rounding), and much faster for large K on
-    a CPU. With `method="rtrl"` and single-output networks the members are laid along the last
+    a CPU. With `gradient="rtrl"` and single-output networks the members are laid along the last
     (lane) axis and eq. (14) is written out in closed form (`jaxdrn._rtrl_lanes`); otherwise the
     one-network gradient is vmapped in blocks.
 
     **Arguments:**
+
     - `models`: DRNs stacked on a leading axis (`jaxdrn.init_ensemble`).
     - `u`, `y`: inputs and targets as for `loss_and_grad`.
-    - `method`: as for `loss_and_grad`.
+    - `gradient`: as for `loss_and_grad` (`method` is its older name).
     - `block`: members vmapped together (blocked-vmap path).
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
 
-    **Returns:** (F of shape (K,), gradients as a DRN with a leading axis K).
+    **Returns:**
+
+    (F of shape (K,), gradients as a DRN with a leading axis K).
     """
-    check_choice("method", method, GRADIENT_METHODS)
+    method = derivative_choice(gradient, "method", method)
     check_positive_int("block", block)
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
@@ -154,21 +190,27 @@ def ensemble_loss_and_grad(
     return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
 
 
-def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init=None):
+def loss_and_grad(
+    model: DRN, u, y, *, gradient: str | None = None, u_init=None, y_init=None, method=None
+):
     """F of eq. (12) (closed-loop sum of squared errors) and its gradient, shaped like the model.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `u`, `y`: inputs and targets; one array each, or lists/tuples of arrays for several
-      experiments (F is then summed over them).
-    - `method`: `"rtrl"` (eqs. 13-14 forward in time with hand-derived explicit derivatives),
-      `"vjp"` (RTRL, explicit derivatives by one reverse pass per step), `"jvp"` (RTRL with
-      `jax.jvp` forward tangents) or `"bptt"` (reverse mode through the scan).
+        experiments (F is then summed over them).
+    - `gradient`: `"rtrl"` (the default: eqs. 13-14 forward in time with hand-derived explicit
+        derivatives), `"vjp"` (RTRL, explicit derivatives by one reverse pass per step), `"jvp"`
+        (RTRL with `jax.jvp` forward tangents) or `"bptt"` (reverse mode through the scan).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
+    - `method`: the older name of `gradient`.
 
-    **Returns:** (F, gradient as a `DRN` whose arrays are dF/d(weight)).
+    **Returns:**
+
+    (F, gradient as a `DRN` whose arrays are dF/d(weight)).
     """
-    check_choice("method", method, GRADIENT_METHODS)
+    method = derivative_choice(gradient, "method", method)
     check_drn(model)
     check_data(u, y)
     check_finite("u_init", u_init)  # traced inside the jit below, so checked here
@@ -178,8 +220,6 @@ def loss_and_grad(model: DRN, u, y, *, method: str = "rtrl", u_init=None, y_init
 
 @eqx.filter_jit
 def _jacobian(model, u, u_init, y_init, sensitivity):
-    import jax.numpy as jnp
-
     y = (
         [jnp.zeros(a.shape[:1] + (model.n_out,)) for a in u]
         if isinstance(u, (list, tuple))
@@ -196,24 +236,32 @@ def _jacobian(model, u, u_init, y_init, sensitivity):
 
 
 def _index(data, i):
-    import jax
-
     return jax.tree_util.tree_map(lambda a: a[i], data)
 
 
-def jacobian(model: DRN, u, *, u_init=None, y_init=None, sensitivity: str = "structured"):
+def jacobian(
+    model: DRN, u, *, gradient: str | None = None, u_init=None, y_init=None, sensitivity=None
+):
     """The dynamic Jacobian dc(t)/dx of the closed-loop outputs, by the RTRL pass of eq. (14).
 
     **Arguments:**
+
     - `model`: the DRN.
     - `u`: inputs, one array (or a list of arrays: one Jacobian each).
+    - `gradient`: how the explicit derivatives of each step are found, as for `loss_and_grad`:
+        `"rtrl"` (the default; hand-derived), `"vjp"` or `"jvp"` (`"bptt"` has no Jacobian).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__`.
-    - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"` (see `jaxdrn._rtrl`).
+    - `sensitivity`: the older name of `gradient`, with `"structured"` for `"rtrl"`.
 
-    **Returns:** (Q, P) for one output, (Q, n_out, P) otherwise (a list of those for a list `u`);
+    **Returns:**
+
+    (Q, P) for one output, (Q, n_out, P) otherwise (a list of those for a list `u`);
     the columns follow `jax.flatten_util.ravel_pytree(model)[0]`.
     """
-    check_choice("sensitivity", sensitivity, SENSITIVITIES)
+    if sensitivity is None:
+        sensitivity = SENSITIVITY[derivative_choice(gradient, "sensitivity", None, JACOBIAN)]
+    else:
+        sensitivity = derivative_choice(gradient, "sensitivity", sensitivity, SENSITIVITIES)
     check_drn(model)
     check_data(u)
     check_finite("u_init", u_init)

@@ -27,9 +27,12 @@ def model_config(model: DRN) -> dict:
     """The static configuration of a DRN as JSON-friendly values.
 
     **Arguments:**
+
     - `model`: the network.
 
-    **Returns:** a dict that `DRN(**config, key=...)` accepts (plus "dtype").
+    **Returns:**
+
+    A dict that `DRN(**config, key=...)` accepts (plus "dtype").
     """
     return {
         "hidden": model.hidden,
@@ -150,10 +153,13 @@ def save_model(path, model: DRN) -> None:
     """Write a DRN (weights, configuration, scaling) to `path` atomically.
 
     **Arguments:**
+
     - `path`: file path (its folder must exist).
     - `model`: the network.
 
-    **Returns:** None.
+    **Returns:**
+
+    None.
     """
     if not isinstance(model, DRN):
         raise TypeError(f"`model` must be a jaxdrn.DRN; got {type(model).__name__}.")
@@ -165,9 +171,12 @@ def load_model(path) -> DRN:
     """Read a DRN written by `save_model` (or the best model of a `fit` checkpoint).
 
     **Arguments:**
+
     - `path`: file path.
 
-    **Returns:** the `DRN`. Raises FileNotFoundError for a missing file and ValueError for a
+    **Returns:**
+
+    The `DRN`. Raises FileNotFoundError for a missing file and ValueError for a
     foreign, truncated, corrupt or mismatched one.
     """
     header, sections = _unpack(path)

@@ -11,16 +11,19 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
     The step solves (J^T J + mu I) dx = -J^T r by Cholesky; J = dc/dx comes from the RTRL pass, so
     this is exact Gauss-Newton on the closed-loop (dynamic) Jacobian. A trial point whose loss is
     not finite (or whose Cholesky factor failed and gave NaNs) is rejected like a worse one: mu goes
-    up, so a fault can never be accepted (issue 6).
+    up, so a fault can never be accepted.
 
     **Arguments:**
+
     - `loss_fn`: flat parameters -> F (closed-loop SSE of eq. 12).
     - `x`, `f`: current flat parameters and their loss.
     - `jtj`, `jtr`: J^T W J (P, P) and J^T W r (P,) at `x`.
     - `mu`: current damping.
     - `mu_dec`, `mu_inc`, `mu_max`: trainlm's factors and limit.
 
-    **Returns:** (new x, new F, new mu, accepted); x and F unchanged when no step was accepted
+    **Returns:**
+
+    (new x, new F, new mu, accepted); x and F unchanged when no step was accepted
     before mu exceeded `mu_max`.
     """
     eye = jnp.eye(x.shape[0], dtype=x.dtype)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._drn import DRN, _as_init, _as_signal
+from ._drn import DRN, as_history, as_signal
 from ._validate import check_finite, is_concrete
 
 
@@ -30,8 +30,8 @@ class SeqData(NamedTuple):
 
 def _signals(model: DRN, u, y, name: str):
     """(Q, n_in) inputs and (Q, n_out) targets of equal length, with named errors otherwise."""
-    u_arr = _as_signal(f"u{name}", u, model.n_in)
-    y_arr = _as_signal(f"y{name}", y, model.n_out)
+    u_arr = as_signal(f"u{name}", u, model.n_in)
+    y_arr = as_signal(f"y{name}", y, model.n_out)
     if u_arr.shape[0] != y_arr.shape[0]:
         raise ValueError(
             f"`u{name}` has {u_arr.shape[0]} samples but `y{name}` has {y_arr.shape[0]}; "
@@ -44,18 +44,21 @@ def prepare(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") -> Se
     """Validate one input/target pair and bring it to the network's normalised units.
 
     **Arguments:**
+
     - `model`: the DRN whose configuration (delays, scaling, dtype) the data is prepared for.
     - `u`, `y`: inputs (Q,)/(Q, n_in) and targets (Q,)/(Q, n_out).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
     - `name`: suffix for error messages (e.g. "[2]" for the third experiment).
 
-    **Returns:** a `SeqData`.
+    **Returns:**
+
+    A `SeqData`.
     """
     u_arr, y_arr = _signals(model, u, y, name)
     dtype = model.w1.dtype
-    z_in = model._prepare(u_arr, u_init)
-    c0 = model._c_init(y_init, dtype)
-    yn = model._unscale_out(y_arr.astype(dtype))
+    z_in = model.input_regressors(u_arr, u_init)
+    c0 = model.initial_outputs(y_init, dtype)
+    yn = model.normalise_output(y_arr.astype(dtype))
     sc = 1.0 if model.output_scaling is None else jnp.asarray(model.output_scaling[1], dtype)
     w = jnp.ones_like(yn) * jnp.asarray(sc, dtype) ** 2
     return SeqData(z_in, c0, yn, w)
@@ -65,9 +68,12 @@ def stack(seqs: list[SeqData]) -> SeqData:
     """Pad sequences at the end (weight 0) to a common length and stack them on a leading axis.
 
     **Arguments:**
+
     - `seqs`: prepared sequences of one configuration.
 
-    **Returns:** a `SeqData` whose fields have a leading experiment axis.
+    **Returns:**
+
+    A `SeqData` whose fields have a leading experiment axis.
     """
     q = max(s.z_in.shape[0] for s in seqs)
 
@@ -86,10 +92,13 @@ def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
     """F of eq. (12) for a closed-loop rollout: sum of weighted squared errors over one sequence.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: one prepared sequence (no leading axis).
 
-    **Returns:** the scalar F.
+    **Returns:**
+
+    The scalar F.
     """
     c = model.rollout(data.z_in, data.c0)
     return jnp.sum(data.w * (data.yn - c) ** 2)
@@ -98,7 +107,9 @@ def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
 def _experiments(u, y, u_init, y_init, name: str):
     """Check the one-or-several-experiments convention of `as_dataset` and list the pairs.
 
-    **Returns:** a list of (u, y, u_init, y_init, suffix) with suffix e.g. "[2]" (or "").
+    **Returns:**
+
+    A list of (u, y, u_init, y_init, suffix) with suffix e.g. "[2]" (or "").
     """
     pre = f"{name} " if name else ""
     if isinstance(u, (list, tuple)) != isinstance(y, (list, tuple)):
@@ -126,12 +137,15 @@ def as_dataset(model: DRN, u, y, *, u_init=None, y_init=None, name: str = "") ->
     Lengths may differ.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `u`, `y`: one array each, or equally long lists/tuples of arrays.
     - `u_init`, `y_init`: initial histories (one experiment only; default zeros).
     - `name`: prefix for error messages (e.g. "validation" gives "validation u[0]").
 
-    **Returns:** a `SeqData` with a leading experiment axis.
+    **Returns:**
+
+    A `SeqData` with a leading experiment axis.
     """
     pairs = _experiments(u, y, u_init, y_init, name)
     return stack([prepare(model, a, b, u_init=ui, y_init=yi, name=n) for a, b, ui, yi, n in pairs])
@@ -154,11 +168,14 @@ def raw_sequences(model: DRN, u, y, *, u_init=None, y_init=None) -> list[RawSeq]
     """Validate one experiment or several (the convention of `as_dataset`) without preparing them.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `u`, `y`: one array each, or equally long lists/tuples of arrays.
     - `u_init`, `y_init`: initial histories (one experiment only; default zeros).
 
-    **Returns:** a list of `RawSeq`, one per experiment (no padding: each keeps its own length).
+    **Returns:**
+
+    A list of `RawSeq`, one per experiment (no padding: each keeps its own length).
     """
     out = []
     for a, b, ui, yi, name in _experiments(u, y, u_init, y_init, ""):
@@ -168,8 +185,8 @@ def raw_sequences(model: DRN, u, y, *, u_init=None, y_init=None) -> list[RawSeq]
         if ui is None:
             p0 = jnp.zeros((hist, model.n_in), dtype)
         else:
-            p0 = model._scale_in(_as_init("u_init", ui, hist, model.n_in).astype(dtype))
-        out.append(RawSeq(u_arr, y_arr, p0, model._c_init(yi, dtype)))
+            p0 = model.normalise_input(as_history("u_init", ui, hist, model.n_in).astype(dtype))
+        out.append(RawSeq(u_arr, y_arr, p0, model.initial_outputs(yi, dtype)))
     return out
 
 
@@ -180,10 +197,13 @@ def check_data(u, y=None, *, name: str = "") -> None:
     reported as e.g. "u[17, 0] is NaN" rather than surfacing as a NaN loss.
 
     **Arguments:**
+
     - `u`, `y`: arrays or lists/tuples of arrays (`y` may be None).
     - `name`: prefix for the messages (e.g. "validation").
 
-    **Returns:** None; raises ValueError naming the first non-finite entry.
+    **Returns:**
+
+    None; raises ValueError naming the first non-finite entry.
     """
     pre = f"{name} " if name else ""
     for label, x in (("u", u), ("y", y)):

@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from ._drn import DRN, _as_signal
+from ._drn import DRN, as_signal
 from ._loss import check_data, check_drn
 from ._validate import check_choice
 
@@ -13,17 +13,20 @@ def metrics(y, y_hat) -> dict:
     """SSE, MSE, RMSE, NRMSE = RMSE / std(y), FIT% = 100 (1 - NRMSE) and R^2, per output channel.
 
     **Arguments:**
+
     - `y`: measured outputs, (Q,) or (Q, n_out).
     - `y_hat`: model outputs of the same shape.
 
-    **Returns:** a dict of arrays of shape (n_out,) keyed by "sse", "mse", "rmse", "nrmse",
+    **Returns:**
+
+    A dict of arrays of shape (n_out,) keyed by "sse", "mse", "rmse", "nrmse",
     "fit", "r2". A constant `y` gives infinite NRMSE and -inf R^2 (unless the fit is exact).
     """
     y, y_hat = jnp.asarray(y), jnp.asarray(y_hat)
     if y.shape != y_hat.shape:
         raise ValueError(f"`y` has shape {y.shape} but `y_hat` has shape {y_hat.shape}.")
     n = 1 if y.ndim == 1 else y.shape[-1]
-    y, y_hat = _as_signal("y", y, n), _as_signal("y_hat", y_hat, n)
+    y, y_hat = as_signal("y", y, n), as_signal("y_hat", y_hat, n)
     e = y - y_hat
     sse = jnp.sum(e * e, axis=0)
     mse = sse / y.shape[0]
@@ -45,13 +48,16 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     """Run a DRN on data and score it with `metrics`.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `u`, `y`: inputs and measured outputs; arrays or lists of experiments (their samples are
-      pooled per channel).
+        pooled per channel).
     - `mode`: `"free-run"` (closed-loop simulation from zero initial conditions) or `"one-step"`
-      (series-parallel, one-step-ahead prediction from the measured past outputs).
+        (series-parallel, one-step-ahead prediction from the measured past outputs).
 
-    **Returns:** the metrics dict, arrays of shape (n_out,).
+    **Returns:**
+
+    The metrics dict, arrays of shape (n_out,).
     """
     check_choice("mode", mode, ("free-run", "one-step"))
     check_drn(model)
@@ -61,7 +67,7 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
         raise ValueError("`u` and `y` must hold the same number of experiments.")
     preds, meas = [], []
     for a, b in zip(us, ys, strict=True):
-        b = _as_signal("y", b, model.n_out)
+        b = as_signal("y", b, model.n_out)
         if jnp.shape(a)[0] != b.shape[0]:
             raise ValueError(f"`u` has {jnp.shape(a)[0]} samples but `y` has {b.shape[0]}.")
         kw = {"y": b, "mode": "series-parallel"} if mode == "one-step" else {}

@@ -35,11 +35,11 @@ class Robot(eqx.Module):
 
     def __check_init__(self):
         if not isinstance(self.arm, ArmParams):
-            raise ValueError(f"`arm` must be an ArmParams; got {type(self.arm).__name__}.")
+            raise TypeError(f"`arm` must be an ArmParams; got {type(self.arm).__name__}.")
         if not isinstance(self.motors, MotorParams):
-            raise ValueError(f"`motors` must be a MotorParams; got {type(self.motors).__name__}.")
+            raise TypeError(f"`motors` must be a MotorParams; got {type(self.motors).__name__}.")
         if self.uncertainty is not None and not isinstance(self.uncertainty, Uncertainty):
-            raise ValueError(
+            raise TypeError(
                 "`uncertainty` must be an Uncertainty term (see jaxdrn.UserTerm) or None."
             )
         check_positive("B_d", self.B_d, allow_zero=True)
@@ -110,7 +110,7 @@ def joint_acceleration(robot: Robot, theta: Vec2, dtheta: Vec2, current: Vec2, t
 
     **Returns:**
 
-    ddtheta, shape (2,) [rad/s^2].
+    Ddtheta, shape (2,) [rad/s^2].
     """
     _check_robot(robot)
     for name, x in (("theta", theta), ("dtheta", dtheta), ("current", current)):

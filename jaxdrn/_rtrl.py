@@ -39,7 +39,7 @@ def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
     Written with broadcasts and small reductions instead of dots: under `vmap` over many networks
     XLA fuses them into a few loops per step, where batched tiny matmuls would each be a kernel.
     """
-    w1, w3, b1, w2, b2 = model.w1, model.w3, model.b1, model._w2(), model._b2()
+    w1, w3, b1, w2, b2 = model.w1, model.w3, model.b1, model.output_weights(), model.output_biases()
     n_out = w2.shape[0]
     n = w1 @ z_in_t + w3 @ z_fb + b1  # eq. (11)
     y = jnp.tanh(n)  # eq. (10)
@@ -101,7 +101,9 @@ def _stream(model: DRN, data: SeqData | RawSeq):
     function (a prepared copy of the data would be O(Q) temporary memory), and without padding the
     weight of eq. (12) is one number per channel (the output scale squared).
 
-    **Returns:** (initial extra carry, xs, step function (extra, x_t) -> (extra, z, y_n, w)).
+    **Returns:**
+
+    (initial extra carry, xs, step function (extra, x_t) -> (extra, z, y_n, w)).
     """
     if isinstance(data, SeqData):
         return (), (data.z_in, data.yn, data.w), lambda extra, xs: (extra,) + tuple(xs)
@@ -112,10 +114,10 @@ def _stream(model: DRN, data: SeqData | RawSeq):
 
     def read(phist, xs):
         u_t, y_t = xs
-        p = model._scale_in(u_t.astype(dtype))
+        p = model.normalise_input(u_t.astype(dtype))
         # z_in(t) = [p(t - d) for d in input_delays]; phist[k-1] holds p(t-k)
         z = jnp.concatenate([p if d == 0 else phist[d - 1] for d in model.input_delays])
-        return (p,) + phist[:-1] if phist else (), z, model._unscale_out(y_t.astype(dtype)), w
+        return (p,) + phist[:-1] if phist else (), z, model.normalise_output(y_t.astype(dtype)), w
 
     p0 = tuple(data.p0[k] for k in range(data.p0.shape[0]))
     return p0, (data.u, data.y), read
@@ -127,15 +129,18 @@ def rtrl_scan(
     """One forward-in-time pass over one sequence with the sensitivities of eq. (14).
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: one prepared sequence (`jaxdrn._loss.prepare`) or one raw sequence
-      (`jaxdrn._loss.raw_sequences`, delayed and scaled inside the scan; same result to rounding).
+        (`jaxdrn._loss.raw_sequences`, delayed and scaled inside the scan; same result to rounding).
     - `want`: `"grad"` for (F, dF/dx) by eq. (13); `"gn"` for (F, J^T W J, J^T W r) with r = c - y,
-      the Gauss-Newton terms that Levenberg-Marquardt needs, accumulated in the scan; `"jac"` for
-      (F, J) with the Jacobian rows dc(t)/dx in physical units, shape (Q, n_out, P).
+        the Gauss-Newton terms that Levenberg-Marquardt needs, accumulated in the scan; `"jac"` for
+        (F, J) with the Jacobian rows dc(t)/dx in physical units, shape (Q, n_out, P).
     - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"` (see the module docstring).
 
-    **Returns:** a tuple as described for `want`; all vectors over the flat x of
+    **Returns:**
+
+    A tuple as described for `want`; all vectors over the flat x of
     `ravel_pytree(model)`.
     """
     x, unravel = ravel_pytree(model)
@@ -189,11 +194,14 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
     Levenberg-Marquardt.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
     - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"`.
 
-    **Returns:** (F, JtJ (P, P), Jtr (P,)); the gradient of F is 2 * Jtr.
+    **Returns:**
+
+    (F, JtJ (P, P), Jtr (P,)); the gradient of F is 2 * Jtr.
     """
     out = jax.vmap(lambda d: rtrl_scan(model, d, want="gn", sensitivity=sensitivity))(data)
     return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)
@@ -203,11 +211,14 @@ def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "st
     """F and dF/dx (flat) summed over a batch of sequences (leading axis) by RTRL.
 
     **Arguments:**
+
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
     - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"`.
 
-    **Returns:** (F, flat gradient (P,)).
+    **Returns:**
+
+    (F, flat gradient (P,)).
     """
     out = jax.vmap(lambda d: rtrl_scan(model, d, want="grad", sensitivity=sensitivity))(data)
     return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)

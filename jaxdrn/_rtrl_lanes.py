@@ -114,13 +114,16 @@ def lanes_loss_and_flat_grad(models: DRN, seqs: list[RawSeq], *, chunk: int, unr
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
     **Arguments:**
+
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
     - `chunk`: members per chunk (the lane width of every step's arrays). K need not be a
-      multiple: the last chunk is padded with copies of the last member and cut off again.
+        multiple: the last chunk is padded with copies of the last member and cut off again.
     - `unroll`: rings of h = max feedback delay time steps per loop iteration.
 
-    **Returns:** (F (K,), flat gradients (K, P) in the order of `ravel_pytree` of one member).
+    **Returns:**
+
+    (F (K,), flat gradients (K, P) in the order of `ravel_pytree` of one member).
     """
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)

@@ -21,9 +21,12 @@ def member_mesh(devices=None) -> Mesh:
     """A 1-D mesh with axis `"members"` over `devices` (default: all of `jax.devices()`).
 
     **Arguments:**
+
     - `devices`: a sequence of devices, or None for every device of every process.
 
-    **Returns:** a `jax.sharding.Mesh` with `Auto` axis type.
+    **Returns:**
+
+    A `jax.sharding.Mesh` with `Auto` axis type.
     """
     devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.array(devices), ("members",), axis_types=(AxisType.Auto,))
@@ -38,17 +41,22 @@ def resolve_mesh(mesh, name: str = "mesh") -> Mesh | None:
     (`jax.make_mesh` gives `Explicit` axes by default).
 
     **Arguments:**
+
     - `mesh`: None, `"auto"` or a `jax.sharding.Mesh`.
     - `name`: the argument's name, for the error message.
 
-    **Returns:** a `Mesh` with one or more devices, or None.
+    **Returns:**
+
+    A `Mesh` with one or more devices, or None.
     """
     if mesh is None:
         return None
-    if isinstance(mesh, str) and mesh == "auto":
+    if isinstance(mesh, str):
+        if mesh != "auto":
+            raise ValueError(f"`{name}` must be None, 'auto' or a jax.sharding.Mesh; got {mesh!r}.")
         return member_mesh() if len(jax.devices()) > 1 else None
     if not isinstance(mesh, Mesh):
-        raise ValueError(
+        raise TypeError(
             f"`{name}` must be None, 'auto' or a jax.sharding.Mesh; got {type(mesh).__name__}."
         )
     if mesh.devices.size == 1:
@@ -77,10 +85,13 @@ def pad_members(tree, size: int):
     """Pad every leaf's leading axis to `size` with copies of its last entry (host side).
 
     **Arguments:**
+
     - `tree`: a PyTree of arrays with a common leading axis.
     - `size`: the wanted length (>= the current one).
 
-    **Returns:** the padded PyTree of NumPy arrays.
+    **Returns:**
+
+    The padded PyTree of NumPy arrays.
     """
 
     def pad(a):
@@ -98,10 +109,13 @@ def put(tree, sharding: NamedSharding):
     every process holds the same full value and hands each of its devices the slice it owns.
 
     **Arguments:**
+
     - `tree`: a PyTree of arrays, the same on every process.
     - `sharding`: where they go.
 
-    **Returns:** the PyTree of global `jax.Array`s.
+    **Returns:**
+
+    The PyTree of global `jax.Array`s.
     """
 
     def one(a):
@@ -115,10 +129,13 @@ def shard_members(tree, mesh: Mesh):
     """Pad a PyTree's leading member axis to a multiple of the device count and shard it.
 
     **Arguments:**
+
     - `tree`: a PyTree of arrays with a common leading axis.
     - `mesh`: the mesh (see `resolve_mesh`).
 
-    **Returns:** the padded, sharded PyTree (its leading axis is `padded_size(n, mesh)`).
+    **Returns:**
+
+    The padded, sharded PyTree (its leading axis is `padded_size(n, mesh)`).
     """
     n = jax.tree_util.tree_leaves(tree)[0].shape[0]
     return put(pad_members(tree, padded_size(n, mesh)), member_sharding(mesh))
@@ -129,10 +146,13 @@ def place_state(tree, mesh: Mesh):
     number per member replicated (the host loop reads them), the others sharded.
 
     **Arguments:**
+
     - `tree`: a PyTree of arrays with a common leading member axis.
     - `mesh`: the mesh.
 
-    **Returns:** the padded PyTree of global arrays.
+    **Returns:**
+
+    The padded PyTree of global arrays.
     """
     n = jax.tree_util.tree_leaves(tree)[0].shape[0]
     padded = pad_members(tree, padded_size(n, mesh))
@@ -147,11 +167,14 @@ def gather_members(tree, n: int, mesh: Mesh):
     with several processes, where a sharded array is not).
 
     **Arguments:**
+
     - `tree`: a PyTree sharded by `shard_members`.
     - `n`: the number of real (unpadded) members.
     - `mesh`: the mesh.
 
-    **Returns:** the PyTree cut to n members, replicated.
+    **Returns:**
+
+    The PyTree cut to n members, replicated.
     """
     return _cut(tree, n, replicated(mesh))
 
@@ -162,10 +185,13 @@ def constrain_members(tree, mesh: Mesh):
     process for the price of gathering a few numbers.
 
     **Arguments:**
+
     - `tree`: a PyTree of traced arrays with a common leading axis.
     - `mesh`: the mesh.
 
-    **Returns:** the PyTree with sharding constraints.
+    **Returns:**
+
+    The PyTree with sharding constraints.
     """
     shard, rep = member_sharding(mesh), replicated(mesh)
     return jax.tree_util.tree_map(

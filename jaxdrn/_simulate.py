@@ -10,9 +10,6 @@ from jaxtyping import Array, Float
 from ._robot import Robot, joint_acceleration, quasi_static_current
 from ._validate import check_finite, check_positive, check_positive_int, check_shape, is_concrete
 
-# Incremented each time the scan is traced; tests use it to show a second call does not retrace.
-TRACE_COUNT = 0
-
 
 class Trajectory(eqx.Module):
     """A simulated record, one row per sample.
@@ -83,10 +80,9 @@ def _rk4_inductive(robot, servo, x, uk, t, h):
     return jnp.concatenate([xm, i1[None]], axis=0)
 
 
-@eqx.filter_jit
-def _simulate(robot, u, dt, x0, servo, substeps, t0):
-    global TRACE_COUNT
-    TRACE_COUNT += 1
+# Counts its traces (eqx.debug.get_num_traces), so tests can show a second call does not retrace.
+@eqx.debug.assert_max_traces(max_traces=None)
+def _simulate_scan(robot, u, dt, x0, servo, substeps, t0):
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static
     h = dt / substeps
     ks = jnp.arange(u.shape[0], dtype=u.dtype)
@@ -102,6 +98,9 @@ def _simulate(robot, u, dt, x0, servo, substeps, t0):
     _, (xs, vs) = jax.lax.scan(sample, x0, (u, ks))
     current = xs[:, 2] if robot.inductance else None
     return Trajectory(theta=xs[:, 0], dtheta=xs[:, 1], voltage=vs, current=current)
+
+
+_simulate = eqx.filter_jit(_simulate_scan)
 
 
 def simulate(
@@ -137,7 +136,7 @@ def simulate(
     A `Trajectory` of Q rows.
     """
     if not isinstance(robot, Robot):
-        raise ValueError(f"`robot` must be a Robot; got {type(robot).__name__}.")
+        raise TypeError(f"`robot` must be a Robot; got {type(robot).__name__}.")
     check_shape("u", u, (None, 2))
     if jnp.shape(u)[0] == 0:
         raise ValueError("`u` is empty; it needs at least one sample.")

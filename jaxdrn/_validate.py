@@ -1,8 +1,10 @@
 """Input checks at the public API boundary, shared by every module.
 
 Checks run only on concrete values: under `jit`/`vmap` the arguments are tracers and the checks are
-skipped (runtime faults there are caught with `eqx.error_if` where it matters). Every message names
-the argument, and non-finite values are located ("u[17, 1] is NaN").
+skipped; faults at run time are not raised there but reported in the results (a non-finite loss
+stops training with `StopReason.non_finite`, `first_out_of_range` locates a diverged record).
+Every message names the argument (TypeError for a wrong type, ValueError for a wrong value), and
+non-finite values are located ("u[17, 1] is NaN").
 """
 
 from __future__ import annotations

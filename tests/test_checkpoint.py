@@ -9,10 +9,21 @@ import time
 
 import jax
 import numpy as np
+import optax
 import pytest
 from helpers import flat
 
-from jaxdrn import DRN, _io, fit, fit_ensemble, init_ensemble, load_model, save_model
+from jaxdrn import (
+    DRN,
+    Checkpoint,
+    Stopping,
+    _io,
+    fit,
+    fit_ensemble,
+    init_ensemble,
+    load_model,
+    save_model,
+)
 
 TRUE = DRN(3, key=jax.random.PRNGKey(5))
 U = jax.random.uniform(jax.random.PRNGKey(2), (100,), minval=-1, maxval=1)
@@ -63,9 +74,9 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
 def test_ensemble_checkpoint_resume(tmp_path):
     path = tmp_path / "ens.ckpt"
     models = init_ensemble(jax.random.split(jax.random.PRNGKey(0), 2), 3)
-    kw = dict(method="adam", epochs=12, learning_rate=1e-2)
-    full = fit_ensemble(models, U, Y, checkpoint=path, checkpoint_every=4, **kw)
-    resumed = fit_ensemble(models, U, Y, resume=path, **kw)
+    kw = dict(optimiser=optax.adam(1e-2), stopping=Stopping(epochs=12))
+    full = fit_ensemble(models, U, Y, checkpoint=Checkpoint(path, every=4), **kw)
+    resumed = fit_ensemble(models, U, Y, checkpoint=Checkpoint(None, resume=path), **kw)
     np.testing.assert_array_equal(full.history["loss"], resumed.history["loss"])
     assert isinstance(load_model(path), DRN)
 
@@ -76,6 +87,7 @@ SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
+    import optax
     import jaxdrn
     from jaxdrn import _io
 
@@ -90,8 +102,8 @@ SCRIPT = textwrap.dedent(
     _io._fsync = slow_fsync
     d = np.load(sys.argv[2])
     model = jaxdrn.DRN(3, key=jax.random.PRNGKey(1))
-    jaxdrn.fit(model, d["u"], d["y"], method="gd", epochs=300, learning_rate=1e-3,
-               checkpoint=sys.argv[1], checkpoint_every=10)
+    jaxdrn.fit(model, d["u"], d["y"], optimiser=optax.sgd(1e-3), stopping=jaxdrn.Stopping(300),
+               checkpoint=jaxdrn.Checkpoint(sys.argv[1], every=10))
     """
 )
 
@@ -118,6 +130,6 @@ def test_sigkill_during_checkpoint_then_resume(tmp_path):
             child.kill()
     assert child.returncode == -signal.SIGKILL
     assert isinstance(load_model(ckpt), DRN)  # the first checkpoint is intact
-    kw = dict(method="gd", epochs=300, learning_rate=1e-3)
-    resumed = fit(M0, U, Y, resume=ckpt, **kw)
+    kw = dict(optimiser=optax.sgd(1e-3), stopping=Stopping(300))
+    resumed = fit(M0, U, Y, checkpoint=Checkpoint(ckpt, every=10, resume=True), **kw)
     _same(resumed, fit(M0, U, Y, **kw))

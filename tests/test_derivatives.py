@@ -32,7 +32,7 @@ def test_rtrl_bptt_finite_differences(cfg, seed):
     model, u, y = _problem(cfg, seed)
     # the autodiff-based RTRL variants compile slowly: check them on two configurations
     methods = ("rtrl", "vjp", "jvp", "bptt") if cfg in CONFIGS[1:3] else ("rtrl", "bptt")
-    results = {m: loss_and_grad(model, u, y, method=m) for m in methods}
+    results = {m: loss_and_grad(model, u, y, gradient=m) for m in methods}
     f_ref, g_ref = results["bptt"]
     for f, g in results.values():
         assert abs(float(f) - float(f_ref)) < 1e-10
@@ -48,12 +48,12 @@ def test_rtrl_bptt_finite_differences(cfg, seed):
 def test_several_experiments_sum():
     model, u, y = _problem({}, 3)
     u2, y2 = u[:17] * 0.5, y[:17]
-    f, g = loss_and_grad(model, [u, u2], [y, y2], method="rtrl")
+    f, g = loss_and_grad(model, [u, u2], [y, y2], gradient="rtrl")
     fa, ga = loss_and_grad(model, u, y)
     fb, gb = loss_and_grad(model, u2, y2)
     assert np.isclose(f, fa + fb, rtol=1e-12)
     assert tree_allclose(g, jax.tree_util.tree_map(jnp.add, ga, gb))
-    fbp, gbp = loss_and_grad(model, [u, u2], [y, y2], method="bptt")
+    fbp, gbp = loss_and_grad(model, [u, u2], [y, y2], gradient="bptt")
     assert tree_allclose(g, gbp, rtol=1e-10)
 
 
@@ -62,10 +62,12 @@ def test_jacobian_vs_jacrev(cfg):
     model, u, _ = _problem(cfg, 5, q=20)
     x, unravel = ravel_pytree(model)
     ref = jax.jit(jax.jacrev(lambda xx: unravel(xx)(u)))(x)
-    for s in ("structured", "vjp", "jvp"):
-        jac = jacobian(model, u, sensitivity=s)
+    for g in ("rtrl", "vjp", "jvp"):
+        jac = jacobian(model, u, gradient=g)
         assert jac.shape == ref.shape
         np.testing.assert_allclose(jac, ref, rtol=1e-10, atol=1e-12)
+    # the older keyword, with its own name for the hand-derived derivatives
+    np.testing.assert_array_equal(jacobian(model, u, sensitivity="structured"), jacobian(model, u))
 
 
 def test_vmap_grad_equals_per_member_and_jit():
@@ -74,10 +76,10 @@ def test_vmap_grad_equals_per_member_and_jit():
     u = jnp.sin(jnp.arange(25) * 0.3)
     y = jnp.cos(jnp.arange(25) * 0.2)
     for method in ("rtrl", "bptt"):
-        per_member = lambda m, method=method: loss_and_grad(m, u, y, method=method)
+        per_member = lambda m, method=method: loss_and_grad(m, u, y, gradient=method)
         fs, gs = eqx.filter_jit(eqx.filter_vmap(per_member))(models)
         for i, k in enumerate(keys):
-            f, g = loss_and_grad(DRN(4, key=k), u, y, method=method)
+            f, g = loss_and_grad(DRN(4, key=k), u, y, gradient=method)
             assert np.isclose(fs[i], f, rtol=1e-12)
             assert tree_allclose(jax.tree_util.tree_map(lambda a, i=i: a[i], gs), g)
 
@@ -100,8 +102,15 @@ def test_no_retrace_and_float32():
 
 def test_bad_input():
     model, u, y = _problem({}, 0)
-    with pytest.raises(ValueError, match="method"):
+    with pytest.raises(ValueError, match="gradient"):
+        loss_and_grad(model, u, y, gradient="newton")
+    with pytest.raises(ValueError, match="method"):  # the older name is checked as itself
         loss_and_grad(model, u, y, method="newton")
+    with pytest.raises(TypeError, match="gradient"):
+        loss_and_grad(model, u, y, gradient="rtrl", method="bptt")
+    f_old, g_old = loss_and_grad(model, u, y, method="bptt")
+    f_new, g_new = loss_and_grad(model, u, y, gradient="bptt")
+    assert f_old == f_new and tree_allclose(g_old, g_new, rtol=0, atol=0)
     with pytest.raises(ValueError, match="same length"):
         loss_and_grad(model, u, y[:-1])
     yb = np.array(y)
@@ -114,6 +123,8 @@ def test_bad_input():
         loss_and_grad(model, [u, u], [y])
     with pytest.raises(ValueError, match="sensitivity"):
         jacobian(model, u, sensitivity="fd")
+    with pytest.raises(ValueError, match="gradient"):
+        jacobian(model, u, gradient="bptt")
 
 
 def test_ensemble_loss_and_grad_blocked_equals_vmap():

@@ -4,10 +4,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from helpers import tree_allclose
 
-from jaxdrn import DRN, fit, fit_ensemble, init_ensemble
+from jaxdrn import DRN, LevenbergMarquardt, Stopping, fit, fit_ensemble, init_ensemble
 
 TRUE = DRN(3, key=jax.random.PRNGKey(5))
 U = jax.random.uniform(jax.random.PRNGKey(2), (100,), minval=-1, maxval=1)
@@ -23,7 +24,8 @@ def _pick(tree, i):
 
 @pytest.mark.parametrize("method", ["lm", "adam"])
 def test_equals_separate_fits(method):
-    kw = dict(method=method, epochs=15, validation=(UV, YV), learning_rate=1e-2)
+    opt = LevenbergMarquardt() if method == "lm" else optax.adam(1e-2)
+    kw = dict(optimiser=opt, stopping=Stopping(epochs=15), validation=(UV, YV))
     ens = fit_ensemble(init_ensemble(KEYS, 3), U, Y, **kw)
     assert ens.models.w1.shape == (3, 3, 2) and len(ens.stop_reasons) == 3
     # Batched and unbatched kernels round differently; LM's damped normal equations amplify
@@ -47,18 +49,19 @@ def test_equals_separate_fits(method):
 def test_diverging_member_is_masked():
     models = init_ensemble(KEYS, 3)
     models = eqx.tree_at(lambda m: m.w2, models, models.w2.at[1].multiply(1e200))
-    ens = fit_ensemble(models, U, Y, method="gd", epochs=20, learning_rate=1e-3)
+    gd = dict(optimiser=optax.sgd(1e-3), stopping=Stopping(epochs=20))
+    ens = fit_ensemble(models, U, Y, **gd)
     assert ens.diverged.tolist() == [False, True, False]
     assert ens.stop_reasons[1] == "non-finite loss" and ens.best != 1
     for i in (0, 2):
-        one = fit(DRN(3, key=KEYS[i]), U, Y, method="gd", epochs=20, learning_rate=1e-3)
+        one = fit(DRN(3, key=KEYS[i]), U, Y, **gd)
         np.testing.assert_allclose(ens.member(i).history["loss"], one.history["loss"], rtol=1e-9)
     assert np.isnan(ens.history["loss"][1, 1:]).all()
 
 
 def test_variants_grid():
     uv2, yv2 = U[:70] * 0.8, TRUE(U[:70] * 0.8) * 1.2
-    kw = dict(method="adam", learning_rate=1e-2, epochs=6)
+    kw = dict(optimiser=optax.adam(1e-2), stopping=Stopping(epochs=6))
     ens = fit_ensemble(
         init_ensemble(KEYS[:2], 3), [U, uv2], [Y, yv2], variants=True,
         validation=[(UV, YV), (UV, YV * 1.2)], **kw,
@@ -80,3 +83,5 @@ def test_bad_input():
         fit_ensemble(init_ensemble(KEYS, 3), [U], [Y], variants=True, validation=(UV, YV))
     with pytest.raises(ValueError, match="epochs"):
         fit_ensemble([DRN(3, key=k) for k in KEYS], U, Y, epochs=-1)
+    with pytest.raises(TypeError, match="stopping"):
+        fit_ensemble(init_ensemble(KEYS, 3), U, Y, stopping=Stopping(), epochs=3)

@@ -58,7 +58,7 @@ def test_rtrl_temp_memory_flat_in_q():
 
     def temp(q, method):
         u, y = jnp.zeros(q), jnp.zeros(q)
-        f = jax.jit(lambda mm, u, y: loss_and_grad(mm, u, y, method=method))
+        f = jax.jit(lambda mm, u, y: loss_and_grad(mm, u, y, gradient=method))
         return f.lower(model, u, y).compile().memory_analysis().temp_size_in_bytes
 
     # the data are arguments; RTRL builds nothing of length Q from them (BPTT must store the

@@ -22,7 +22,9 @@ def _tanh_bound(model):
 def trained():
     data = jaxdrn.make_dataset(n_train=400, n_val=400)
     model = jaxdrn.DRN(10, key=jax.random.PRNGKey(0), input_scaling=(0.0, 10.0))
-    res = jaxdrn.fit(model, data.u_train[:, 0], data.y_train[:, 0], epochs=15)
+    res = jaxdrn.fit(
+        model, data.u_train[:, 0], data.y_train[:, 0], stopping=jaxdrn.Stopping(epochs=15)
+    )
     return res.model
 
 

@@ -190,7 +190,7 @@ def test_drn_causal_and_deterministic(cfg, seed, t0):
 def test_rtrl_equals_bptt(cfg, seed):
     model = _model(cfg, seed)
     u, y = _data(model, seed)
-    f_r, g_r = jaxdrn.loss_and_grad(model, u, y, method="rtrl")
-    f_b, g_b = jaxdrn.loss_and_grad(model, u, y, method="bptt")
+    f_r, g_r = jaxdrn.loss_and_grad(model, u, y, gradient="rtrl")
+    f_b, g_b = jaxdrn.loss_and_grad(model, u, y, gradient="bptt")
     np.testing.assert_allclose(f_r, f_b, rtol=1e-12)
     np.testing.assert_allclose(flat(g_r), flat(g_b), rtol=1e-9, atol=1e-11)

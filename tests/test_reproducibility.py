@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import optax
 import pytest
 from helpers import flat
 
@@ -32,7 +33,8 @@ def test_make_dataset(data):
 def test_fit(data, method):
     u, y = data.u_train[:, 0], data.y_train[:, 0]
     val = (data.u_val[:, 0], data.y_val[:, 0])
-    kw = dict(method=method, epochs=8, validation=val, learning_rate=1e-2)
+    opt = jaxdrn.LevenbergMarquardt() if method == "lm" else optax.adam(1e-2)
+    kw = dict(optimiser=opt, stopping=jaxdrn.Stopping(epochs=8), validation=val)
     runs = [
         jaxdrn.fit(jaxdrn.DRN(4, key=jax.random.PRNGKey(1), input_scaling=(0.0, 10.0)), u, y, **kw)
         for _ in range(2)
@@ -51,7 +53,8 @@ def test_fit_ensemble(data):
 
     def run():
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.PRNGKey(2), 3), 3)
-        return jaxdrn.fit_ensemble(models, u, y, variants=True, validation=val, epochs=6)
+        return jaxdrn.fit_ensemble(models, u, y, variants=True, validation=val,
+                                   stopping=jaxdrn.Stopping(epochs=6))  # fmt: skip
 
     a, b = run(), run()
     _identical(a.models, b.models)

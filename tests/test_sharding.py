@@ -12,7 +12,7 @@ import textwrap
 import jax
 import pytest
 
-from jaxdrn import DRN, fit_ensemble, init_ensemble, make_dataset
+from jaxdrn import DRN, Stopping, fit_ensemble, init_ensemble, make_dataset
 
 CHILD = textwrap.dedent(
     """
@@ -20,7 +20,8 @@ CHILD = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from jax.sharding import AxisType, Mesh
-    from jaxdrn import DRN, fit_ensemble, init_ensemble, make_dataset
+    import optax
+    from jaxdrn import DRN, LevenbergMarquardt, Stopping, fit_ensemble, init_ensemble, make_dataset
 
     assert len(jax.devices()) == 4
     true = DRN(3, key=jax.random.PRNGKey(5))
@@ -48,7 +49,8 @@ CHILD = textwrap.dedent(
     # the mesh from make_mesh (Explicit axes by default in jax 0.10)
     u2, y2 = [u, u[:30]], [y, y[:30] * 1.2]
     vals = [(uv, yv), (uv, yv * 1.2)]
-    kw = dict(method="adam", epochs=4, variants=True, validation=vals, learning_rate=1e-2, block=1)
+    kw = dict(optimiser=optax.adam(1e-2), stopping=Stopping(epochs=4), variants=True,
+              validation=vals, block=1)  # fmt: skip
     ref = fit_ensemble(init_ensemble(keys[:3], 3), u2, y2, **kw)
     explicit = jax.make_mesh((4,), ("members",))
     sh = fit_ensemble(init_ensemble(keys[:3], 3), u2, y2, mesh=explicit, **kw)
@@ -60,7 +62,7 @@ CHILD = textwrap.dedent(
 
     # LM, K = 4 (no padding), on a user-built 2-D mesh with Auto axes
     grid = Mesh(np.array(jax.devices()).reshape(2, 2), ("a", "b"), axis_types=(AxisType.Auto,) * 2)
-    kw = dict(method="lm", epochs=4, validation=(uv, yv))
+    kw = dict(optimiser=LevenbergMarquardt(), stopping=Stopping(epochs=4), validation=(uv, yv))
     ref = fit_ensemble(init_ensemble(keys, 3), u, y, **kw)
     sh = fit_ensemble(init_ensemble(keys, 3), u, y, mesh=grid, **kw)
     same(ref, sh, 1e-7)
@@ -69,7 +71,7 @@ CHILD = textwrap.dedent(
     # LM with several 10-neuron members per CPU device: vmapped Cholesky solves there once hung
     # (the sharded path now runs them one after another on CPU meshes)
     keys8 = jax.random.split(jax.random.PRNGKey(1), 8)
-    kw = dict(method="lm", epochs=3)
+    kw = dict(optimiser=LevenbergMarquardt(), stopping=Stopping(epochs=3))
     ref = fit_ensemble(init_ensemble(keys8, 10), u, y, **kw)
     sh = fit_ensemble(init_ensemble(keys8, 10), u, y, mesh="auto", **kw)
     same(ref, sh, 1e-7)
@@ -99,11 +101,11 @@ def test_mesh_argument():
     u = jax.numpy.zeros(5)
     with pytest.raises(ValueError, match="`mesh`"):
         fit_ensemble(models, u, u, mesh="all")
-    with pytest.raises(ValueError, match="`mesh`"):
+    with pytest.raises(TypeError, match="`mesh`"):
         make_dataset(payloads=[0.0], mesh=4)
     # one device: "auto" and a one-device mesh take the unsharded path
     one = jax.make_mesh((1,), ("m",), devices=jax.devices()[:1])
     for mesh in ("auto", one):
-        res = fit_ensemble(models, u, u, epochs=1, mesh=mesh)
+        res = fit_ensemble(models, u, u, stopping=Stopping(epochs=1), mesh=mesh)
         assert res.sharded_state is None or len(jax.devices()) > 1
     assert isinstance(res.best_model, DRN)

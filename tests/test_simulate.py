@@ -127,9 +127,9 @@ def test_second_call_does_not_retrace():
     robot = jaxdrn.default_robot()
     u = jnp.ones((20, 2))
     simulate(robot, u, dt=0.01)
-    before = simmod.TRACE_COUNT
+    before = eqx.debug.get_num_traces(simmod._simulate_scan)
     simulate(with_payload(robot, 1.5), 2 * u, dt=0.01)
-    assert simmod.TRACE_COUNT == before
+    assert eqx.debug.get_num_traces(simmod._simulate_scan) == before
 
     sim = lambda r, u: simulate(r, u, dt=0.01)
     g = eqx.filter_jit(eqx.debug.assert_max_traces(sim, max_traces=1))

@@ -4,10 +4,20 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from helpers import flat, tree_allclose
 
-from jaxdrn import DRN, _engine, evaluate, fit, loss_and_grad, metrics
+from jaxdrn import (
+    DRN,
+    LevenbergMarquardt,
+    Stopping,
+    _engine,
+    evaluate,
+    fit,
+    loss_and_grad,
+    metrics,
+)
 from jaxdrn._lm import lm_step
 
 TRUE = DRN(3, key=jax.random.PRNGKey(5))
@@ -19,7 +29,7 @@ M0 = DRN(3, key=jax.random.PRNGKey(1))
 
 
 def test_lm_monotone_and_reaches_small_loss():
-    res = fit(M0, U, Y, epochs=80)
+    res = fit(M0, U, Y, stopping=Stopping(epochs=80))
     loss = np.asarray(res.history["loss"])
     assert len(loss) == res.epochs + 1 and len(res.history["mu"]) == len(loss)
     assert np.all(np.diff(loss) <= 0.0)  # F never rises: only improving steps are accepted
@@ -45,7 +55,7 @@ def test_lm_rejects_non_finite_trial_steps():
 
 def test_validation_stopping_returns_best(capsys):
     noisy = Y + 0.05 * jax.random.normal(jax.random.PRNGKey(9), Y.shape)
-    res = fit(M0, U, noisy, epochs=200, validation=(UV, YV), progress=True, chunk=5)
+    res = fit(M0, U, noisy, stopping=Stopping(200), validation=(UV, YV), progress=True, chunk=5)
     lines = capsys.readouterr().err.strip().splitlines()
     assert (
         len(lines) >= 2 and lines[-1].startswith(f"epoch {res.epochs}/200") and "val" in lines[-1]
@@ -57,17 +67,17 @@ def test_validation_stopping_returns_best(capsys):
     assert np.isclose(f_best, val.min(), rtol=1e-10)
 
 
-@pytest.mark.parametrize("method", ["gd", "adam"])
-def test_gradient_methods_rtrl_equals_bptt(method):
-    a = fit(M0, U, Y, method=method, epochs=40, learning_rate=2e-3)
-    b = fit(M0, U, Y, method=method, gradient="bptt", epochs=40, learning_rate=2e-3)
+@pytest.mark.parametrize("opt", [optax.sgd(2e-3), optax.adam(2e-3)], ids=["gd", "adam"])
+def test_gradient_methods_rtrl_equals_bptt(opt):
+    a = fit(M0, U, Y, optimiser=opt, stopping=Stopping(epochs=40))
+    b = fit(M0, U, Y, optimiser=opt, gradient="bptt", stopping=Stopping(epochs=40))
     assert a.history["loss"][-1] < a.history["loss"][0]
     np.testing.assert_allclose(a.history["loss"], b.history["loss"], rtol=1e-9)
     assert tree_allclose(a.model, b.model, rtol=1e-8, atol=1e-10)
 
 
 def test_non_finite_loss_stops_and_keeps_best():
-    res = fit(M0, U, Y, method="gd", epochs=200, learning_rate=50.0)
+    res = fit(M0, U, Y, optimiser=optax.sgd(50.0), stopping=Stopping(epochs=200))
     assert res.stop_reason == "non-finite loss"
     assert np.all(np.isfinite(flat(res.model)))
     loss = np.asarray(res.history["loss"])
@@ -78,27 +88,28 @@ def test_non_finite_loss_stops_and_keeps_best():
 
 def test_several_experiments_and_stops():
     u2, y2 = UV[:40], YV[:40]
-    res = fit(M0, [U, u2], [Y, y2], epochs=5, goal=1e3)
+    res = fit(M0, [U, u2], [Y, y2], stopping=Stopping(epochs=5, goal=1e3))
     assert res.stop_reason == "goal" and res.epochs == 0
-    res = fit(M0, [U, u2], [Y, y2], epochs=5, min_grad=1e9)
+    res = fit(M0, [U, u2], [Y, y2], stopping=Stopping(epochs=5, min_grad=1e9))
     assert res.stop_reason == "min_grad"
-    res = fit(M0, [U, u2], [Y, y2], epochs=5, mu=1.0, mu_max=0.5)
+    lm = LevenbergMarquardt(mu=1.0, mu_max=0.5)
+    res = fit(M0, [U, u2], [Y, y2], optimiser=lm, stopping=Stopping(epochs=5))
     assert res.stop_reason == "mu_max"
-    res = fit(M0, [U, u2], [Y, y2], epochs=5)
+    res = fit(M0, [U, u2], [Y, y2], stopping=Stopping(epochs=5))
     fa, _ = loss_and_grad(res.model, U, Y)
     fb, _ = loss_and_grad(res.model, u2, y2)
     assert np.isclose(res.history["loss"][-1], fa + fb, rtol=1e-10)
 
 
 def test_reproducible_no_retrace_float32():
-    a = fit(M0, U, Y, epochs=10)
+    a = fit(M0, U, Y, stopping=Stopping(epochs=10))
     traces = eqx.debug.get_num_traces(_engine.traced_chunk)
-    b = fit(M0, U, Y, epochs=10)
+    b = fit(M0, U, Y, stopping=Stopping(epochs=10))
     assert eqx.debug.get_num_traces(_engine.traced_chunk) == traces
     assert a.history["loss"] == b.history["loss"]
     assert all(np.array_equal(x, y) for x, y in zip(flat(a.model), flat(b.model), strict=True))
     m32 = DRN(3, key=jax.random.PRNGKey(1), dtype=jnp.float32)
-    r32 = fit(m32, U.astype(jnp.float32), Y.astype(jnp.float32), epochs=10)
+    r32 = fit(m32, U.astype(jnp.float32), Y.astype(jnp.float32), stopping=Stopping(epochs=10))
     assert r32.model.w1.dtype == jnp.float32
     assert r32.history["loss"][-1] < 0.1 * r32.history["loss"][0]
 
@@ -120,6 +131,11 @@ def test_metrics_values():
 
 
 def test_bad_input():
+    # the option objects check their values; the 0.1 shorthands name the same arguments
+    with pytest.raises(ValueError, match="epochs"):
+        Stopping(epochs=0)
+    with pytest.raises(ValueError, match="mu_dec"):
+        LevenbergMarquardt(mu_dec=0.0)
     with pytest.raises(ValueError, match="method"):
         fit(M0, U, Y, method="sgd")
     with pytest.raises(ValueError, match="gradient"):
@@ -162,7 +178,7 @@ def test_mimo_with_scaling_lm():
         3, key=jax.random.PRNGKey(1), n_in=2, n_out=2,
         input_scaling=(0.0, 1.5), output_scaling=([0.1, -0.2], [2.0, 3.0]),
     )  # fmt: skip
-    res = fit(model, u, y, epochs=30)
+    res = fit(model, u, y, stopping=Stopping(epochs=30))
     assert res.history["loss"][-1] < 0.05 * res.history["loss"][0]
     f, _ = loss_and_grad(res.model, u, y)  # F in physical units, as eq. (12)
     assert np.isclose(f, res.history["loss"][-1], rtol=1e-10)
