@@ -16,121 +16,27 @@ objects reaches the program as an array (`Hyper`), so sweeping them does not rec
 """
 
 import dataclasses
-import os
-import sys
-import time
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from . import _io
 from ._lm import lm_step
-from ._options import (
-    Checkpoint,
-    FirstOrderShorthand,
-    LevenbergMarquardt,
-    Stopping,
-    check_optimiser,
-    check_option,
+from ._loop import (
+    check_progress,
+    checkpoint_saver,
+    drive,
+    history_of,
+    prepare_checkpoint,
 )
+from ._options import Checkpoint, Stopping
+from ._plan import Hyper, Plan, make_plan, settings
 from ._problem import AbstractProblem, check_problem
 from ._stop import StopReason, stop_reason
-
-
-def history_length(epochs: int) -> int:
-    """Length of the history buffers: epochs + 1 rounded up to a power of two (>= 16), so that
-    runs with different `epochs` mostly share one compiled program."""
-    return max(16, 1 << (int(epochs)).bit_length())
-
-
-@dataclasses.dataclass(frozen=True)
-class Plan:
-    """The static part of the settings (it keys compilation).
-
-    **Attributes:**
-
-    - `kind`: `"lm"`, `"shorthand"` (optax.adam/sgd with a traced rate) or `"optax"`.
-    - `transform`: the optax transformation (`"optax"`), its factory (`"shorthand"`) or None.
-    - `length`: the history buffers' length (see `history_length`).
-    - `has_val`: whether validation data is given.
-    """
-
-    kind: str
-    transform: Any
-    length: int
-    has_val: bool
-
-    def first_order(self, learning_rate) -> optax.GradientTransformation:
-        """The optax transformation, with `learning_rate` for the shorthand kind."""
-        return self.transform if self.kind == "optax" else self.transform(learning_rate)
-
-
-class Hyper(NamedTuple):
-    """The numeric settings as arrays (traced by the compiled loop; see `Plan`)."""
-
-    learning_rate: jax.Array
-    goal: jax.Array
-    min_grad: jax.Array
-    mu_dec: jax.Array
-    mu_inc: jax.Array
-    mu_max: jax.Array
-    max_fail: jax.Array
-    epochs: jax.Array
-
-
-def make_plan(optimiser, stopping: Stopping, has_val: bool, dtype) -> tuple[Plan, Hyper, Any]:
-    """Split the option objects into the static `Plan`, the `Hyper` arrays and the initial mu.
-
-    **Arguments:**
-
-    - `optimiser`: a `LevenbergMarquardt`, a `FirstOrderShorthand` or an optax transformation.
-    - `stopping`: the `Stopping` rules.
-    - `has_val`: whether validation data is given.
-    - `dtype`: the parameters' dtype.
-
-    **Returns:**
-
-    (plan, hyper, mu as an array of `dtype`).
-    """
-    check_optimiser(optimiser)
-    check_option("stopping", stopping, Stopping)
-    lm = optimiser if isinstance(optimiser, LevenbergMarquardt) else LevenbergMarquardt()
-    lr = 1.0
-    if isinstance(optimiser, LevenbergMarquardt):
-        kind, transform = "lm", None
-    elif isinstance(optimiser, FirstOrderShorthand):
-        kind, lr = "shorthand", optimiser.learning_rate
-        transform = optax.adam if optimiser.method == "adam" else optax.sgd
-    else:
-        kind, transform = "optax", optimiser
-    # NumPy scalars: traced by the jitted runner like JAX arrays, but free to create.
-    f = lambda v: np.asarray(v, np.dtype(dtype))
-    hyper = Hyper(
-        f(lr), f(stopping.goal), f(stopping.min_grad), f(lm.mu_dec), f(lm.mu_inc), f(lm.mu_max),
-        np.asarray(stopping.max_fail, np.int32), np.asarray(stopping.epochs, np.int32),
-    )  # fmt: skip
-    return Plan(kind, transform, history_length(stopping.epochs), has_val), hyper, f(lm.mu)
-
-
-def settings(optimiser, stopping: Stopping, has_val: bool) -> dict:
-    """The settings as JSON-able values, stored in checkpoints and compared on resume (an optax
-    transformation's own numbers cannot be read back, so only its kind is compared)."""
-    if isinstance(optimiser, LevenbergMarquardt):
-        opt = {"lm": [float(optimiser.mu_dec), float(optimiser.mu_inc), float(optimiser.mu_max)]}
-    elif isinstance(optimiser, FirstOrderShorthand):
-        opt = {optimiser.method: float(optimiser.learning_rate)}
-    else:
-        opt = {"optax": "GradientTransformation"}
-    return {
-        "optimiser": opt, "epochs": int(stopping.epochs), "goal": float(stopping.goal),
-        "min_grad": float(stopping.min_grad), "max_fail": int(stopping.max_fail),
-        "has_val": bool(has_val),
-    }  # fmt: skip
 
 
 class TrainState(eqx.Module):
@@ -270,91 +176,6 @@ _run_chunk = eqx.filter_jit(traced_chunk)
 _init_state = eqx.filter_jit(init_state)
 
 
-def spread_times(times: list, n_recorded: int, t_start: float, t_now: float) -> None:
-    """Append cumulative wall times for the epochs recorded since the last chunk."""
-    new = n_recorded - len(times)
-    for i in range(new):
-        times.append(t_start + (t_now - t_start) * (i + 1) / new)
-
-
-def drive(run, state, *, n_recorded, chunk, times, progress, summary, save=None, every=None):
-    """The host loop: run chunks until done, reporting progress and writing checkpoints between.
-
-    **Arguments:**
-
-    - `run`: state, n -> state (the compiled chunk runner with problem and data bound).
-    - `state`: the starting state.
-    - `n_recorded`: state -> number of history entries recorded (max over members).
-    - `chunk`: epochs per compiled call.
-    - `times`: list of cumulative times, extended in place.
-    - `progress`: False, True (print each chunk's summary line to stderr) or a callable receiving
-        each chunk's summary dict.
-    - `summary`: (state, seconds) -> summary dict with a "text" entry.
-    - `save`: optional callable(state, times) writing a checkpoint, every `every` epochs and at
-        the end.
-
-    **Returns:**
-
-    The final state.
-    """
-    t0 = time.perf_counter() - (times[-1] if times else 0.0)
-    last_saved = n_recorded(state)
-    n = jnp.asarray(chunk, jnp.int32)
-    while not np.all(np.asarray(state.done)):
-        t_start = times[-1] if times else 0.0
-        state = run(state, n)
-        jax.block_until_ready(state)
-        spread_times(times, n_recorded(state), t_start, time.perf_counter() - t0)
-        if progress is True:
-            print(summary(state, times[-1])["text"], file=sys.stderr, flush=True)
-        elif progress:
-            progress(summary(state, times[-1]))
-        if save is not None:
-            rec = n_recorded(state)
-            if rec - last_saved >= every or np.all(np.asarray(state.done)):
-                save(state, times)
-                last_saved = rec
-    return state
-
-
-def check_progress(progress) -> None:
-    """Raise TypeError unless `progress` is a bool or a callable."""
-    if not isinstance(progress, bool) and not callable(progress):
-        raise TypeError(f"`progress` must be True, False or a callable; got {progress!r}.")
-
-
-def prepare_checkpoint(checkpoint: Checkpoint | None, chunk):
-    """Check the checkpoint option and the chunk size; fail now, not after the first chunk.
-
-    **Returns:**
-
-    (path to write or None, epochs between checkpoints, resume path or None, epochs per chunk).
-    """
-    from ._validate import check_positive_int
-
-    check_option("checkpoint", checkpoint, Checkpoint)
-    path = None if checkpoint is None else checkpoint.path
-    if path is not None:
-        folder = os.path.dirname(os.path.abspath(os.fspath(path)))
-        if not os.path.isdir(folder):
-            raise FileNotFoundError(f"`checkpoint`: folder {folder!r} does not exist.")
-    chunk = check_positive_int("chunk", chunk) if chunk is not None else None
-    every = 10 if checkpoint is None else checkpoint.every
-    resume = None if checkpoint is None else checkpoint.resume_path()
-    return path, every, resume, chunk or (every if path is not None else 20)
-
-
-def history_of(state: TrainState, plan: Plan, times: list) -> dict:
-    """Per-epoch history lists from the state's buffers (host side, one member)."""
-    n = int(state.epoch) + int(bool(state.done))
-    hist = {"loss": np.asarray(state.loss)[:n].tolist(), "time": list(times[:n])}
-    if plan.has_val:
-        hist["val_loss"] = np.asarray(state.val_loss)[:n].tolist()
-    if plan.kind == "lm":
-        hist["mu"] = np.asarray(state.mu_hist)[:n].tolist()
-    return hist
-
-
 @dataclasses.dataclass
 class TrainOutcome:
     """What `train` returns (front-ends such as `fit` turn it into their result class).
@@ -397,24 +218,6 @@ def _summary(plan: Plan, epochs: int):
         return out
 
     return summary
-
-
-def checkpoint_saver(path, problem: AbstractProblem, opts: dict, full=lambda s: s):
-    """A callable(state, times) writing `problem`'s checkpoint to `path` (None: no saving).
-
-    `full` maps the state as it lies in the loop to the one written (e.g. unpadded members).
-    """
-    if path is None:
-        return None
-
-    def save(state, times):
-        state = full(state)
-        best = state.best_x
-        best = best if best.ndim == 1 else best[int(np.argmin(np.asarray(state.best_val)))]
-        model = problem.checkpoint_model(best)
-        _io.write_checkpoint(path, state, times, opts, problem.fingerprint(), model)
-
-    return save
 
 
 def train(

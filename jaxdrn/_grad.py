@@ -23,7 +23,7 @@ SENSITIVITY = {"rtrl": "structured", "vjp": "vjp", "jvp": "jvp", "bptt": "struct
 # on the 2-core benchmark machine, m = 10).
 LANE_CHUNK = 128
 # Rings of h time steps per loop iteration (see jaxdrn._rtrl_lanes): one ring already removes the
-# per-step copies of the sensitivity history (~1.8x at K = 4096); more made no step faster.
+# per-step copies of the sensitivity history; more made no step faster.
 LANE_UNROLL = 1
 
 

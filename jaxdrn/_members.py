@@ -19,22 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
-from ._engine import (
-    Plan,
-    TrainOutcome,
-    TrainState,
-    check_progress,
-    checkpoint_saver,
-    drive,
-    history_of,
-    init_state,
-    make_plan,
-    prepare_checkpoint,
-    run_chunk,
-    settings,
-)
+from ._engine import TrainOutcome, TrainState, init_state, run_chunk
 from ._grad import blocked_vmap
+from ._loop import check_progress, checkpoint_saver, drive, history_of, prepare_checkpoint
 from ._options import Checkpoint, Stopping
+from ._plan import Plan, make_plan, settings
 from ._problem import AbstractProblem, check_problem
 from ._sharding import (
     constrain_members,

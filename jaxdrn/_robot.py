@@ -8,7 +8,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import ArmParams, coriolis, gravity, mass_matrix, solve2
 from ._motor import MotorParams, _per_joint
-from ._uncertainty import Uncertainty, default_uncertainty
+from ._uncertainty import (
+    DisturbanceTorque,
+    PayloadVariation,
+    SumOf,
+    Uncertainty,
+    default_uncertainty,
+)
 from ._validate import check_finite, check_positive, check_shape
 
 Vec2 = Float[Array, "2"]
@@ -191,8 +197,6 @@ def inverse_dynamics(robot: Robot, theta: Vec2, dtheta: Vec2, ddtheta: Vec2, t=0
 
 def _deterministic_terms(term):
     # PayloadVariation -> None (its mass goes to mT), DisturbanceTorque -> None, others kept.
-    from ._uncertainty import DisturbanceTorque, PayloadVariation, SumOf
-
     if isinstance(term, SumOf):
         kept = [t for t in (_deterministic_terms(t) for t in term.terms) if t is not None]
         return None if not kept else kept[0] if len(kept) == 1 else SumOf(tuple(kept))
@@ -202,8 +206,6 @@ def _deterministic_terms(term):
 
 
 def _mean_extra_mass(term) -> float:
-    from ._uncertainty import PayloadVariation, SumOf
-
     if isinstance(term, SumOf):
         return sum(_mean_extra_mass(t) for t in term.terms)
     if isinstance(term, PayloadVariation):

@@ -186,7 +186,7 @@ def test_user_term_and_sum_of_terms():
     parts = [jaxdrn.CoulombFriction(), jaxdrn.DisturbanceTorque(), jaxdrn.UserTerm(fn)]
     arm = ArmParams()
     assert tree_allclose(total(arm, q, dq, ddq, 0.5), sum(p(arm, q, dq, ddq, 0.5) for p in parts))
-    with pytest.raises(ValueError, match="uncertainty"):
+    with pytest.raises(TypeError, match="uncertainty"):
         jaxdrn.Robot(uncertainty=fn)
 
 
