@@ -7,6 +7,7 @@ recompile. `keyword_options` turns jaxdrn 0.1's keyword arguments (`method="lm"`
 `learning_rate=`, `mu=`, ..., `checkpoint=PATH`, `checkpoint_every=`, `resume=`) into these values.
 """
 
+import functools
 import os
 
 import equinox as eqx
@@ -150,6 +151,25 @@ def check_option(name: str, value, kind) -> None:
         raise TypeError(f"`{name}` must be a jaxdrn.{kind.__name__}; got {type(value).__name__}.")
 
 
+def _cached(cls):
+    # Option objects built from keywords, one per distinct set of values: a `fit` call then does
+    # not re-run their checks (the host overhead of a short `fit` is benchmarked).
+    build = functools.lru_cache(maxsize=64, typed=True)(cls)
+
+    def make(*args):
+        try:
+            return build(*args)
+        except TypeError:  # unhashable values (arrays): build and check afresh
+            return cls(*args)
+
+    return make
+
+
+_lm = _cached(LevenbergMarquardt)
+_stopping = _cached(Stopping)
+_shorthand = _cached(FirstOrderShorthand)
+
+
 def keyword_options(
     *, optimiser, stopping, checkpoint, method, epochs, learning_rate, mu, mu_dec, mu_inc, mu_max,
     min_grad, max_fail, goal, checkpoint_every, resume,
@@ -175,16 +195,16 @@ def keyword_options(
         if method == "lm":
             if learning_rate is not None:
                 check_positive("learning_rate", learning_rate)
-            defaults = LevenbergMarquardt()
+            defaults = _lm()
             pick = lambda v, d: d if v is None else v
-            optimiser = LevenbergMarquardt(
+            optimiser = _lm(
                 pick(mu, defaults.mu), pick(mu_dec, defaults.mu_dec),
                 pick(mu_inc, defaults.mu_inc), pick(mu_max, defaults.mu_max),
             )  # fmt: skip
         else:
             check_positive("mu", 1e-3 if mu is None else mu)  # 0.1 checked these for gd/adam too
             lr = 1e-3 if learning_rate is None else learning_rate
-            optimiser = FirstOrderShorthand(method, lr)
+            optimiser = _shorthand(method, lr)
     else:
         check_optimiser(optimiser)
         clash = given(("method", "learning_rate"), (method, learning_rate)) + lm_kw
@@ -192,8 +212,8 @@ def keyword_options(
             raise TypeError(f"give `{clash[0]}` inside `optimiser`, not next to it.")
     stop_kw = (epochs, goal, min_grad, max_fail)
     if stopping is None:
-        d = Stopping()
-        stopping = Stopping(*(dv if v is None else v for v, dv in zip(
+        d = _stopping()
+        stopping = _stopping(*(dv if v is None else v for v, dv in zip(
             stop_kw, (d.epochs, d.goal, d.min_grad, d.max_fail), strict=True)))  # fmt: skip
     else:
         check_option("stopping", stopping, Stopping)

@@ -64,6 +64,9 @@ class Hyper(NamedTuple):
     epochs: jax.Array
 
 
+_DEFAULT_LM = LevenbergMarquardt()  # mu_dec etc. of a first-order plan: unused, but arrays
+
+
 def make_plan(optimiser, stopping: Stopping, has_val: bool, dtype) -> tuple[Plan, Hyper, Any]:
     """Split the option objects into the static `Plan`, the `Hyper` arrays and the initial mu.
 
@@ -80,7 +83,7 @@ def make_plan(optimiser, stopping: Stopping, has_val: bool, dtype) -> tuple[Plan
     """
     check_optimiser(optimiser)
     check_option("stopping", stopping, Stopping)
-    lm = optimiser if isinstance(optimiser, LevenbergMarquardt) else LevenbergMarquardt()
+    lm = optimiser if isinstance(optimiser, LevenbergMarquardt) else _DEFAULT_LM
     lr = 1.0
     if isinstance(optimiser, LevenbergMarquardt):
         kind, transform = "lm", None
