@@ -641,7 +641,7 @@ def read_checkpoint(
         raise ValueError(f"`resume`: checkpoint holds state of shape {header['shape']}.")
     length = header.get("history_length")
     if _is_int(length) and 0 < length <= 2**31:  # buffers grown during a long run
-        from ._engine import grow_history
+        from ._loop import grow_history
 
         like_state = grow_history(like_state, length)
     return _deserialise(path, sections["state"], like_state, "state"), list(header["times"])

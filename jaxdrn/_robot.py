@@ -8,7 +8,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import ArmParams, coriolis, gravity, mass_matrix, solve2
 from ._motor import MotorParams, _per_joint
-from ._uncertainty import Uncertainty, default_uncertainty
+from ._uncertainty import (
+    DisturbanceTorque,
+    PayloadVariation,
+    SumOf,
+    Uncertainty,
+    default_uncertainty,
+)
 from ._validate import check_finite, check_positive, check_shape
 
 Vec2 = Float[Array, "2"]
@@ -35,11 +41,11 @@ class Robot(eqx.Module):
 
     def __check_init__(self):
         if not isinstance(self.arm, ArmParams):
-            raise ValueError(f"`arm` must be an ArmParams; got {type(self.arm).__name__}.")
+            raise TypeError(f"`arm` must be an ArmParams; got {type(self.arm).__name__}.")
         if not isinstance(self.motors, MotorParams):
-            raise ValueError(f"`motors` must be a MotorParams; got {type(self.motors).__name__}.")
+            raise TypeError(f"`motors` must be a MotorParams; got {type(self.motors).__name__}.")
         if self.uncertainty is not None and not isinstance(self.uncertainty, Uncertainty):
-            raise ValueError(
+            raise TypeError(
                 "`uncertainty` must be an Uncertainty term (see jaxdrn.UserTerm) or None."
             )
         check_positive("B_d", self.B_d, allow_zero=True)
@@ -110,7 +116,7 @@ def joint_acceleration(robot: Robot, theta: Vec2, dtheta: Vec2, current: Vec2, t
 
     **Returns:**
 
-    ddtheta, shape (2,) [rad/s^2].
+    Ddtheta, shape (2,) [rad/s^2].
     """
     _check_robot(robot)
     for name, x in (("theta", theta), ("dtheta", dtheta), ("current", current)):
@@ -191,8 +197,6 @@ def inverse_dynamics(robot: Robot, theta: Vec2, dtheta: Vec2, ddtheta: Vec2, t=0
 
 def _deterministic_terms(term):
     # PayloadVariation -> None (its mass goes to mT), DisturbanceTorque -> None, others kept.
-    from ._uncertainty import DisturbanceTorque, PayloadVariation, SumOf
-
     if isinstance(term, SumOf):
         kept = [t for t in (_deterministic_terms(t) for t in term.terms) if t is not None]
         return None if not kept else kept[0] if len(kept) == 1 else SumOf(tuple(kept))
@@ -202,8 +206,6 @@ def _deterministic_terms(term):
 
 
 def _mean_extra_mass(term) -> float:
-    from ._uncertainty import PayloadVariation, SumOf
-
     if isinstance(term, SumOf):
         return sum(_mean_extra_mass(t) for t in term.terms)
     if isinstance(term, PayloadVariation):

@@ -20,9 +20,6 @@ from ._validate import (
     is_concrete,
 )
 
-# Incremented each time the scan is traced; tests use it to show a second call does not retrace.
-TRACE_COUNT = 0
-
 
 class Trajectory(eqx.Module):
     """A simulated record, one row per sample.
@@ -207,10 +204,9 @@ def _check_result(tr, dt, substeps, t0) -> None:
         )
 
 
-@eqx.filter_jit
-def _simulate(robot, u, dt, x0, servo, substeps, t0, with_modes=False):
-    global TRACE_COUNT
-    TRACE_COUNT += 1
+# Counts its traces (eqx.debug.get_num_traces), so tests can show a second call does not retrace.
+@eqx.debug.assert_max_traces(max_traces=None)
+def _simulate_scan(robot, u, dt, x0, servo, substeps, t0, with_modes=False):
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static
     h = dt / substeps
     ks = jnp.arange(u.shape[0], dtype=u.dtype)
@@ -228,6 +224,9 @@ def _simulate(robot, u, dt, x0, servo, substeps, t0, with_modes=False):
     tr = Trajectory(theta=xs[:, 0], dtheta=xs[:, 1], voltage=vs, current=current)
     # the linearised modes for the step-size check, in the same program (one compilation)
     return tr, (_linear_modes(robot, servo, x0, u[0], t0) if with_modes else None)
+
+
+_simulate = eqx.filter_jit(_simulate_scan)
 
 
 def simulate(
@@ -269,7 +268,7 @@ def simulate(
     A `Trajectory` of Q rows.
     """
     if not isinstance(robot, Robot):
-        raise ValueError(f"`robot` must be a Robot; got {type(robot).__name__}.")
+        raise TypeError(f"`robot` must be a Robot; got {type(robot).__name__}.")
     u = as_array("u", u)
     check_shape("u", u, (None, 2))
     if jnp.shape(u)[0] == 0:

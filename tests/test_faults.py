@@ -508,17 +508,17 @@ def test_history_sized_by_what_runs():
         timeout=120,
     )
     assert "DONE 0 1 goal" in out.stdout, out.stderr[-2000:]
-    from jaxdrn import _engine
+    from jaxdrn import _plan
 
-    assert _engine.history_length(10**9) == 2**16 and _engine.history_length(100) == 128
+    assert _plan.history_length(10**9) == 2**16 and _plan.history_length(100) == 128
 
 
 def test_history_grows_with_the_epochs_run(monkeypatch):
     # buffers start small and double as epochs run (here from 16, as 2**16 would from 65536)
     ref = jaxdrn.fit(M, U, Y, method="gd", epochs=100, chunk=20, min_grad=0.0)
-    from jaxdrn import _engine
+    from jaxdrn import _plan
 
-    monkeypatch.setattr(_engine, "HISTORY_START", 16)
+    monkeypatch.setattr(_plan, "HISTORY_START", 16)
     got = jaxdrn.fit(M, U, Y, method="gd", epochs=100, chunk=20, min_grad=0.0)
     assert got.epochs == 100 and len(got.history["loss"]) == 101
     assert got.history["loss"] == ref.history["loss"]
