@@ -58,3 +58,10 @@ from ._metrics import evaluate as evaluate
 from ._metrics import metrics as metrics
 from ._train import FitResult as FitResult
 from ._train import fit as fit
+
+# --- measured data: records, prediction, residual analysis, identification ---
+from ._data import IOData as IOData
+from ._data import load_benchmark as load_benchmark
+from ._data import read_csv as read_csv
+from ._predict import predict as predict
+from ._predict import prediction_metrics as prediction_metrics
