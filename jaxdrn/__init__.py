@@ -65,3 +65,7 @@ from ._data import load_benchmark as load_benchmark
 from ._data import read_csv as read_csv
 from ._predict import predict as predict
 from ._predict import prediction_metrics as prediction_metrics
+from ._resid import compare as compare
+from ._resid import plot_residuals as plot_residuals
+from ._resid import residual_analysis as residual_analysis
+from ._resid import ResidualAnalysis as ResidualAnalysis
