@@ -63,9 +63,13 @@ from ._train import fit as fit
 from ._data import IOData as IOData
 from ._data import load_benchmark as load_benchmark
 from ._data import read_csv as read_csv
+from ._data import write_csv as write_csv
 from ._predict import predict as predict
 from ._predict import prediction_metrics as prediction_metrics
 from ._resid import compare as compare
 from ._resid import plot_residuals as plot_residuals
 from ._resid import residual_analysis as residual_analysis
 from ._resid import ResidualAnalysis as ResidualAnalysis
+from ._identify import Identification as Identification
+from ._identify import identify as identify
+from ._identify import normalisation as normalisation

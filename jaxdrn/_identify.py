@@ -1,0 +1,349 @@
+"""`identify`: from measured records to a chosen, self-contained DRN, with the candidate table.
+
+The procedure is meant for data nobody tuned it on:
+
+1. Every training record is split in time: the first part trains, the last `holdout` part is
+   held out (never trained on). Test data passed as `validation` is used only for the reported
+   metrics, never for a decision.
+2. Normalisation (mean and standard deviation of every input and output channel of the training
+   part) is stored in the network, so a saved model is self-contained.
+3. Each candidate (hidden size x delay orders) is an ensemble of K initialisations trained at
+   once with Levenberg-Marquardt in closed loop (simulation error), stopped early on the
+   hold-out part. Long records are subsampled for this search (a window of `search_samples`
+   per record) to bound its cost.
+4. The candidate and member with the smallest hold-out free-run NRMSE (each hold-out record
+   started from its own initial window) wins; the winner is refined on the whole training part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+
+import jax
+import numpy as np
+
+from ._data import IOData, as_records
+from ._drn import DRN
+from ._ensemble import fit_ensemble, init_ensemble
+from ._predict import prediction_metrics, window_length
+from ._validate import check_positive_int
+
+REPORTED = ("rmse", "nrmse", "fit")
+
+
+def normalisation(data) -> tuple[tuple, tuple]:
+    """Per-channel (offset, scale) of inputs and outputs: the pooled mean and standard deviation.
+
+    A constant channel gets scale 1 (it carries no information to normalise).
+
+    **Arguments:**
+
+    - `data`: an `IOData` or a list of them (the training data only).
+
+    **Returns:** `(input_scaling, output_scaling)` in the form `DRN(input_scaling=...)` takes.
+    """
+    records = as_records(data)
+
+    def stats(arrays):
+        a = np.concatenate(arrays)
+        mean, std = a.mean(axis=0), a.std(axis=0)
+        std = np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+        return tuple(mean.tolist()), tuple(std.tolist())
+
+    return stats([r.u for r in records]), stats([r.y for r in records])
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One model structure of the search: hidden neurons and delay orders.
+
+    **Attributes:**
+
+    - `hidden`: tanh neurons.
+    - `input_order`: number of input taps, delays 0..input_order-1.
+    - `output_order`: number of fed-back outputs, delays 1..output_order.
+    """
+
+    hidden: int
+    input_order: int
+    output_order: int
+
+    @property
+    def input_delays(self) -> tuple[int, ...]:
+        """Input delays 0..input_order-1."""
+        return tuple(range(self.input_order))
+
+    @property
+    def feedback_delays(self) -> tuple[int, ...]:
+        """Feedback delays 1..output_order."""
+        return tuple(range(1, self.output_order + 1))
+
+
+def candidate_grid(hidden=(4, 10), orders=((2, 2), (3, 3))) -> list[Candidate]:
+    """All combinations of hidden sizes and (input order, output order) pairs.
+
+    **Arguments:**
+
+    - `hidden`: hidden sizes.
+    - `orders`: pairs (number of input taps, number of fed-back outputs).
+
+    **Returns:** a list of `Candidate`.
+    """
+    out = []
+    for o in orders:
+        if not (isinstance(o, (tuple, list)) and len(o) == 2):
+            raise ValueError(f"`orders` must hold pairs (input order, output order); got {o!r}.")
+        for h in hidden:
+            out.append(
+                Candidate(
+                    check_positive_int("hidden", h),
+                    check_positive_int("input order", o[0]),
+                    check_positive_int("output order", o[1]),
+                )
+            )
+    if not out:
+        raise ValueError("the candidate grid is empty; give at least one hidden size and order.")
+    return out
+
+
+@dataclasses.dataclass
+class Identification:
+    """Outcome of `identify`.
+
+    **Attributes:**
+
+    - `model`: the chosen DRN (normalisation included).
+    - `candidates`: the candidate table, a list of dicts (structure, parameters, hold-out scores
+      of the best and the median member, diverged members, seconds).
+    - `chosen`: index of the winning candidate in `candidates`.
+    - `metrics`: {"train", "holdout", and "validation" when given} -> {"free_run", "one_step"} ->
+      {"rmse", "nrmse", "fit"} lists per output.
+    - `settings`: everything that decided the result (JSON-able).
+    - `seconds`: wall time of the whole run.
+    """
+
+    model: DRN
+    candidates: list
+    chosen: int
+    metrics: dict
+    settings: dict
+    seconds: float
+
+    def table(self) -> str:
+        """The candidate table as Markdown."""
+        head = (
+            "| # | hidden | input delays | feedback delays | params | hold-out NRMSE (best) | "
+            "hold-out NRMSE (median) | diverged | s |\n|---|---|---|---|---|---|---|---|---|\n"
+        )
+        rows = []
+        for i, c in enumerate(self.candidates):
+            mark = " **chosen**" if i == self.chosen else ""
+            rows.append(
+                f"| {i}{mark} | {c['hidden']} | {c['input_delays']} | {c['feedback_delays']} | "
+                f"{c['n_params']} | {c['holdout_nrmse']:.4g} | {c['holdout_nrmse_median']:.4g} | "
+                f"{c['diverged']} | {c['seconds']:.1f} |"
+            )
+        return head + "\n".join(rows)
+
+
+def _say(progress, text):
+    if progress:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _score(model, records) -> float:
+    """Mean over outputs of the free-run NRMSE (inf when the run is not finite)."""
+    try:
+        nrmse = prediction_metrics(model, records, math.inf)["nrmse"]
+    except ValueError:  # a diverged member: non-finite outputs
+        return math.inf
+    value = float(np.mean(nrmse))
+    return value if math.isfinite(value) else math.inf
+
+
+def _search_window(records: list[IOData], n: int) -> list[IOData]:
+    """At most `n` samples per record (the last ones, nearest the hold-out part)."""
+    return [r if r.n_samples <= n else r.segment(r.n_samples - n) for r in records]
+
+
+def _arrays(records):
+    return [r.u for r in records], [r.y for r in records]
+
+
+def _train(models, train, hold, *, epochs, max_fail, progress):
+    """Train an ensemble in closed loop with early stopping on the hold-out records."""
+    u, y = _arrays(train)
+    uv, yv = _arrays(hold)
+    return fit_ensemble(
+        models, u, y, validation=(uv, yv), epochs=epochs, max_fail=max_fail, progress=progress
+    )
+
+
+def _member_scores(models, k: int, hold) -> list[float]:
+    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
+    return [_score(pick(i), hold) for i in range(k)]
+
+
+def _all_metrics(model, parts: dict) -> dict:
+    out = {}
+    for name, records in parts.items():
+        out[name] = {}
+        for label, k in (("free_run", math.inf), ("one_step", 1)):
+            m = prediction_metrics(model, records, k)
+            out[name][label] = {key: np.asarray(m[key]).tolist() for key in REPORTED}
+    return out
+
+
+def identify(
+    train,
+    *,
+    validation=None,
+    holdout: float = 0.2,
+    hidden=(4, 10),
+    orders=((2, 2), (3, 3)),
+    ensemble: int = 6,
+    epochs: int = 100,
+    max_fail: int = 8,
+    refine_epochs: int = 50,
+    search_samples: int = 20_000,
+    seed: int = 0,
+    dtype=None,
+    progress: bool = False,
+) -> Identification:
+    """Identify a DRN from measured records with automatic set-up and model selection.
+
+    **Arguments:**
+
+    - `train`: the training records, an `IOData` or a list of them (several experiments).
+    - `validation`: optional test records, used only for the reported metrics.
+    - `holdout`: the share at the end of every training record held out for early stopping
+      and for choosing the candidate and member (never trained on).
+    - `hidden`: hidden sizes to search.
+    - `orders`: (input taps, fed-back outputs) pairs to search: (2, 2) is the paper's
+      input delays (0, 1) and feedback delays (1, 2).
+    - `ensemble`: initialisations per candidate, trained at once.
+    - `epochs`: most Levenberg-Marquardt epochs per candidate.
+    - `max_fail`: epochs without a better hold-out error before a member stops.
+    - `refine_epochs`: epochs of the winner on the whole training part when the search used a
+      window of it (0: no refinement).
+    - `search_samples`: at most this many samples per record train the candidates (long records
+      are cut to their last `search_samples` samples before the hold-out part).
+    - `seed`: seed of the initialisations.
+    - `dtype`: floating dtype of the networks (default JAX's default float).
+    - `progress`: print progress lines to stderr.
+
+    **Returns:** an `Identification`.
+    """
+    t_start = time.perf_counter()
+    records = as_records(train, "train")
+    tests = as_records(validation, "validation") if validation is not None else None
+    if tests is not None and (tests[0].n_in, tests[0].n_out) != (records[0].n_in, records[0].n_out):
+        raise ValueError("`validation` must have the same input and output channels as `train`.")
+    grid = candidate_grid(hidden, orders)
+    k = check_positive_int("ensemble", ensemble)
+    check_positive_int("epochs", epochs)
+    check_positive_int("max_fail", max_fail)
+    check_positive_int("refine_epochs", refine_epochs, minimum=0)
+    check_positive_int("search_samples", search_samples, minimum=10)
+    h_max = max(max(c.input_order - 1, c.output_order) for c in grid)
+    fit_parts, hold_parts = [], []
+    for r in records:
+        if r.n_samples < 4 * (h_max + 1) / min(holdout, 1 - holdout):
+            raise ValueError(
+                f"training record {r.name!r} has {r.n_samples} samples: too few for delays up to "
+                f"{h_max} and a {holdout:.0%} hold-out part."
+            )
+        a, b = r.split(1.0 - holdout)
+        fit_parts.append(a)
+        hold_parts.append(b)
+    in_scale, out_scale = normalisation(fit_parts)
+    search = _search_window(fit_parts, search_samples)
+    n_fit = sum(r.n_samples for r in fit_parts)
+    n_search = sum(r.n_samples for r in search)
+    _say(
+        progress,
+        f"identify: {len(records)} record(s), {n_fit} training + "
+        f"{sum(r.n_samples for r in hold_parts)} hold-out samples; {len(grid)} candidates x "
+        f"{k} members" + (f" on a {n_search}-sample window" if n_search < n_fit else ""),
+    )
+    key = jax.random.PRNGKey(seed)
+    table, best = [], None
+    for i, cand in enumerate(grid):
+        t0 = time.perf_counter()
+        keys = jax.random.split(jax.random.fold_in(key, i), k)
+        models = init_ensemble(
+            keys, cand.hidden, n_in=records[0].n_in, n_out=records[0].n_out,
+            input_delays=cand.input_delays, feedback_delays=cand.feedback_delays,
+            input_scaling=in_scale, output_scaling=out_scale, dtype=dtype,
+        )  # fmt: skip
+        res = _train(models, search, hold_parts, epochs=epochs, max_fail=max_fail, progress=False)
+        scores = _member_scores(res.models, k, hold_parts)
+        j = int(np.argmin(scores))
+        row = {
+            "hidden": cand.hidden,
+            "input_delays": list(cand.input_delays),
+            "feedback_delays": list(cand.feedback_delays),
+            "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
+            "holdout_nrmse": scores[j],
+            "holdout_nrmse_median": float(np.median(scores)),
+            "diverged": int(np.sum(~np.isfinite(scores))),
+            "epochs": int(np.max(res.best_epoch)),
+            "seconds": time.perf_counter() - t0,
+        }
+        table.append(row)
+        _say(
+            progress,
+            f"  candidate {i + 1}/{len(grid)}: hidden {cand.hidden}, input delays "
+            f"{list(cand.input_delays)}, feedback delays {list(cand.feedback_delays)}: hold-out "
+            f"NRMSE best {scores[j]:.4g}, median {row['holdout_nrmse_median']:.4g} "
+            f"({row['seconds']:.1f} s)",
+        )
+        if best is None or scores[j] < best[0]:
+            best = (scores[j], i, jax.tree_util.tree_map(lambda a, j=j: a[j], res.models))
+    if best is None or not math.isfinite(best[0]):
+        raise RuntimeError("every member of every candidate diverged; check the data scaling.")
+    score, chosen, model = best
+    refined = False
+    if n_search < n_fit and refine_epochs > 0:
+        _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
+        stacked = jax.tree_util.tree_map(lambda a: a[None], model)
+        res = _train(stacked, fit_parts, hold_parts, epochs=refine_epochs, max_fail=max_fail,
+                     progress=progress)  # fmt: skip
+        cand_model = jax.tree_util.tree_map(lambda a: a[0], res.models)
+        new = _score(cand_model, hold_parts)
+        if new <= score:  # keep the refinement only where the hold-out error says so
+            model, score, refined = cand_model, new, True
+    parts = {"train": fit_parts, "holdout": hold_parts}
+    if tests is not None:
+        parts["validation"] = tests
+    settings = {
+        "holdout": holdout,
+        "hidden": [int(h) for h in hidden],
+        "orders": [list(map(int, o)) for o in orders],
+        "ensemble": k,
+        "epochs": epochs,
+        "max_fail": max_fail,
+        "search_samples": search_samples,
+        "refine_epochs": refine_epochs,
+        "refined": refined,
+        "seed": seed,
+        "training": "closed loop (simulation error), Levenberg-Marquardt",
+        "initial_window": window_length(model),
+        "selection": "smallest hold-out free-run NRMSE (mean over outputs) of any member",
+        "input_scaling": [list(v) for v in in_scale],
+        "output_scaling": [list(v) for v in out_scale],
+        "dt": records[0].dt,
+        "input_names": list(records[0].input_names),
+        "output_names": list(records[0].output_names),
+    }
+    return Identification(
+        model=model,
+        candidates=table,
+        chosen=chosen,
+        metrics=_all_metrics(model, parts),
+        settings=settings,
+        seconds=time.perf_counter() - t_start,
+    )

@@ -1,0 +1,78 @@
+"""The `jaxdrn` console script: identify and evaluate on CSV files, in-process."""
+
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxdrn
+from jaxdrn._cli import main
+
+
+def _csv(path, q, seed):
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-1, 1, size=q // 8 + 1), 8)[:q]
+    y = np.zeros(q)
+    y[0] = 0.5
+    for t in range(q - 1):
+        y[t + 1] = 0.7 * y[t] + 0.5 * np.tanh(2 * u[t])
+    jaxdrn.write_csv(path, jaxdrn.IOData(u, y, 0.02, input_names="cmd", output_names="pos"))
+    return path
+
+
+def test_console_script_declared():
+    root = Path(__file__).resolve().parents[1]
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["jaxdrn"] == "jaxdrn._cli:main"
+
+
+def test_identify_then_evaluate(tmp_path, capsys):
+    train, test = _csv(tmp_path / "train.csv", 400, 0), _csv(tmp_path / "test.csv", 300, 1)
+    out = tmp_path / "run"
+    argv = ["identify", str(train), "--input", "cmd", "--output", "pos", "--validation",
+            str(test), "--out", str(out), "--hidden", "3", "--orders", "2:2", "--ensemble", "2",
+            "--epochs", "15"]  # fmt: skip
+    assert main(argv) == 0
+    for name in ("model.jaxdrn", "metrics.json", "report.md", "compare.png", "residuals.png"):
+        assert (out / name).stat().st_size > 0, name
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["validation"]) == {"rmse", "nrmse", "fit"} and len(m["validation"]["fit"]) == 1
+    assert m["settings"]["dt"] == pytest.approx(0.02)  # found from the "t" column
+    model = jaxdrn.load_model(out / "model.jaxdrn")
+    test_rec = jaxdrn.read_csv(test, input="cmd", output="pos", time="t")
+    want = jaxdrn.prediction_metrics(model, test_rec)["fit"][0]
+    assert m["validation"]["fit"][0] == pytest.approx(float(want), rel=1e-6)
+    report = (out / "report.md").read_text()
+    for part in ("## Candidates", "initial window", "## Residual analysis", "FIT"):
+        assert part in report
+    err = capsys.readouterr().err
+    assert "candidate 1/1" in err  # progress on the terminal
+
+    res = tmp_path / "eval.json"
+    assert main(["evaluate", str(out / "model.jaxdrn"), str(test), "--input", "cmd", "--output",
+                 "pos", "--k", "5", "--out", str(res)]) == 0  # fmt: skip
+    ev = json.loads(res.read_text())
+    assert set(ev["horizons"]) == {"k=1", "k=5", "free_run"}
+    assert ev["horizons"]["free_run"]["fit"][0] == pytest.approx(m["validation"]["fit"][0])
+    k5 = jaxdrn.prediction_metrics(model, test_rec, 5)["fit"][0]
+    assert ev["horizons"]["k=5"]["fit"][0] == pytest.approx(float(k5), rel=1e-6)
+    assert "5-step-ahead" in capsys.readouterr().out
+    assert math.isfinite(ev["horizons"]["k=1"]["rmse"][0])
+
+
+def test_cli_errors(tmp_path):
+    train = _csv(tmp_path / "train.csv", 100, 0)
+    with pytest.raises(SystemExit, match="no column 'nope'"):
+        main(["identify", str(train), "--input", "nope", "--output", "pos", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="model"):
+        main(["evaluate", str(tmp_path / "missing.jaxdrn"), str(train), "--input", "cmd",
+              "--output", "pos"])  # fmt: skip
+    nodt = tmp_path / "nodt.csv"
+    nodt.write_text("a,b\n1,2\n3,4\n5,6\n")
+    with pytest.raises(SystemExit, match="--dt"):
+        main(["identify", str(nodt), "--input", "a", "--output", "b"])
+    with pytest.raises(SystemExit):
+        main(["evaluate", "m", str(train), "--input", "cmd", "--output", "pos", "--k", "0"])

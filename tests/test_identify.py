@@ -1,0 +1,115 @@
+"""identify(): normalisation, hold-out selection, candidate table, metrics, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxdrn
+from jaxdrn._identify import candidate_grid
+
+
+def _plant(q, seed, y0=-2.0, noise=0.01):
+    """A nonlinear first-order plant started away from rest, with sensor noise."""
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-2, 2, size=q // 10 + 1), 10)[:q]
+    y = np.zeros(q)
+    y[0] = y0
+    for t in range(q - 1):
+        y[t + 1] = 0.85 * y[t] + 0.4 * np.tanh(1.5 * u[t])
+    return jaxdrn.IOData(u, y + noise * rng.normal(size=q), 0.1, input_names="v",
+                         output_names="x")  # fmt: skip
+
+
+# The same shapes as tests/test_cli.py's run (400 samples, hidden 3, orders (2, 2), 2 members), so
+# the compiled training programs are shared within one pytest process.
+SMALL = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=15)
+
+
+def test_identify_one_candidate():
+    train, test = _plant(400, 0), _plant(300, 1, y0=2.5)
+    res = jaxdrn.identify(train, validation=test, **SMALL)
+    assert isinstance(res.model, jaxdrn.DRN) and len(res.candidates) == 1 and res.chosen == 0
+    assert res.model.input_delays == (0, 1) and res.model.feedback_delays == (1, 2)
+    # normalisation from the training part only (the hold-out's last 20 % excluded)
+    fit_part = train.split(0.8)[0]
+    (_, u_sc), (y_off, y_sc) = res.model.input_scaling, res.model.output_scaling
+    assert y_off[0] == pytest.approx(fit_part.y.mean()) and y_sc[0] == pytest.approx(
+        fit_part.y.std()
+    )
+    assert u_sc[0] == pytest.approx(fit_part.u.std())
+    assert res.metrics["validation"]["free_run"]["fit"][0] > 60.0
+
+
+@pytest.fixture(scope="module")
+def result():
+    train, test = _plant(400, 0), _plant(300, 1, y0=2.5)
+    res = jaxdrn.identify(
+        train, validation=test, hidden=(3,), orders=((1, 1), (2, 2)), ensemble=2, epochs=40
+    )
+    return res, train, test
+
+
+@pytest.mark.slow
+def test_identify_result(result):
+    res, train, test = result
+    assert isinstance(res.model, jaxdrn.DRN) and len(res.candidates) == 2
+    scores = [c["holdout_nrmse"] for c in res.candidates]
+    assert res.chosen == int(np.argmin(scores))
+    assert res.candidates[0]["input_delays"] == [0]
+    assert res.candidates[1]["feedback_delays"] == [1, 2]
+    # the reported hold-out score is the chosen model's free-run NRMSE on the hold-out part
+    hold = train.split(0.8)[1]
+    nrmse = jaxdrn.prediction_metrics(res.model, hold, math.inf)["nrmse"][0]
+    assert res.candidates[res.chosen]["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
+    assert set(res.metrics) == {"train", "holdout", "validation"}
+    val = res.metrics["validation"]["free_run"]
+    assert set(val) == {"rmse", "nrmse", "fit"} and len(val["fit"]) == 1
+    # the test record starts far from rest (y0 = 2.5, the input keeps |y| < 2.7) and still fits
+    assert val["fit"][0] > 75.0, val
+    assert res.settings["initial_window"] == jaxdrn._predict.window_length(res.model)
+    assert "chosen" in res.table()
+
+
+def test_normalisation_constant_channel():
+    r = jaxdrn.IOData(np.ones((10, 2)) * [1.0, 2.0], np.arange(10.0), 1.0)
+    (off, sc), (yoff, ysc) = jaxdrn.normalisation(r)
+    assert off == (1.0, 2.0) and sc == (1.0, 1.0)
+    assert yoff[0] == pytest.approx(4.5) and ysc[0] == pytest.approx(np.arange(10.0).std())
+
+
+def test_identify_bad_input():
+    r = _plant(100, 0)
+    with pytest.raises(ValueError, match="too few"):
+        jaxdrn.identify(_plant(20, 0), orders=((3, 3),))
+    with pytest.raises(ValueError, match="pairs"):
+        candidate_grid((3,), (3,))
+    with pytest.raises(ValueError, match="empty"):
+        candidate_grid((), ((1, 1),))
+    with pytest.raises(TypeError, match="hidden"):
+        candidate_grid((2.5,), ((1, 1),))
+    with pytest.raises(ValueError, match="channels"):
+        jaxdrn.identify(r, validation=jaxdrn.IOData(np.zeros((50, 2)), np.zeros(50), 0.1))
+    with pytest.raises(TypeError, match="IOData"):
+        jaxdrn.identify(np.zeros(10))
+    with pytest.raises(ValueError, match="ensemble"):
+        jaxdrn.identify(r, ensemble=0)
+
+
+def test_example_identify_measured(tmp_path):
+    # examples/identify_measured.py --quick: synthetic robot logs with sensor noise, starting in
+    # mid-motion, through read_csv, identify, prediction metrics, residual tests and plots
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "identify_measured.py"
+    spec = importlib.util.spec_from_file_location("identify_measured", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    res = example.main(["--quick", "--out", str(tmp_path)])
+    for name in ("train.csv", "test.csv", "model.jaxdrn", "compare.png", "residuals.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    first = np.loadtxt(tmp_path / "train.csv", delimiter=",", skiprows=1, max_rows=1)
+    assert np.all(np.abs(first[3:]) > 1e-3)  # the record does not start at rest (theta != 0)
+    fit = res.metrics["validation"]["free_run"]["fit"]
+    assert len(fit) == 2 and min(fit) > 0.0, fit
