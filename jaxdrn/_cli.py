@@ -112,7 +112,26 @@ def _describe(data) -> str:
     )
 
 
-def _report(result, train, test, resid, baseline) -> str:
+def _baseline_text(result) -> str | None:
+    base = result.metrics.get("linear_baseline")
+    if base is None:
+        return None
+    part = "validation" if "validation" in result.metrics else "holdout"
+    drn = result.metrics[part]["free_run"]["fit"]
+    na, nb, nk = base["orders"]
+    lines = [
+        f"ARX na={na}, nb={nb}, nk={nk} (orders chosen on the hold-out part), free run on the "
+        f"{part} data:",
+        "",
+        "| output | ARX FIT % | DRN FIT % |",
+        "|---|---|---|",
+    ]
+    for o, name in enumerate(result.settings["output_names"]):
+        lines.append(f"| {name} | {base['free_run']['fit'][o]:.2f} | {drn[o]:.2f} |")
+    return "\n".join(lines)
+
+
+def _report(result, train, test, resid) -> str:
     s = result.settings
     lines = ["# jaxdrn identification report", "", "## Data", "", f"- training: {_describe(train)}"]
     if test is not None:
@@ -149,12 +168,15 @@ def _report(result, train, test, resid, baseline) -> str:
         "|---|---|---|---|---|---|",
     ]
     for part, by_h in result.metrics.items():
+        if part == "linear_baseline":
+            continue
         for horizon, vals in by_h.items():
             for o, name in enumerate(s["output_names"]):
                 lines.append(
                     f"| {part} | {horizon.replace('_', '-')} | {name} | {vals['rmse'][o]:.5g} | "
                     f"{vals['nrmse'][o]:.4f} | {vals['fit'][o]:.2f} |"
                 )
+    baseline = _baseline_text(result)
     if baseline is not None:
         lines += ["", "## Best linear model", "", baseline]
     lines += [
@@ -205,7 +227,6 @@ def _identify(args) -> int:
     plt.close(fig)
     fig, _ = compare(model, scored, path=os.path.join(args.out, "compare.png"))
     plt.close(fig)
-    baseline, baseline_json = _linear_baseline(train, result.settings["holdout"], test)
     out = {
         "candidates": result.candidates,
         "chosen": result.chosen,
@@ -219,27 +240,16 @@ def _identify(args) -> int:
             "cross_correlation_lags_outside": resid.cross_outside,
         },
     }
-    if baseline_json is not None:
-        out["linear_baseline"] = baseline_json
     if test is not None:
         out["validation"] = _jsonable(prediction_metrics(model, test))
     with open(os.path.join(args.out, "metrics.json"), "w") as f:
         json.dump(out, f, indent=1)
     with open(os.path.join(args.out, "report.md"), "w") as f:
-        f.write(_report(result, train, test, resid, baseline))
+        f.write(_report(result, train, test, resid))
     if test is not None:
         print(_metrics_text("validation (free run)", train.output_names, out["validation"]))
     print(f"wrote {args.out}/model.jaxdrn, metrics.json, report.md, compare.png, residuals.png")
     return 0
-
-
-def _linear_baseline(train, holdout, test):
-    """The best ARX model's line for the report, when `jaxdrn.fit_arx` is available."""
-    try:
-        from ._arx import choose_arx  # noqa: F401
-    except ImportError:
-        return None, None
-    return None, None
 
 
 def _evaluate(args) -> int:

@@ -120,7 +120,9 @@ class Identification:
       of the best and the median member, diverged members, seconds).
     - `chosen`: index of the winning candidate in `candidates`.
     - `metrics`: {"train", "holdout", and "validation" when given} -> {"free_run", "one_step"} ->
-      {"rmse", "nrmse", "fit"} lists per output.
+      {"rmse", "nrmse", "fit"} lists per output; and, where `jaxdrn.choose_arx` exists,
+      "linear_baseline": the best ARX model's orders and free-run scores on the validation
+      records (else the hold-out ones).
     - `settings`: everything that decided the result (JSON-able).
     - `seconds`: wall time of the whole run.
     """
@@ -195,6 +197,48 @@ def _all_metrics(model, parts: dict) -> dict:
             m = prediction_metrics(model, records, k)
             out[name][label] = {key: np.asarray(m[key]).tolist() for key in REPORTED}
     return out
+
+
+def _arx_free_run(arx, record: IOData) -> tuple[np.ndarray, np.ndarray]:
+    """An ARX model's free run of a record from its own initial window: (measured, simulated)."""
+    hy, hu = arx.na, arx.nk + arx.nb - 1
+    h = max(hy, hu, 1)
+    if record.n_samples <= h:
+        raise ValueError(f"record {record.name!r} is too short for ARX orders {arx.na, arx.nb}.")
+    y_init = record.y[h - hy : h][::-1] if hy else None
+    u_init = record.u[h - hu : h][::-1] if hu else None
+    sim = np.asarray(arx.simulate(record.u[h:], y_init=y_init, u_init=u_init))
+    return record.y[h:], sim.reshape(record.y[h:].shape)
+
+
+def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
+    """The best ARX model (orders chosen on the hold-out part) scored in free run on `scored`.
+
+    Uses `jaxdrn.choose_arx` where this installation has it; otherwise returns None.
+
+    **Arguments:**
+
+    - `fit_parts`, `hold_parts`: the training and hold-out records (the first hold-out record
+      chooses the orders).
+    - `scored`: the records to score (the validation records, else the hold-out ones).
+
+    **Returns:** {"orders": [na, nb, nk], "free_run": {"rmse", "nrmse", "fit"} lists} or None.
+    """
+    try:
+        from ._arx import choose_arx
+    except ImportError:  # the linear-model module is optional in this tree
+        return None
+    from ._metrics import metrics
+
+    arx, _ = choose_arx(
+        [r.u for r in fit_parts], [r.y for r in fit_parts], hold_parts[0].u, hold_parts[0].y
+    )
+    pairs = [_arx_free_run(arx, r) for r in scored]
+    m = metrics(np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]))
+    return {
+        "orders": [int(arx.na), int(arx.nb), int(arx.nk)],
+        "free_run": {key: np.asarray(m[key]).tolist() for key in REPORTED},
+    }
 
 
 def identify(
@@ -339,11 +383,15 @@ def identify(
         "input_names": list(records[0].input_names),
         "output_names": list(records[0].output_names),
     }
+    metrics = _all_metrics(model, parts)
+    baseline = linear_baseline(fit_parts, hold_parts, tests if tests is not None else hold_parts)
+    if baseline is not None:
+        metrics["linear_baseline"] = baseline
     return Identification(
         model=model,
         candidates=table,
         chosen=chosen,
-        metrics=_all_metrics(model, parts),
+        metrics=metrics,
         settings=settings,
         seconds=time.perf_counter() - t_start,
     )

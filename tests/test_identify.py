@@ -113,3 +113,14 @@ def test_example_identify_measured(tmp_path):
     assert np.all(np.abs(first[3:]) > 1e-3)  # the record does not start at rest (theta != 0)
     fit = res.metrics["validation"]["free_run"]["fit"]
     assert len(fit) == 2 and min(fit) > 0.0, fit
+
+
+def test_linear_baseline_when_arx_is_available():
+    pytest.importorskip("jaxdrn._arx")  # the ARX module lands on another branch
+    from jaxdrn._identify import linear_baseline
+
+    train, test = _plant(400, 0), _plant(300, 1, y0=2.5)
+    fit_part, hold = train.split(0.8)
+    base = linear_baseline([fit_part], [hold], [test])
+    assert len(base["orders"]) == 3 and len(base["free_run"]["fit"]) == 1
+    assert 0.0 < base["free_run"]["fit"][0] < 100.0
