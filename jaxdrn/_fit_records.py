@@ -1,0 +1,241 @@
+"""Training DRN ensembles on measured records: initial windows, warm start, regularisation.
+
+Built on the training engine (`jaxdrn.train_ensemble` over an `AbstractProblem`):
+
+- every record (training and hold-out) is rolled out from its own first h samples (the initial
+  window), not from zeros, so records need not start at rest;
+- `training="open-closed"` first trains series-parallel (one-step-ahead, `OneStepProblem`), a
+  cheap and robust warm start, then closed loop (free-run error, `DRNProblem`);
+- `regularisation` adds lam x . x to the training loss (never to the hold-out criterion): a fixed
+  lam (weight decay), or `"bayes"`, MATLAB's trainbr: alpha and beta re-estimated by MacKay's
+  rule (`mackay_update`) from the Gauss-Newton Hessian every `bayes_every` epochs, per member.
+  Each member's lam rides as one extra entry of its parameter vector that no optimiser moves
+  (zero gradient, zero Jacobian column), so one vmapped engine call serves members with
+  different lam.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ._data import as_records
+from ._drn import DRN
+from ._predict import initial_window
+from ._regularise import initial_hyper, mackay_update
+from ._series import OneStepProblem, one_step_data
+
+TRAINING = ("closed", "open-closed")
+
+
+class Penalised(eqx.Module):
+    """A problem plus lam w . w, with lam the last entry of x (held fixed by the optimiser).
+
+    `data` is `(inner data, weight)`: weight 1 for training data, 0 for validation data, so the
+    hold-out criterion stays the plain data error.
+
+    **Arguments:**
+
+    - `problem`: the data problem (`loss`, `gauss_newton` over w = x[:-1]).
+    """
+
+    problem: Any
+
+    @staticmethod
+    def _split(x):
+        return x[:-1], jax.lax.stop_gradient(x[-1])
+
+    def loss(self, x, data):
+        """E_D(w) + weight lam w . w."""
+        (inner, weight), (w, lam) = data, self._split(x)
+        return self.problem.loss(w, inner) + weight * lam * (w @ w)
+
+    def gauss_newton(self, x, data):
+        """(F, J^T J, J^T r) over x; the lam row and column are zero."""
+        (inner, weight), (w, lam) = data, self._split(x)
+        f, jtj, jtr = self.problem.gauss_newton(w, inner)
+        p = w.shape[0]
+        decay = weight * lam
+        jtj = (
+            jnp.zeros((p + 1, p + 1), x.dtype)
+            .at[:p, :p]
+            .set(jtj + decay * jnp.eye(p, dtype=x.dtype))
+        )
+        jtr = jnp.concatenate([jtr + decay * w, jnp.zeros((1,), x.dtype)])
+        return f + decay * (w @ w), jtj, jtr
+
+    def loss_and_grad(self, x, data):
+        """F and its gradient (zero for lam)."""
+        f, _, jtr = self.gauss_newton(x, data)
+        return f, 2.0 * jtr
+
+    def fingerprint(self) -> dict:
+        """What a checkpoint must match."""
+        inner = getattr(self.problem, "fingerprint", lambda: {})()
+        return {"problem": "Penalised", "inner": inner}
+
+
+@dataclasses.dataclass
+class RecordsFit:
+    """Outcome of `fit_records`.
+
+    **Attributes:**
+
+    - `models`: the trained members (a DRN with a leading member axis), best by hold-out error.
+    - `stop_reasons`: per member.
+    - `best_epoch`: per member (closed-loop phase).
+    - `warm_start_epochs`: epochs of the open-loop phase per member (0 without it).
+    - `decay`: per member, the final lam = alpha / beta (0 without regularisation).
+    - `gamma`: per member, the effective number of parameters (Bayesian regularisation; else
+      None).
+    - `initial_window`: samples of every record used as initial conditions.
+    """
+
+    models: DRN
+    stop_reasons: list
+    best_epoch: np.ndarray
+    warm_start_epochs: np.ndarray
+    decay: np.ndarray
+    gamma: np.ndarray | None
+    initial_window: int
+
+
+def window_data(model: DRN, records):
+    """Closed-loop training data of records, each rolled out from its own initial window."""
+    from ._loss import prepare, stack
+
+    seqs = []
+    for i, r in enumerate(records):
+        u_init, y_init, u, y = initial_window(model, r)
+        seqs.append(prepare(model, u, y, u_init=u_init, y_init=y_init, name=f"[{i}]"))
+    return stack(seqs)
+
+
+def _residual_count(records, model: DRN) -> int:
+    return sum(initial_window(model, r)[2].shape[0] for r in records) * model.n_out
+
+
+def fit_records(
+    models: DRN,
+    train,
+    holdout,
+    *,
+    training: str = "open-closed",
+    regularisation=None,
+    epochs: int = 100,
+    warm_start_epochs: int = 30,
+    max_fail: int = 8,
+    bayes_every: int = 10,
+    progress=False,
+) -> RecordsFit:
+    """Train an ensemble of DRNs on measured records with Levenberg-Marquardt.
+
+    **Arguments:**
+
+    - `models`: the initial members, a DRN with a leading member axis (`init_ensemble`).
+    - `train`: training records (`IOData` or a list).
+    - `holdout`: hold-out records: early stopping (and the best iterate) of every phase.
+    - `training`: `"closed"` (free-run error only) or `"open-closed"` (series-parallel warm
+      start for `warm_start_epochs`, then closed loop).
+    - `regularisation`: None, a float lam >= 0 (weight decay: training loss E_D + lam x . x), or
+      `"bayes"` (Bayesian regularisation as trainbr, lam re-estimated per member).
+    - `epochs`: most closed-loop epochs.
+    - `warm_start_epochs`: most open-loop epochs.
+    - `max_fail`: epochs without a better hold-out error before a phase stops.
+    - `bayes_every`: epochs between re-estimations of alpha and beta.
+    - `progress`: passed to the engine.
+
+    **Returns:** a `RecordsFit`.
+    """
+    from ._members import train_ensemble
+    from ._options import LevenbergMarquardt, Stopping
+    from ._train import DRNProblem
+
+    if training not in TRAINING:
+        raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
+    bayes = isinstance(regularisation, str)
+    if bayes and regularisation != "bayes":
+        raise ValueError(
+            f"`regularisation` must be None, a number or 'bayes'; got {regularisation!r}."
+        )
+    if not bayes and regularisation is not None:
+        if isinstance(regularisation, bool) or not isinstance(regularisation, (int, float)):
+            raise TypeError(
+                f"`regularisation` must be None, a number or 'bayes'; got {regularisation!r}."
+            )
+        if not regularisation >= 0:
+            raise ValueError(f"`regularisation` (the decay) must be >= 0; got {regularisation!r}.")
+    train, holdout = as_records(train, "train"), as_records(holdout, "holdout")
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
+    k = xs.shape[0]
+    lm = LevenbergMarquardt()
+    warm = np.zeros(k, int)
+    if training == "open-closed" and warm_start_epochs > 0:
+        op = OneStepProblem(template)
+        out = train_ensemble(
+            op, xs, one_step_data(template, train), optimiser=lm,
+            stopping=Stopping(epochs=warm_start_epochs, max_fail=max_fail),
+            validation=one_step_data(template, holdout), progress=progress,
+        )  # fmt: skip
+        xs, warm = out.x_best, np.asarray(out.best_epoch)
+    seq, val = window_data(template, train), window_data(template, holdout)
+    base = DRNProblem(template)
+    decay = np.zeros(k)
+    gamma = None
+    if regularisation is None:
+        out = train_ensemble(
+            base, xs, seq, optimiser=lm, stopping=Stopping(epochs=epochs, max_fail=max_fail),
+            validation=val, progress=progress,
+        )  # fmt: skip
+        x_best = out.x_best
+    else:
+        problem = Penalised(base)
+        tr, va = (seq, jnp.ones((), xs.dtype)), (val, jnp.zeros((), xs.dtype))
+        n_res = _residual_count(train, template)
+        p = xs.shape[1]
+        gauss = eqx.filter_jit(jax.vmap(base.gauss_newton, in_axes=(0, None)))
+        if bayes:
+            f, _, _ = gauss(xs, seq)
+            alpha, beta = jax.vmap(initial_hyper, in_axes=(0, 0, None, None))(
+                f, jnp.sum(xs * xs, axis=1), n_res, p
+            )
+            lam = alpha / beta
+        else:
+            lam = jnp.full((k,), float(regularisation), xs.dtype)
+        rounds = -(-epochs // bayes_every) if bayes else 1
+        per_round = bayes_every if bayes else epochs
+        x_best = xs
+        for _ in range(rounds):
+            x_ext = jnp.concatenate([xs, lam[:, None]], axis=1)
+            out = train_ensemble(
+                problem, x_ext, tr, optimiser=lm,
+                stopping=Stopping(epochs=per_round, max_fail=max_fail), validation=va,
+                progress=progress,
+            )  # fmt: skip
+            xs, x_best = out.x_final[:, :-1], out.x_best[:, :-1]
+            if not bayes:
+                break
+            f, jtj, _ = gauss(xs, seq)
+            alpha, beta, gamma = jax.vmap(mackay_update, in_axes=(0, 0, 0, None, 0, 0))(
+                jtj, f, jnp.sum(xs * xs, axis=1), n_res, alpha, beta
+            )
+            lam = alpha / beta
+        decay = np.asarray(lam)
+        gamma = None if gamma is None else np.asarray(gamma)
+    unravel = jax.vmap(ravel_pytree(template)[1])
+    return RecordsFit(
+        models=unravel(x_best),
+        stop_reasons=[str(s) for s in out.stop_reasons],
+        best_epoch=np.asarray(out.best_epoch),
+        warm_start_epochs=warm,
+        decay=decay,
+        gamma=gamma,
+        initial_window=max(template.max_input_delay, template.max_feedback_delay),
+    )

@@ -1,0 +1,94 @@
+"""fit_records: initial windows in training, open-loop warm start, weight decay, trainbr."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import jaxdrn
+
+pytest.importorskip("jaxdrn._members")  # the training engine
+from helpers import central_difference  # noqa: E402
+
+from jaxdrn._fit_records import Penalised, fit_records, window_data  # noqa: E402
+from jaxdrn._predict import initial_window  # noqa: E402
+
+
+def _plant(q, seed, y0):
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-2, 2, size=q // 10 + 1), 10)[:q]
+    y = np.zeros(q)
+    y[0] = y0
+    for t in range(q - 1):
+        y[t + 1] = 0.85 * y[t] + 0.4 * np.tanh(1.5 * u[t])
+    return jaxdrn.IOData(u, y + 0.01 * rng.normal(size=q), 0.1)
+
+
+def _models(k=2, hidden=3):
+    return jaxdrn.init_ensemble(
+        jax.random.split(jax.random.PRNGKey(0), k), hidden, input_delays=(0, 1),
+        feedback_delays=(1, 2), input_scaling=(0.0, 1.2), output_scaling=(0.0, 1.5),
+    )  # fmt: skip
+
+
+def test_window_data_rolls_out_from_the_record():
+    model = jax.tree_util.tree_map(lambda a: a[0], _models(1))
+    r = _plant(50, 0, 2.0)
+    data = window_data(model, [r])
+    x = ravel_pytree(model)[0]
+    f = jaxdrn.DRNProblem(model).loss(x, data)
+    u_init, y_init, u, y = initial_window(model, r)
+    want = np.sum((np.asarray(model(u, u_init=u_init, y_init=y_init)) - y[:, 0]) ** 2)
+    assert float(f) == pytest.approx(float(want), rel=1e-10)
+
+
+def test_penalised_derivatives_and_fixed_decay():
+    model = jax.tree_util.tree_map(lambda a: a[0], _models(1))
+    data = (window_data(model, [_plant(30, 0, 1.0)]), jnp.asarray(1.0))
+    problem = Penalised(jaxdrn.DRNProblem(model))
+    x = jnp.concatenate([ravel_pytree(model)[0], jnp.array([0.7])])
+    f, jtj, jtr = problem.gauss_newton(x, data)
+    loss = jax.jit(lambda xx: problem.loss(xx, data))
+    g = central_difference(lambda xx: loss(jnp.asarray(xx)), x)
+    g[-1] = 0.0  # lam is held fixed: its derivative is not part of the optimisation
+    np.testing.assert_allclose(2.0 * np.asarray(jtr), g, rtol=1e-6, atol=1e-8)
+    assert float(f) == pytest.approx(float(loss(x)))
+    assert np.all(np.asarray(jtj)[-1] == 0) and float(jtr[-1]) == 0.0
+    # validation data (weight 0): the plain data error
+    val = (data[0], jnp.asarray(0.0))
+    assert float(problem.loss(x, val)) == pytest.approx(
+        float(jaxdrn.DRNProblem(model).loss(x[:-1], data[0]))
+    )
+
+
+@pytest.mark.parametrize("training, reg", [("closed", None), ("open-closed", None),
+                                           ("open-closed", 0.01), ("open-closed", "bayes")])  # fmt: skip
+def test_fit_records_trains_from_initial_windows(training, reg):
+    train, hold = _plant(300, 0, -2.0), _plant(100, 1, 2.5)
+    res = fit_records(_models(), train, hold, training=training, regularisation=reg, epochs=20,
+                      warm_start_epochs=10, bayes_every=5)  # fmt: skip
+    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], res.models)
+    fits = [jaxdrn.prediction_metrics(pick(i), hold, math.inf)["fit"][0] for i in range(2)]
+    assert max(fits) > 80.0, fits
+    assert res.initial_window == 2 and len(res.stop_reasons) == 2
+    if training == "open-closed":
+        assert np.all(res.warm_start_epochs > 0)
+    if reg == "bayes":
+        p = pick(0).n_params
+        assert res.gamma.shape == (2,) and np.all((res.gamma > 0) & (res.gamma <= p))
+        assert np.all(res.decay > 0)
+    elif reg == 0.01:
+        np.testing.assert_allclose(res.decay, 0.01)
+
+
+def test_fit_records_bad_options():
+    r = _plant(100, 0, 0.0)
+    with pytest.raises(ValueError, match="training"):
+        fit_records(_models(), r, r, training="open")
+    with pytest.raises(ValueError, match="regularisation"):
+        fit_records(_models(), r, r, regularisation="ridge")
+    with pytest.raises(ValueError, match="decay"):
+        fit_records(_models(), r, r, regularisation=-1.0)
