@@ -94,13 +94,21 @@ def _k_step(model: DRN, u, y, u_init, y_init, k: int):
     return jnp.concatenate([first[: k - 1], chist[0][: q - k + 1]], axis=0)
 
 
+# Compiled once per configuration and record length: an eager `DRN.__call__` would trace and
+# compile its scan again on every call (the step function is a fresh closure each time).
+_free_run = eqx.filter_jit(lambda m, u, ui, yi: m(u, u_init=ui, y_init=yi))
+_one_step = eqx.filter_jit(
+    lambda m, u, y, ui, yi: m(u, u_init=ui, y_init=yi, y=y, mode="series-parallel")
+)
+
+
 def predict_arrays(model: DRN, record: IOData, k) -> np.ndarray:
     """k-step-ahead predictions of one record from sample h on, (Q - h, n_out), physical units."""
     u_init, y_init, u, y = initial_window(model, record)
     if k == math.inf or k >= u.shape[0]:
-        c = model(u, u_init=u_init, y_init=y_init)
+        c = _free_run(model, u, u_init, y_init)
     elif k == 1:
-        c = model(u, u_init=u_init, y_init=y_init, y=y, mode="series-parallel")
+        c = _one_step(model, u, y, u_init, y_init)
     else:
         c = model._scale_out(_k_step(model, u, y, u_init, y_init, int(k)))
     return np.asarray(c, np.float64).reshape(u.shape[0], model.n_out)

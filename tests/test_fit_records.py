@@ -64,8 +64,10 @@ def test_penalised_derivatives_and_fixed_decay():
     )
 
 
-@pytest.mark.parametrize("training, reg", [("closed", None), ("open-closed", None),
-                                           ("open-closed", 0.01), ("open-closed", "bayes")])  # fmt: skip
+CASES = [("closed", None), ("open-closed", None), ("open-closed", 0.01), ("open-closed", "bayes")]
+
+
+@pytest.mark.parametrize("training, reg", CASES)
 def test_fit_records_trains_from_initial_windows(training, reg):
     train, hold = _plant(300, 0, -2.0), _plant(100, 1, 2.5)
     res = fit_records(_models(), train, hold, training=training, regularisation=reg, epochs=20,
