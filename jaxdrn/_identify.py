@@ -287,6 +287,10 @@ def identify(
     if tests is not None and (tests[0].n_in, tests[0].n_out) != (records[0].n_in, records[0].n_out):
         raise ValueError("`validation` must have the same input and output channels as `train`.")
     grid = candidate_grid(hidden, orders)
+    if isinstance(holdout, bool) or not isinstance(holdout, (int, float, np.floating)):
+        raise TypeError(f"`holdout` must be a number in (0, 1); got {holdout!r}.")
+    if not 0.0 < float(holdout) < 1.0:
+        raise ValueError(f"`holdout` must be in (0, 1); got {holdout!r}.")
     k = check_positive_int("ensemble", ensemble)
     check_positive_int("epochs", epochs)
     check_positive_int("max_fail", max_fail)

@@ -94,6 +94,10 @@ def test_identify_bad_input():
         jaxdrn.identify(np.zeros(10))
     with pytest.raises(ValueError, match="ensemble"):
         jaxdrn.identify(r, ensemble=0)
+    with pytest.raises(ValueError, match="holdout"):
+        jaxdrn.identify(r, holdout=0.0)
+    with pytest.raises(TypeError, match="holdout"):
+        jaxdrn.identify(r, holdout="0.2")
 
 
 def test_example_identify_measured(tmp_path):
