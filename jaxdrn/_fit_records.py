@@ -117,6 +117,11 @@ def window_data(model: DRN, records):
     return stack(seqs)
 
 
+@eqx.filter_jit
+def _members_gauss_newton(problem, xs, data):
+    return jax.vmap(problem.gauss_newton, in_axes=(0, None))(xs, data)
+
+
 def _residual_count(records, model: DRN) -> int:
     return sum(initial_window(model, r)[2].shape[0] for r in records) * model.n_out
 
@@ -200,7 +205,7 @@ def fit_records(
         tr, va = (seq, jnp.ones((), xs.dtype)), (val, jnp.zeros((), xs.dtype))
         n_res = _residual_count(train, template)
         p = xs.shape[1]
-        gauss = eqx.filter_jit(jax.vmap(base.gauss_newton, in_axes=(0, None)))
+        gauss = lambda x, d: _members_gauss_newton(base, x, d)
         if bayes:
             f, _, _ = gauss(xs, seq)
             alpha, beta = jax.vmap(initial_hyper, in_axes=(0, 0, None, None))(

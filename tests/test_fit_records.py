@@ -64,7 +64,12 @@ def test_penalised_derivatives_and_fixed_decay():
     )
 
 
-CASES = [("closed", None), ("open-closed", None), ("open-closed", 0.01), ("open-closed", "bayes")]
+CASES = [
+    pytest.param("closed", None, marks=pytest.mark.slow),
+    ("open-closed", None),
+    pytest.param("open-closed", 0.01, marks=pytest.mark.slow),
+    ("open-closed", "bayes"),
+]
 
 
 @pytest.mark.parametrize("training, reg", CASES)
