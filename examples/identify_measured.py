@@ -78,7 +78,8 @@ def main(argv=None):
     print(train, test, sep="\n")
 
     # 2. Identification: normalisation, hold-out, candidates, ensembles, selection.
-    options = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=15) if args.quick else {}
+    quick = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=10, warm_start_epochs=5)
+    options = quick if args.quick else {}
     result = jaxdrn.identify(train, validation=test, progress=True, **options)
     print(result.table())
     model = result.model

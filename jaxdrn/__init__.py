@@ -85,3 +85,5 @@ from ._resid import ResidualAnalysis as ResidualAnalysis
 from ._identify import Identification as Identification
 from ._identify import identify as identify
 from ._identify import normalisation as normalisation
+from ._fit_records import fit_records as fit_records
+from ._fit_records import RecordsFit as RecordsFit

@@ -56,6 +56,20 @@ def _horizon(text: str):
     return k
 
 
+def _regularisation(text: str):
+    if text == "bayes":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected 'bayes' or a decay >= 0; got {text!r}"
+        ) from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected 'bayes' or a decay >= 0; got {text!r}")
+    return value
+
+
 def _data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--input", required=True, help="input column name(s) or index(es), comma-separated"
@@ -158,7 +172,8 @@ def _report(result, train, test, resid) -> str:
         f"{list(m.feedback_delays)}, {m.n_params} parameters",
         f"- training: {s['training']}; selection: {s['selection']}",
         f"- ensemble of {s['ensemble']} per candidate, at most {s['epochs']} epochs, "
-        f"max_fail {s['max_fail']}, seed {s['seed']}"
+        f"max_fail {s['max_fail']}, seed {s['seed']}, regularisation "
+        f"{s['regularisation'] or 'none'}"
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip
         f"- wall time {result.seconds:.1f} s",
         "",
@@ -212,7 +227,8 @@ def _identify(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     print(f"jaxdrn identify: {_describe(train)}", file=sys.stderr, flush=True)
     kw = {}
-    for name in ("hidden", "orders", "ensemble", "epochs", "holdout", "seed"):
+    for name in ("hidden", "orders", "ensemble", "epochs", "holdout", "seed", "training",
+                 "regularisation"):  # fmt: skip
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     try:
@@ -294,6 +310,14 @@ def parser() -> argparse.ArgumentParser:
     pi.add_argument("--epochs", type=int, default=None, help="most epochs per candidate")
     pi.add_argument("--holdout", type=float, default=None, help="hold-out share (default 0.2)")
     pi.add_argument("--seed", type=int, default=None, help="seed of the initialisations")
+    pi.add_argument(
+        "--training", choices=("open-closed", "closed"), default=None,
+        help="open-loop warm start then closed loop (default), or closed loop only",
+    )  # fmt: skip
+    pi.add_argument(
+        "--regularisation", type=_regularisation, default=None,
+        help="'bayes' (trainbr) or a weight decay; default none (early stopping only)",
+    )  # fmt: skip
     pi.add_argument("--quiet", action="store_true", help="no progress lines")
     pe = sub.add_parser("evaluate", help="score a saved model on a CSV log")
     pe.add_argument("model", help="model file written by jaxdrn identify")

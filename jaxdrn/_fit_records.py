@@ -27,14 +27,19 @@ from jax.flatten_util import ravel_pytree
 
 from ._data import as_records
 from ._drn import DRN
+from ._loss import prepare, stack
+from ._members import train_ensemble
+from ._options import LevenbergMarquardt, Stopping
 from ._predict import initial_window
+from ._problem import AbstractProblem
 from ._regularise import initial_hyper, mackay_update
 from ._series import OneStepProblem, one_step_data
+from ._train import DRNProblem
 
 TRAINING = ("closed", "open-closed")
 
 
-class Penalised(eqx.Module):
+class Penalised(AbstractProblem):
     """A problem plus lam w . w, with lam the last entry of x (held fixed by the optimiser).
 
     `data` is `(inner data, weight)`: weight 1 for training data, 0 for validation data, so the
@@ -108,8 +113,6 @@ class RecordsFit:
 
 def window_data(model: DRN, records):
     """Closed-loop training data of records, each rolled out from its own initial window."""
-    from ._loss import prepare, stack
-
     seqs = []
     for i, r in enumerate(records):
         u_init, y_init, u, y = initial_window(model, r)
@@ -158,10 +161,6 @@ def fit_records(
 
     **Returns:** a `RecordsFit`.
     """
-    from ._members import train_ensemble
-    from ._options import LevenbergMarquardt, Stopping
-    from ._train import DRNProblem
-
     if training not in TRAINING:
         raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
     bayes = isinstance(regularisation, str)

@@ -8,9 +8,11 @@ The procedure is meant for data nobody tuned it on:
 2. Normalisation (mean and standard deviation of every input and output channel of the training
    part) is stored in the network, so a saved model is self-contained.
 3. Each candidate (hidden size x delay orders) is an ensemble of K initialisations trained at
-   once with Levenberg-Marquardt in closed loop (simulation error), stopped early on the
-   hold-out part. Long records are subsampled for this search (a window of `search_samples`
-   per record) to bound its cost.
+   once with Levenberg-Marquardt (`fit_records`): a series-parallel warm start, then closed loop
+   (simulation error), every record rolled out from its own initial window, each phase stopped
+   early on the hold-out part; optionally with weight decay or Bayesian regularisation. Long
+   records are subsampled for this search (a window of `search_samples` per record) to bound
+   its cost.
 4. The candidate and member with the smallest hold-out free-run NRMSE (each hold-out record
    started from its own initial window) wins; the winner is refined on the whole training part.
 """
@@ -27,7 +29,8 @@ import numpy as np
 
 from ._data import IOData, as_records
 from ._drn import DRN
-from ._ensemble import fit_ensemble, init_ensemble
+from ._ensemble import init_ensemble
+from ._fit_records import TRAINING, fit_records
 from ._predict import prediction_metrics, window_length
 from ._validate import check_positive_int
 
@@ -117,7 +120,8 @@ class Identification:
 
     - `model`: the chosen DRN (normalisation included).
     - `candidates`: the candidate table, a list of dicts (structure, parameters, hold-out scores
-      of the best and the median member, diverged members, seconds).
+      of the best and the median member, the best member's effective number of parameters
+      gamma with Bayesian regularisation and its decay lam, diverged members, seconds).
     - `chosen`: index of the winning candidate in `candidates`.
     - `metrics`: {"train", "holdout", and "validation" when given} -> {"free_run", "one_step"} ->
       {"rmse", "nrmse", "fit"} lists per output; and, where `jaxdrn.choose_arx` exists,
@@ -138,7 +142,8 @@ class Identification:
         """The candidate table as Markdown."""
         head = (
             "| # | hidden | input delays | feedback delays | params | hold-out NRMSE (best) | "
-            "hold-out NRMSE (median) | diverged | s |\n|---|---|---|---|---|---|---|---|---|\n"
+            "hold-out NRMSE (median) | gamma | diverged | s |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n"
         )
         rows = []
         for i, c in enumerate(self.candidates):
@@ -146,6 +151,7 @@ class Identification:
             rows.append(
                 f"| {i}{mark} | {c['hidden']} | {c['input_delays']} | {c['feedback_delays']} | "
                 f"{c['n_params']} | {c['holdout_nrmse']:.4g} | {c['holdout_nrmse_median']:.4g} | "
+                f"{'-' if c['gamma'] is None else format(c['gamma'], '.1f')} | "
                 f"{c['diverged']} | {c['seconds']:.1f} |"
             )
         return head + "\n".join(rows)
@@ -169,19 +175,6 @@ def _score(model, records) -> float:
 def _search_window(records: list[IOData], n: int) -> list[IOData]:
     """At most `n` samples per record (the last ones, nearest the hold-out part)."""
     return [r if r.n_samples <= n else r.segment(r.n_samples - n) for r in records]
-
-
-def _arrays(records):
-    return [r.u for r in records], [r.y for r in records]
-
-
-def _train(models, train, hold, *, epochs, max_fail, progress):
-    """Train an ensemble in closed loop with early stopping on the hold-out records."""
-    u, y = _arrays(train)
-    uv, yv = _arrays(hold)
-    return fit_ensemble(
-        models, u, y, validation=(uv, yv), epochs=epochs, max_fail=max_fail, progress=progress
-    )
 
 
 def _member_scores(models, k: int, hold) -> list[float]:
@@ -253,6 +246,9 @@ def identify(
     max_fail: int = 8,
     refine_epochs: int = 50,
     search_samples: int = 20_000,
+    training: str = "open-closed",
+    warm_start_epochs: int = 30,
+    regularisation=None,
     seed: int = 0,
     dtype=None,
     progress: bool = False,
@@ -275,6 +271,11 @@ def identify(
       window of it (0: no refinement).
     - `search_samples`: at most this many samples per record train the candidates (long records
       are cut to their last `search_samples` samples before the hold-out part).
+    - `training`: `"open-closed"` (series-parallel warm start for `warm_start_epochs`, then
+      closed loop) or `"closed"` (closed loop only).
+    - `warm_start_epochs`: most open-loop epochs of the warm start.
+    - `regularisation`: None (early stopping on the hold-out part only), a weight decay lam >= 0,
+      or `"bayes"` (Bayesian regularisation as MATLAB's trainbr; gamma is reported).
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
@@ -296,6 +297,10 @@ def identify(
     check_positive_int("max_fail", max_fail)
     check_positive_int("refine_epochs", refine_epochs, minimum=0)
     check_positive_int("search_samples", search_samples, minimum=10)
+    check_positive_int("warm_start_epochs", warm_start_epochs, minimum=0)
+    if training not in TRAINING:
+        raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
+    train_kw = dict(regularisation=regularisation, max_fail=max_fail)
     h_max = max(max(c.input_order - 1, c.output_order) for c in grid)
     fit_parts, hold_parts = [], []
     for r in records:
@@ -327,7 +332,8 @@ def identify(
             input_delays=cand.input_delays, feedback_delays=cand.feedback_delays,
             input_scaling=in_scale, output_scaling=out_scale, dtype=dtype,
         )  # fmt: skip
-        res = _train(models, search, hold_parts, epochs=epochs, max_fail=max_fail, progress=False)
+        res = fit_records(models, search, hold_parts, training=training, epochs=epochs,
+                          warm_start_epochs=warm_start_epochs, **train_kw)  # fmt: skip
         scores = _member_scores(res.models, k, hold_parts)
         j = int(np.argmin(scores))
         row = {
@@ -339,6 +345,8 @@ def identify(
             "holdout_nrmse_median": float(np.median(scores)),
             "diverged": int(np.sum(~np.isfinite(scores))),
             "epochs": int(np.max(res.best_epoch)),
+            "gamma": None if res.gamma is None else float(res.gamma[j]),
+            "decay": float(res.decay[j]),
             "seconds": time.perf_counter() - t0,
         }
         table.append(row)
@@ -358,8 +366,8 @@ def identify(
     if n_search < n_fit and refine_epochs > 0:
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
         stacked = jax.tree_util.tree_map(lambda a: a[None], model)
-        res = _train(stacked, fit_parts, hold_parts, epochs=refine_epochs, max_fail=max_fail,
-                     progress=progress)  # fmt: skip
+        res = fit_records(stacked, fit_parts, hold_parts, training="closed",
+                          epochs=refine_epochs, **train_kw)  # fmt: skip
         cand_model = jax.tree_util.tree_map(lambda a: a[0], res.models)
         new = _score(cand_model, hold_parts)
         if new <= score:  # keep the refinement only where the hold-out error says so
@@ -378,7 +386,14 @@ def identify(
         "refine_epochs": refine_epochs,
         "refined": refined,
         "seed": seed,
-        "training": "closed loop (simulation error), Levenberg-Marquardt",
+        "training": (
+            "series-parallel warm start, then closed loop (simulation error)"
+            if training == "open-closed"
+            else "closed loop (simulation error)"
+        )
+        + ", Levenberg-Marquardt, every record from its own initial window",
+        "regularisation": regularisation,
+        "warm_start_epochs": warm_start_epochs,
         "initial_window": window_length(model),
         "selection": "smallest hold-out free-run NRMSE (mean over outputs) of any member",
         "input_scaling": [list(v) for v in in_scale],

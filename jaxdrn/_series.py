@@ -20,6 +20,7 @@ from jaxtyping import Array, Float
 
 from ._drn import DRN
 from ._predict import initial_window
+from ._problem import AbstractProblem
 
 BLOCK = 512  # samples per Jacobian block (bounds the (block * n_out, P) Jacobian in memory)
 
@@ -67,7 +68,7 @@ def one_step_data(model: DRN, records, *, block: int = BLOCK) -> OneStepData:
     return OneStepData(*cat)
 
 
-class OneStepProblem(eqx.Module):
+class OneStepProblem(AbstractProblem):
     """The DRN's series-parallel least-squares problem over its flat parameters.
 
     F(x) = sum_t sum_o w (y_n - c_n)^2 with c_n(t) = cell(z_in(t), z_fb(t)) (eqs. 9-11 with the

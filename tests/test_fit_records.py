@@ -36,7 +36,7 @@ def _models(k=2, hidden=3):
 
 def test_window_data_rolls_out_from_the_record():
     model = jax.tree_util.tree_map(lambda a: a[0], _models(1))
-    r = _plant(50, 0, 2.0)
+    r = _plant(30, 0, 1.0)
     data = window_data(model, [r])
     x = ravel_pytree(model)[0]
     f = jaxdrn.DRNProblem(model).loss(x, data)

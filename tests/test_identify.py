@@ -26,6 +26,7 @@ def _plant(q, seed, y0=-2.0, noise=0.01):
 SMALL = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=15)
 
 
+@pytest.mark.slow  # the CLI test runs the same path by default
 def test_identify_one_candidate():
     train, test = _plant(400, 0), _plant(300, 1, y0=2.5)
     res = jaxdrn.identify(train, validation=test, **SMALL)

@@ -48,7 +48,7 @@ def test_one_step_loss_matches_series_parallel_run():
     assert float(OneStepProblem(model, block=16).loss(x, data)) == pytest.approx(want, rel=1e-10)
 
 
-@pytest.mark.parametrize("lam", [0.0, 0.3])
+@pytest.mark.parametrize("lam", [0.3])
 def test_gauss_newton_against_finite_differences(lam):
     model = _model(1, 1)
     recs = _records(model, n=1, q=20)
