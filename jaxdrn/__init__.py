@@ -74,8 +74,8 @@ from ._train import DRNProblem as DRNProblem
 # --- measured data: records, prediction, residual analysis, identification ---
 from ._data import IOData as IOData
 from ._data import load_benchmark as load_benchmark
-from ._data import read_csv as read_csv
-from ._data import write_csv as write_csv
+from ._csv import read_csv as read_csv
+from ._csv import write_csv as write_csv
 from ._predict import predict as predict
 from ._predict import prediction_metrics as prediction_metrics
 from ._resid import compare as compare

@@ -84,7 +84,7 @@ def _data_args(p: argparse.ArgumentParser) -> None:
 
 
 def _read(path, args, what: str):
-    from ._data import read_csv
+    from ._csv import read_csv
 
     time_col = args.time
     if args.dt is None and time_col is None:

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 import jaxdrn
-from jaxdrn._data import as_records, from_benchmark, sample_time, write_csv
+from jaxdrn._csv import sample_time, write_csv
+from jaxdrn._data import as_records, from_benchmark
 
 
 def _record(q=50, n_in=2, n_out=1, dt=0.05):
