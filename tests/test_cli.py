@@ -76,3 +76,21 @@ def test_cli_errors(tmp_path):
         main(["identify", str(nodt), "--input", "a", "--output", "b"])
     with pytest.raises(SystemExit):
         main(["evaluate", "m", str(train), "--input", "cmd", "--output", "pos", "--k", "0"])
+
+
+def test_option_parsers():
+    from jaxdrn._cli import parser
+
+    args = parser().parse_args(
+        ["identify", "a.csv", "--input", "u", "--output", "y", "--orders", "2:2,3:1",
+         "--hidden", "4,8", "--regularisation", "bayes", "--training", "closed"]
+    )  # fmt: skip
+    assert args.orders == ((2, 2), (3, 1)) and args.hidden == (4, 8)
+    assert args.regularisation == "bayes" and args.training == "closed"
+    assert parser().parse_args(["identify", "a", "--input", "u", "--output", "y",
+                                "--regularisation", "0.01"]).regularisation == 0.01  # fmt: skip
+    for bad in (["--orders", "2"], ["--regularisation", "-1"], ["--training", "open"]):
+        with pytest.raises(SystemExit):
+            parser().parse_args(["identify", "a", "--input", "u", "--output", "y", *bad])
+    k = parser().parse_args(["evaluate", "m", "d", "--input", "u", "--output", "y", "--k", "inf"]).k
+    assert k == math.inf
