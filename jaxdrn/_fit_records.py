@@ -152,7 +152,8 @@ def fit_records(
     - `training`: `"closed"` (free-run error only) or `"open-closed"` (series-parallel warm
       start for `warm_start_epochs`, then closed loop).
     - `regularisation`: None, a float lam >= 0 (weight decay: training loss E_D + lam x . x), or
-      `"bayes"` (Bayesian regularisation as trainbr, lam re-estimated per member).
+      `"bayes"` (Bayesian regularisation as trainbr, lam re-estimated per member); it applies
+      to the closed-loop phase (the warm start is unregularised and stopped early).
     - `epochs`: most closed-loop epochs.
     - `warm_start_epochs`: most open-loop epochs.
     - `max_fail`: epochs without a better hold-out error before a phase stops.
