@@ -245,7 +245,7 @@ def identify(
     epochs: int = 100,
     max_fail: int = 8,
     refine_epochs: int = 50,
-    search_samples: int = 20_000,
+    search_samples: int = 5_000,
     training: str = "open-closed",
     warm_start_epochs: int = 30,
     regularisation=None,
