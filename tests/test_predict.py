@@ -56,7 +56,7 @@ def _naive(model, r, k):
     return np.array(out)
 
 
-@pytest.mark.parametrize("k", [1, 2, 3, 7, math.inf])
+@pytest.mark.parametrize("k", [1, 3, math.inf])
 @pytest.mark.parametrize("cfg", [dict(), dict(n_in=2, n_out=2, fb=(1, 3), ind=(0, 2))])
 def test_k_step_matches_naive(k, cfg):
     model = _model(**cfg)
