@@ -367,7 +367,7 @@ def identify(
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
         stacked = jax.tree_util.tree_map(lambda a: a[None], model)
         res = fit_records(stacked, fit_parts, hold_parts, training="closed",
-                          epochs=refine_epochs, **train_kw)  # fmt: skip
+                          epochs=refine_epochs, **train_kw, progress=progress)  # fmt: skip
         cand_model = jax.tree_util.tree_map(lambda a: a[0], res.models)
         new = _score(cand_model, hold_parts)
         if new <= score:  # keep the refinement only where the hold-out error says so
