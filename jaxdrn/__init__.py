@@ -87,3 +87,20 @@ from ._online_fit import OnlineResult as OnlineResult
 from ._arx import ARX as ARX
 from ._arx import choose_arx as choose_arx
 from ._arx import fit_arx as fit_arx
+
+# --- measured data: records, prediction, residual analysis, identification ---
+from ._data import IOData as IOData
+from ._data import load_benchmark as load_benchmark
+from ._csv import read_csv as read_csv
+from ._csv import write_csv as write_csv
+from ._predict import predict as predict
+from ._predict import prediction_metrics as prediction_metrics
+from ._resid import compare as compare
+from ._resid import plot_residuals as plot_residuals
+from ._resid import residual_analysis as residual_analysis
+from ._resid import ResidualAnalysis as ResidualAnalysis
+from ._identify import Identification as Identification
+from ._identify import identify as identify
+from ._identify import normalisation as normalisation
+from ._fit_records import fit_records as fit_records
+from ._fit_records import RecordsFit as RecordsFit
