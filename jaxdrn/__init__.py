@@ -58,3 +58,9 @@ from ._metrics import evaluate as evaluate
 from ._metrics import metrics as metrics
 from ._train import FitResult as FitResult
 from ._train import fit as fit
+
+# --- grey-box identification: physical parameters through the differentiable plant (issue 12) ---
+from ._physics import PhysicsProblem as PhysicsProblem
+from ._physics import physics_problem as physics_problem
+from ._physics_fit import fit_physics as fit_physics
+from ._physics_fit import PhysicsFit as PhysicsFit

@@ -1,0 +1,374 @@
+"""`fit_physics`: Levenberg-Marquardt on a `PhysicsProblem`, standard errors, identifiability."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._physics import PhysicsProblem, Record, physics_problem
+from ._validate import check_finite, check_positive, check_shape
+
+
+def _is_record_like(obj) -> bool:
+    # measured-data records (u, y, dt attributes), without importing their module
+    return hasattr(obj, "u") and hasattr(obj, "y") and not isinstance(obj, (np.ndarray, jax.Array))
+
+
+def _as_list(x, n: int, name: str) -> list:
+    if isinstance(x, (list, tuple)):
+        if len(x) != n:
+            raise ValueError(f"`{name}` gives {len(x)} entries for {n} records.")
+        return list(x)
+    return [x] * n
+
+
+def prepare_records(robot, u, theta, *, dt, x0=None, t0=0.0, dtype, name="") -> tuple:
+    """Check measured records and bring them to `Record`s of `dtype`.
+
+    **Arguments:**
+
+    - `robot`: the robot (its state size, with or without inductance).
+    - `u`, `theta`: commands and measured joint angles, (Q, 2) each, or lists of them for several
+        records; or `u` a measured-data record (with `.u`, `.y`, `.dt`) or a list of them and
+        `theta` None.
+    - `dt`: the sample time [s] (checked against a record's own `dt`).
+    - `x0`: None (at rest at theta = 0), one initial state for every record, or one per record.
+    - `t0`: the time of each record's first sample [s], a number or one per record.
+    - `dtype`: the floating dtype of the problem.
+    - `name`: prefix of the argument names in error messages (e.g. "validation").
+
+    **Returns:**
+
+    A tuple of `Record`s.
+    """
+    pre = f"{name} " if name else ""
+    many_rec = isinstance(u, (list, tuple)) and u and all(_is_record_like(r) for r in u)
+    if _is_record_like(u) or many_rec:
+        recs = list(u) if many_rec else [u]
+        if theta is not None:
+            raise ValueError(f"`{pre}theta` must be None when `{pre}u` holds measured records.")
+        for k, rec in enumerate(recs):
+            rec_dt = getattr(rec, "dt", None)
+            if rec_dt is not None and not np.isclose(float(rec_dt), float(dt)):
+                raise ValueError(f"`{pre}u`: record {k} has dt = {rec_dt}, not dt = {dt}.")
+        us, ys = [np.asarray(r.u) for r in recs], [np.asarray(r.y) for r in recs]
+    else:
+        several = isinstance(u, (list, tuple))
+        if several != isinstance(theta, (list, tuple)):
+            raise TypeError(f"`{pre}u` and `{pre}theta` must both be arrays or both be lists.")
+        us, ys = (list(u), list(theta)) if several else ([u], [theta])
+        if len(us) != len(ys) or not us:
+            raise ValueError(f"`{pre}u` and `{pre}theta` must hold the same number (>= 1) of records.")
+    n = len(us)
+    x0s, t0s = _as_list(x0, n, f"{pre}x0"), _as_list(t0, n, f"{pre}t0")
+    rows = 3 if robot.inductance else 2
+    out = []
+    for k, (uk, yk, xk, tk) in enumerate(zip(us, ys, x0s, t0s, strict=True)):
+        tag = f"[{k}]" if n > 1 else ""
+        for arg, val in ((f"{pre}u{tag}", uk), (f"{pre}theta{tag}", yk)):
+            try:
+                arr = np.asarray(val)
+            except (TypeError, ValueError):
+                raise TypeError(f"`{arg}` must be an array of numbers.") from None
+            if arr.dtype.kind not in "fiu":
+                raise TypeError(f"`{arg}` must be an array of real numbers; got dtype {arr.dtype}.")
+            check_shape(arg, arr, (None, 2))
+            check_finite(arg, arr)
+        if np.shape(uk)[0] != np.shape(yk)[0] or np.shape(uk)[0] == 0:
+            raise ValueError(
+                f"`{pre}u{tag}` has {np.shape(uk)[0]} samples and `{pre}theta{tag}` "
+                f"{np.shape(yk)[0]}; they must be equal and non-zero."
+            )
+        if xk is None:
+            state = jnp.zeros((rows, 2), dtype)
+        else:
+            sizes = (4, 6) if robot.inductance else (4,)
+            if np.ndim(xk) != 1 or np.shape(xk)[0] not in sizes:
+                raise ValueError(f"`{pre}x0{tag}` must have shape ({sizes[0]},); got {np.shape(xk)}.")
+            check_finite(f"{pre}x0{tag}", xk)
+            flat = jnp.concatenate([jnp.asarray(xk, dtype), jnp.zeros(2 * rows - np.size(xk), dtype)])
+            state = jnp.reshape(flat, (rows, 2))
+        check_finite(f"{pre}t0{tag}", tk)
+        out.append(Record(jnp.asarray(uk, dtype), jnp.asarray(yk, dtype), state, jnp.asarray(tk, dtype)))
+    return tuple(out)
+
+
+def identifiability(jtj, names, rcond: float) -> tuple[np.ndarray, list[str]]:
+    """Find the directions of x that the data do not determine.
+
+    J^T J is first scaled to unit diagonal (so units and parameter sizes do not matter); an
+    eigenvalue below `rcond` times the largest marks an undetermined combination of parameters.
+
+    **Arguments:**
+
+    - `jtj`: J^T J, shape (P, P).
+    - `names`: the P parameter names.
+    - `rcond`: the relative eigenvalue threshold.
+
+    **Returns:**
+
+    `(bad, notes)`: a boolean mask of the parameters involved in an undetermined direction, and
+    one human-readable note per such direction.
+    """
+    jtj = np.asarray(jtj, dtype=np.float64)
+    p = jtj.shape[0]
+    d = np.sqrt(np.clip(np.diag(jtj), 0.0, None))
+    bad = np.zeros(p, bool)
+    notes = []
+    if not np.all(np.isfinite(jtj)):
+        return np.ones(p, bool), ["J^T J is not finite (the simulation at this point is not)"]
+    dead = d <= 1e-300 + 1e-12 * (d.max() if p else 0.0)
+    for i in np.flatnonzero(dead):
+        bad[i] = True
+        notes.append(f"{names[i]} has no effect on the simulated angles")
+    live = np.flatnonzero(~dead)
+    if live.size:
+        c = jtj[np.ix_(live, live)] / np.outer(d[live], d[live])
+        w, v = np.linalg.eigh(c)
+        for j in np.flatnonzero(w < rcond * w[-1]):
+            vec = v[:, j] / np.max(np.abs(v[:, j]))
+            involved = np.flatnonzero(np.abs(vec) > 0.1)
+            bad[live[involved]] = True
+            combo = " ".join(f"{vec[i]:+.2f} {names[live[i]]}" for i in involved)
+            notes.append(f"the combination {combo} is undetermined "
+                         f"(eigenvalue {w[j] / w[-1]:.1e} of the scaled J^T J)")  # fmt: skip
+    return bad, notes
+
+
+def default_rcond(dtype) -> float:
+    """Relative eigenvalue threshold of `identifiability` for a dtype (eps ** 0.6)."""
+    return float(np.finfo(np.dtype(dtype)).eps ** 0.6)
+
+
+@dataclasses.dataclass
+class PhysicsFit:
+    """Outcome of `fit_physics`.
+
+    **Attributes:**
+
+    - `robot`: the robot with the fitted values.
+    - `params`: the fitted values, in the structure `where` returns.
+    - `std`: their standard errors from the Gauss-Newton covariance, same structure.
+    - `names`: one name per fitted scalar, e.g. "motors.R[1]".
+    - `covariance`: covariance of the fitted scalars (physical units), shape (P, P).
+    - `sigma`: the estimated noise standard deviation of the angles [rad], sqrt(F / (N - P)).
+    - `loss`: F at the fitted values (training records).
+    - `history`: per-epoch lists: "loss", and "val_loss" with validation, "mu" for LM.
+    - `stop_reason`: why training stopped.
+    - `start`: index of the chosen starting guess; `start_losses` the criterion of each start
+        (validation loss with validation, else training loss).
+    - `problem`, `x`: the `PhysicsProblem` and the fitted flat coordinates.
+    """
+
+    robot: Any
+    params: Any
+    std: Any
+    names: tuple[str, ...]
+    covariance: np.ndarray
+    sigma: float
+    loss: float
+    history: dict
+    stop_reason: Any
+    start: int
+    start_losses: list
+    problem: PhysicsProblem
+    x: jax.Array
+
+
+_gauss_newton = eqx.filter_jit(lambda problem, x, data: problem.gauss_newton(x, data))
+_loss = eqx.filter_jit(lambda problem, x, data: problem.loss(x, data))
+
+
+def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float):
+    """Gauss-Newton covariance of the physical values at x, and the noise estimate.
+
+    Cov(x) = sigma^2 (J^T J)^-1 with sigma^2 = F / (N - P); the physical values p(x) get
+    diag(dp/dx) Cov(x) diag(dp/dx) (delta method). Undetermined directions (see
+    `identifiability`) give a warning and infinite standard errors for the parameters involved.
+
+    **Returns:**
+
+    `(covariance (P, P), std (P,), sigma)` as NumPy arrays / float.
+    """
+    f, jtj, _ = _gauss_newton(problem, x, data)
+    n = sum(int(np.size(r.theta)) for r in data)
+    p = problem.n_params
+    sigma2 = float(f) / max(n - p, 1)
+    bad, notes = identifiability(jtj, problem.names, rcond)
+    jtj = np.asarray(jtj, np.float64)
+    d = np.sqrt(np.clip(np.diag(jtj), 1e-300, None))
+    good = ~bad
+    cov_x = np.full((p, p), np.nan)
+    if good.any():
+        c = jtj[np.ix_(good, good)] / np.outer(d[good], d[good])
+        cov_x[np.ix_(good, good)] = np.linalg.inv(c) / np.outer(d[good], d[good]) * sigma2
+    if notes:
+        warnings.warn(
+            "fit_physics: not identifiable at the fitted point: " + "; ".join(notes)
+            + ". Their standard errors are inf.", RuntimeWarning, stacklevel=3,
+        )  # fmt: skip
+    scale = np.asarray(problem.std_scale(x), np.float64)
+    cov = cov_x * np.outer(scale, scale)
+    std = np.where(bad, np.inf, np.sqrt(np.abs(np.diag(cov))))
+    cov[bad, :] = np.inf
+    cov[:, bad] = np.inf
+    return cov, std, float(np.sqrt(sigma2))
+
+
+def _structure(problem: PhysicsProblem, flat, single: bool):
+    out, start = [], 0
+    for shape in problem.shapes:
+        size = int(np.prod(shape))
+        out.append(np.reshape(np.asarray(flat[start : start + size]), shape))
+        start += size
+    return out[0] if single else tuple(out)
+
+
+# TEMPORARY stand-in for the engine's `train` (not yet on this branch); deleted when it lands.
+def _train_standin(problem, x, data, val, *, epochs=100, mu=1e-3, min_grad=1e-7, max_fail=6):
+    from ._lm import lm_step
+
+    step = eqx.filter_jit(
+        lambda pr, x, f, jtj, jtr, mu, d: lm_step(
+            lambda z: pr.loss(z, d), x, f, jtj, jtr, mu, mu_dec=0.1, mu_inc=10.0, mu_max=1e10
+        )
+    )
+    hist = {"loss": [], "val_loss": [], "mu": []}
+    best_x, best_v, fail, stop = x, np.inf, 0, "epochs"
+    mu = jnp.asarray(mu, x.dtype)
+    for k in range(epochs + 1):
+        f, jtj, jtr = _gauss_newton(problem, x, data)
+        v = float(_loss(problem, x, val)) if val is not None else float(f)
+        hist["loss"].append(float(f))
+        hist["val_loss"].append(v)
+        hist["mu"].append(float(mu))
+        if v < best_v:
+            best_x, best_v, fail = x, v, 0
+        else:
+            fail += 1
+        if k == epochs:
+            break
+        if float(jnp.linalg.norm(2 * jtr)) < min_grad:
+            stop = "min_grad"
+            break
+        if float(mu) > 1e10:
+            stop = "mu_max"
+            break
+        if val is not None and fail >= max_fail:
+            stop = "validation"
+            break
+        x, _, mu, _ = step(problem, x, f, jtj, jtr, mu, data)
+    if val is None:
+        del hist["val_loss"]
+    return best_x, best_v, hist, stop
+
+
+def fit_physics(
+    robot,
+    u,
+    theta=None,
+    *,
+    dt: float,
+    where,
+    servo=None,
+    x0=None,
+    t0=0.0,
+    optimiser=None,
+    stopping=None,
+    validation=None,
+    starts=None,
+    transform="log",
+    substeps: int = 10,
+    rcond: float | None = None,
+) -> PhysicsFit:
+    """Fit selected physical parameters of a robot to measured joint angles (grey-box).
+
+    Levenberg-Marquardt on the free-run simulation error of the measured angles, with the exact
+    Jacobian from forward sensitivities through the simulation; everything `where` does not
+    select stays fixed.
+
+    **Arguments:**
+
+    - `robot`: the `Robot`; its selected values are the starting guess (unless `starts`).
+    - `u`, `theta`: commands (servo) or armature voltages (open loop) and measured joint angles,
+        (Q, 2) each, or lists for several records; or measured-data records in `u`.
+    - `dt`: sample time [s].
+    - `where`: the parameters to fit, as for `eqx.tree_at`, e.g.
+        `lambda r: (r.arm.mT, r.motors.R, r.uncertainty.Fc)`; per-joint leaves are fitted per
+        joint.
+    - `servo`: the joint servo of the experiment (e.g. `PDServo()`), `None` for open loop.
+    - `x0`: initial state of each record (default at rest at theta = 0), one or one per record.
+    - `t0`: time of each record's first sample [s].
+    - `optimiser`: the optimiser (default Levenberg-Marquardt).
+    - `stopping`: the stopping rules.
+    - `validation`: optional `(u, theta)` or `(u, theta, x0, t0)` records for early stopping and
+        for choosing among `starts`.
+    - `starts`: optional sequence of K starting guesses, each in `where`'s structure; all are
+        fitted at once and the best (by validation loss when given, else training loss) is kept.
+    - `transform`: reparameterisation, "log" (default: keeps a parameter positive), "softplus"
+        or "none", or one per selected leaf.
+    - `substeps`: RK4 steps per sample (as for `simulate`).
+    - `rcond`: relative eigenvalue threshold of the identifiability check (default eps ** 0.6).
+
+    **Returns:**
+
+    A `PhysicsFit`. Raises ValueError before fitting when J^T J at the start is singular or
+    near-singular, naming the parameters involved.
+    """
+    check_positive("dt", dt)
+    problem, single = physics_problem(
+        robot, where, dt=dt, servo=servo, substeps=substeps, transform=transform
+    )
+    dtype = problem.scales[0].dtype
+    rcond = default_rcond(dtype) if rcond is None else float(rcond)
+    data = prepare_records(robot, u, theta, dt=dt, x0=x0, t0=t0, dtype=dtype)
+    val = None
+    if validation is not None:
+        if _is_record_like(validation) or (
+            isinstance(validation, list) and all(_is_record_like(v) for v in validation)
+        ):
+            val = prepare_records(robot, validation, None, dt=dt, dtype=dtype, name="validation")
+        else:
+            if not isinstance(validation, tuple) or len(validation) not in (2, 4):
+                raise TypeError("`validation` must be (u, theta) or (u, theta, x0, t0).")
+            vx0, vt0 = (validation[2], validation[3]) if len(validation) == 4 else (None, 0.0)
+            val = prepare_records(robot, validation[0], validation[1], dt=dt, x0=vx0, t0=vt0,
+                                  dtype=dtype, name="validation")  # fmt: skip
+    if starts is None:
+        current = tuple(jax.tree_util.tree_leaves(robot)[i] for i in problem.indices)
+        x_starts = problem.coordinates(current)[None]
+    else:
+        x_starts = jnp.stack([problem.coordinates((s,) if single else s) for s in starts])
+    # structural problems (a parameter with no effect, collinear parameters) before any work
+    _, jtj0, _ = _gauss_newton(problem, x_starts[0], data)
+    bad, notes = identifiability(jtj0, problem.names, rcond)
+    if notes:
+        raise ValueError("fit_physics: parameters not identifiable from these data: "
+                         + "; ".join(notes) + ". Fix some of them or add excitation.")  # fmt: skip
+    results = [_train_standin(problem, xs, data, val) for xs in x_starts]
+    crit = [r[1] for r in results]
+    best = int(np.argmin(crit))
+    x_best, _, hist, stop = results[best]
+    cov, std, sigma = standard_errors(problem, x_best, data, rcond=rcond)
+    values = np.concatenate([np.ravel(np.asarray(p)) for p in problem.params(x_best)])
+    return PhysicsFit(
+        robot=problem.robot_at(x_best),
+        params=_structure(problem, values, single),
+        std=_structure(problem, std, single),
+        names=problem.names,
+        covariance=cov,
+        sigma=sigma,
+        loss=float(_loss(problem, x_best, data)),
+        history=hist,
+        stop_reason=stop,
+        start=best,
+        start_losses=crit,
+        problem=problem,
+        x=x_best,
+    )

@@ -1,0 +1,148 @@
+"""Grey-box identification: forward sensitivities, reparameterisation, recovery, standard errors."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference
+
+import jaxdrn
+from jaxdrn import PDServo, deterministic_part, default_robot, fit_physics, physics_problem
+
+DT = 0.05
+TRUTH = deterministic_part(default_robot())  # mT 0.25 kg, R 1.16 Ohm, Fc 0.3 N m
+WHERE = lambda r: (r.arm.mT, r.motors.R, r.uncertainty.Fc)  # noqa: E731
+
+
+def _record(q=300, seed=0, robot=TRUTH, noise=0.0, t0=0.0):
+    u = jaxdrn.make_signal("aprbs", seed, q, dt=DT, amplitude=9.0, hold_min=5, hold_max=20)
+    theta = jaxdrn.simulate(robot, u, dt=DT, servo=PDServo(), t0=t0).theta
+    if noise:
+        theta = theta + noise * jax.random.normal(jax.random.PRNGKey(100 + seed), theta.shape)
+    return u, theta
+
+
+def _guess(factors=(1.5, (0.7, 1.4), 0.6)):
+    values = tuple(jnp.asarray(v) * jnp.asarray(f) for v, f in zip(WHERE(TRUTH), factors))
+    return eqx.tree_at(WHERE, TRUTH, values)
+
+
+def test_gauss_newton_against_finite_differences():
+    u, theta = _record(q=120, noise=1e-3)
+    problem, _ = physics_problem(_guess(), WHERE, dt=DT, servo=PDServo(), transform=("log", "softplus", "none"))
+    data = jaxdrn._physics_fit.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
+    x = problem.coordinates(WHERE(_guess()))
+    f, jtj, jtr = problem.gauss_newton(x, data)
+    assert np.isclose(f, problem.loss(x, data), rtol=1e-12)
+    fd = central_difference(lambda z: problem.loss(jnp.asarray(z), data), x, eps=1e-6)
+    np.testing.assert_allclose(2 * np.asarray(jtr), fd, rtol=1e-6, atol=1e-9)
+    # J itself against finite differences of the residuals, and against reverse mode
+    res = lambda z: problem.residuals(z, data)  # noqa: E731
+    jac = jax.jacfwd(res)(x)
+    np.testing.assert_allclose(np.asarray(jtj), np.asarray(jac.T @ jac), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(jac), np.asarray(jax.jacrev(res)(x)), rtol=1e-8, atol=1e-12)
+    for i in range(x.shape[0]):
+        e = jnp.zeros_like(x).at[i].set(1e-6)
+        col = (res(x + e) - res(x - e)) / 2e-6
+        np.testing.assert_allclose(np.asarray(jac[:, i]), np.asarray(col), rtol=1e-5, atol=1e-9)
+
+
+def test_reparameterisation_round_trip():
+    problem, _ = physics_problem(_guess(), WHERE, dt=DT, transform=("log", "softplus", "none"))
+    values = WHERE(_guess())
+    x = problem.coordinates(values)
+    for a, b in zip(problem.params(x), values):
+        np.testing.assert_allclose(a, b, rtol=1e-13)
+    assert problem.names == ("arm.mT", "motors.R[0]", "motors.R[1]", "uncertainty.Fc")
+    robot = problem.robot_at(x)
+    assert isinstance(robot, jaxdrn.Robot) and np.allclose(robot.motors.R, values[1])
+    # positivity: any coordinate maps to a positive value for log and softplus
+    p = problem.params(jnp.full_like(x, -50.0))
+    assert float(p[0]) > 0 and bool(jnp.all(p[1] > 0))
+
+
+def test_recovery_noise_free():
+    u, theta = _record()
+    res = fit_physics(_guess(), u, theta, dt=DT, where=WHERE, servo=PDServo())
+    for p, t in zip(res.params, WHERE(TRUTH)):
+        np.testing.assert_allclose(p, t, rtol=1e-5)
+    assert res.history["loss"][-1] < 1e-12 * res.history["loss"][0]
+    assert isinstance(res.robot, jaxdrn.Robot)
+
+
+def test_recovery_noisy_two_records_with_x0_t0():
+    # two records, the second starting away from rest and later in time
+    u1, th1 = _record(q=300, seed=1, noise=1e-3)
+    x0 = jnp.array([0.2, -0.1, 0.0, 0.0])
+    u2 = jaxdrn.make_signal("random_steps", 2, 300, dt=DT, amplitude=9.0, hold_min=5, hold_max=20)
+    th2 = jaxdrn.simulate(TRUTH, u2, dt=DT, servo=PDServo(), x0=x0, t0=15.0).theta
+    th2 = th2 + 1e-3 * jax.random.normal(jax.random.PRNGKey(7), th2.shape)
+    res = fit_physics(_guess(), [u1, u2], [th1, th2], dt=DT, where=WHERE, servo=PDServo(),
+                      x0=[None, x0], t0=[0.0, 15.0])
+    for p, s, t in zip(res.params, res.std, WHERE(TRUTH)):
+        assert np.all(np.abs(p - t) < 4 * s)
+        assert np.all(np.abs(p - t) < 0.03 * np.asarray(t))
+    assert 0.8e-3 < res.sigma < 1.2e-3
+
+
+def test_several_starts_best_by_validation():
+    u, theta = _record(q=200, noise=1e-3)
+    uv, thv = _record(q=200, seed=5, noise=1e-3, t0=10.0)
+    starts = [WHERE(_guess()), WHERE(_guess((0.5, (1.5, 0.6), 1.5)))]
+    res = fit_physics(TRUTH, u, theta, dt=DT, where=WHERE, servo=PDServo(), starts=starts,
+                      validation=(uv, thv, None, 10.0))
+    assert len(res.start_losses) == 2 and res.start == int(np.argmin(res.start_losses))
+    assert "val_loss" in res.history
+    np.testing.assert_allclose(res.params[0], 0.25, rtol=0.03)
+
+
+def test_where_errors():
+    u, theta = _record(q=20)
+    kw = dict(dt=DT, servo=PDServo())
+    with pytest.raises(ValueError, match="selects nothing"):
+        fit_physics(TRUTH, u, theta, where=lambda r: (), **kw)
+    with pytest.raises(TypeError, match="selected a CoulombFriction"):
+        fit_physics(TRUTH, u, theta, where=lambda r: r.uncertainty, **kw)
+    with pytest.raises(ValueError, match="could not select"):
+        fit_physics(TRUTH, u, theta, where=lambda r: r.uncertainty.terms, **kw)
+    with pytest.raises(ValueError, match="not a leaf"):
+        fit_physics(TRUTH, u, theta, where=lambda r: jnp.ones(2), **kw)
+    with pytest.raises(ValueError, match="must be > 0"):
+        fit_physics(default_robot(), u, theta, where=lambda r: r.arm.mT, **kw)
+    with pytest.raises(ValueError, match="transform"):
+        fit_physics(TRUTH, u, theta, where=WHERE, transform="exp", **kw)
+    with pytest.raises(ValueError, match="theta"):
+        fit_physics(TRUTH, u, theta[:10], where=WHERE, **kw)
+
+
+def test_not_identifiable_named():
+    u, theta = _record(q=100)
+    # R and K_t enter the quasi-static model only as K_t / R: one combination is undetermined
+    with pytest.raises(ValueError, match=r"motors\.R\[0\].*motors\.K_t\[0\]|motors\.K_t\[0\].*motors\.R\[0\]"):
+        fit_physics(TRUTH, u, theta, dt=DT, servo=PDServo(), where=lambda r: (r.motors.R, r.motors.K_t))
+    # the inductance has no effect without the inductance model
+    with pytest.raises(ValueError, match=r"motors\.L\[0\] has no effect"):
+        fit_physics(TRUTH, u, theta, dt=DT, servo=PDServo(), where=lambda r: (r.arm.mT, r.motors.L))
+
+
+def test_non_finite_simulation_is_inf_not_nan():
+    u, theta = _record(q=100)
+    problem, _ = physics_problem(TRUTH, WHERE, dt=DT, servo=PDServo())
+    data = jaxdrn._physics_fit.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
+    x = problem.coordinates(WHERE(TRUTH)).at[1].set(-60.0)  # R = 1e-26 Ohm: the RK4 blows up
+    assert float(problem.loss(x, data)) == np.inf
+
+
+@pytest.mark.slow
+def test_standard_errors_match_spread():
+    u, theta0 = _record(q=400)
+    fits = []
+    for seed in range(20):
+        noise = 1e-3 * jax.random.normal(jax.random.PRNGKey(seed), theta0.shape)
+        fits.append(fit_physics(TRUTH, u, theta0 + noise, dt=DT, where=WHERE, servo=PDServo()))
+    values = np.array([np.concatenate([np.ravel(p) for p in f.params]) for f in fits])
+    stds = np.array([np.concatenate([np.ravel(s) for s in f.std]) for f in fits])
+    ratio = values.std(axis=0, ddof=1) / stds.mean(axis=0)
+    # 20 realisations: the sample std is within about +-35 % of the true one (chi distribution)
+    assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
