@@ -64,3 +64,7 @@ from ._physics import PhysicsProblem as PhysicsProblem
 from ._physics import physics_problem as physics_problem
 from ._physics_fit import fit_physics as fit_physics
 from ._physics_fit import PhysicsFit as PhysicsFit
+from ._hybrid import fit_hybrid as fit_hybrid
+from ._hybrid import HybridFit as HybridFit
+from ._hybrid import HybridModel as HybridModel
+from ._hybrid import HybridProblem as HybridProblem

@@ -99,6 +99,21 @@ def prepare_records(robot, u, theta, *, dt, x0=None, t0=0.0, dtype, name="") -> 
     return tuple(out)
 
 
+def validation_records(robot, validation, *, dt, dtype):
+    """`validation` given as `(u, theta)`, `(u, theta, x0, t0)` or measured records, as `Record`s."""
+    if validation is None:
+        return None
+    if _is_record_like(validation) or (
+        isinstance(validation, list) and all(_is_record_like(v) for v in validation)
+    ):
+        return prepare_records(robot, validation, None, dt=dt, dtype=dtype, name="validation")
+    if not isinstance(validation, tuple) or len(validation) not in (2, 4):
+        raise TypeError("`validation` must be (u, theta) or (u, theta, x0, t0).")
+    x0, t0 = (validation[2], validation[3]) if len(validation) == 4 else (None, 0.0)
+    return prepare_records(robot, validation[0], validation[1], dt=dt, x0=x0, t0=t0,
+                           dtype=dtype, name="validation")  # fmt: skip
+
+
 def identifiability(jtj, names, rcond: float) -> tuple[np.ndarray, list[str]]:
     """Find the directions of x that the data do not determine.
 
@@ -230,15 +245,16 @@ def _structure(problem: PhysicsProblem, flat, single: bool):
     return out[0] if single else tuple(out)
 
 
-# TEMPORARY stand-in for the engine's `train` (not yet on this branch); deleted when it lands.
-def _train_standin(problem, x, data, val, *, epochs=100, mu=1e-3, min_grad=1e-7, max_fail=6):
+@eqx.filter_jit
+def _standin_step(pr, x, f, jtj, jtr, mu, d):
     from ._lm import lm_step
 
-    step = eqx.filter_jit(
-        lambda pr, x, f, jtj, jtr, mu, d: lm_step(
-            lambda z: pr.loss(z, d), x, f, jtj, jtr, mu, mu_dec=0.1, mu_inc=10.0, mu_max=1e10
-        )
-    )
+    loss = lambda z: pr.loss(z, d)
+    return lm_step(loss, x, f, jtj, jtr, mu, mu_dec=0.1, mu_inc=10.0, mu_max=1e10)
+
+
+# TEMPORARY stand-in for the engine's `train` (not yet on this branch); deleted when it lands.
+def _train_standin(problem, x, data, val, *, epochs=100, mu=1e-3, min_grad=1e-7, max_fail=6):
     hist = {"loss": [], "val_loss": [], "mu": []}
     best_x, best_v, fail, stop = x, np.inf, 0, "epochs"
     mu = jnp.asarray(mu, x.dtype)
@@ -263,7 +279,7 @@ def _train_standin(problem, x, data, val, *, epochs=100, mu=1e-3, min_grad=1e-7,
         if val is not None and fail >= max_fail:
             stop = "validation"
             break
-        x, _, mu, _ = step(problem, x, f, jtj, jtr, mu, data)
+        x, _, mu, _ = _standin_step(problem, x, f, jtj, jtr, mu, data)
     if val is None:
         del hist["val_loss"]
     return best_x, best_v, hist, stop
@@ -328,18 +344,7 @@ def fit_physics(
     dtype = problem.scales[0].dtype
     rcond = default_rcond(dtype) if rcond is None else float(rcond)
     data = prepare_records(robot, u, theta, dt=dt, x0=x0, t0=t0, dtype=dtype)
-    val = None
-    if validation is not None:
-        if _is_record_like(validation) or (
-            isinstance(validation, list) and all(_is_record_like(v) for v in validation)
-        ):
-            val = prepare_records(robot, validation, None, dt=dt, dtype=dtype, name="validation")
-        else:
-            if not isinstance(validation, tuple) or len(validation) not in (2, 4):
-                raise TypeError("`validation` must be (u, theta) or (u, theta, x0, t0).")
-            vx0, vt0 = (validation[2], validation[3]) if len(validation) == 4 else (None, 0.0)
-            val = prepare_records(robot, validation[0], validation[1], dt=dt, x0=vx0, t0=vt0,
-                                  dtype=dtype, name="validation")  # fmt: skip
+    val = validation_records(robot, validation, dt=dt, dtype=dtype)
     if starts is None:
         current = tuple(jax.tree_util.tree_leaves(robot)[i] for i in problem.indices)
         x_starts = problem.coordinates(current)[None]
