@@ -122,6 +122,7 @@ class HybridModel(eqx.Module):
         return self.simulate(u)[0]
 
 
+@eqx.filter_jit
 def _rollout(model: HybridModel, u, state, t0):
     robot, drn, servo, h = model.robot, model.drn, model.servo, model.dt / model.substeps
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static

@@ -1,0 +1,100 @@
+"""The hybrid physics + DRN model: physics at initialisation, sensitivities, training, save/load."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference, tree_allclose
+
+import jaxdrn
+from jaxdrn import HybridModel, PDServo, deterministic_part, default_robot
+from jaxdrn._hybrid import HybridProblem, hybrid_x
+from jaxdrn._physics_fit import prepare_records
+
+DT = 0.05
+TRUTH = deterministic_part(default_robot())
+BARE = eqx.tree_at(lambda r: r.uncertainty, TRUTH, None, is_leaf=lambda x: x is None)
+Q = 150
+
+
+def _data(robot=TRUTH, seed=0):
+    u = jaxdrn.make_signal("aprbs", seed, Q, dt=DT, amplitude=9.0, hold_min=5, hold_max=20)
+    return u, jaxdrn.simulate(robot, u, dt=DT, servo=PDServo()).theta
+
+
+def _hybrid(robot=BARE, seed=0, hidden=3):
+    return HybridModel(robot, key=jax.random.PRNGKey(seed), hidden=hidden, servo=PDServo(), dt=DT)
+
+
+def test_untrained_hybrid_is_the_physics():
+    u, theta = _data()
+    out = _hybrid(TRUTH)(u)
+    assert out.shape == (Q, 2)
+    np.testing.assert_allclose(out, theta, rtol=0, atol=1e-13)
+
+
+def test_gauss_newton_against_finite_differences():
+    u, theta = _data()
+    model = _hybrid()
+    # non-zero output weights, so every weight matters
+    model = eqx.tree_at(lambda m: (m.drn.w2, m.drn.b2), model,
+                        (0.3 * jnp.ones_like(model.drn.w2), jnp.array([0.05, -0.02])))
+    problem = HybridProblem(model)
+    data = prepare_records(BARE, u, theta, dt=DT, dtype=jnp.float64)
+    x = hybrid_x(model)
+    f, jtj, jtr = eqx.filter_jit(problem.gauss_newton)(x, data)
+    loss = jax.jit(lambda z: problem.loss(z, data))
+    assert np.isclose(f, loss(x), rtol=1e-12)
+    fd = central_difference(lambda z: loss(jnp.asarray(z)), x, eps=1e-6)
+    np.testing.assert_allclose(2 * np.asarray(jtr), fd, rtol=1e-5, atol=1e-9)
+    grad = jax.jit(jax.grad(loss))(x)  # reverse mode agrees with the forward sensitivities
+    np.testing.assert_allclose(2 * np.asarray(jtr), np.asarray(grad), rtol=1e-9, atol=1e-12)
+
+
+def test_hybrid_learns_missing_friction_torque():
+    # the physics lacks the Coulomb friction; the DRN torque must make up for it
+    u, theta = _data()
+    model = _hybrid()
+    before = float(jnp.sum((model(u) - theta) ** 2))
+    res = jaxdrn.fit_hybrid(model, u, theta)
+    after = float(jnp.sum((res.model(u) - theta) ** 2))
+    assert after < 0.05 * before
+    assert isinstance(res.model, HybridModel)
+    fit = jaxdrn.metrics(theta, res.model(u))["fit"]
+    assert np.all(fit > 90)
+
+
+def test_hybrid_bad_input():
+    with pytest.raises(TypeError, match="robot"):
+        HybridModel("robot", key=jax.random.PRNGKey(0), dt=DT)
+    with pytest.raises(ValueError, match="dt"):
+        HybridModel(BARE, key=jax.random.PRNGKey(0), dt=0.0)
+    with pytest.raises(ValueError, match="u"):
+        _hybrid()(jnp.ones((5, 3)))
+    with pytest.raises(ValueError, match="free run"):
+        _hybrid()(jnp.ones((5, 2)), mode="series-parallel")
+    with pytest.raises(TypeError, match="HybridModel"):
+        jaxdrn.fit_hybrid(jaxdrn.DRN(2, key=jax.random.PRNGKey(0)), jnp.ones((5, 2)), jnp.ones((5, 2)))
+
+
+def test_save_load_round_trip(tmp_path):
+    import io
+    import json
+
+    from jaxdrn._hybrid_io import hybrid_config, hybrid_template
+
+    model = _hybrid(default_robot(), hidden=2)
+    model = eqx.tree_at(lambda m: m.drn.w2, model, 0.1 * jnp.ones_like(model.drn.w2))
+    cfg = json.loads(json.dumps(hybrid_config(model)))
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, model)
+    buf.seek(0)
+    loaded = eqx.tree_deserialise_leaves(buf, hybrid_template(cfg))
+    assert tree_allclose(loaded, model, rtol=0, atol=0)
+    u = jnp.ones((10, 2))
+    np.testing.assert_array_equal(loaded(u), model(u))
+    user = eqx.tree_at(lambda r: r.uncertainty, BARE, jaxdrn.UserTerm(lambda *a: jnp.zeros(2)),
+                       is_leaf=lambda x: x is None)
+    with pytest.raises(TypeError, match="UserTerm"):
+        hybrid_config(_hybrid(user))
