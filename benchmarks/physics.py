@@ -59,30 +59,35 @@ def sensitivity_costs(q: int, repeats: int) -> dict:
     for p, where in SETS.items():
         problem, _ = jaxdrn.physics_problem(truth, where, dt=DT, servo=servo)
         data = prepare_records(truth, u, th, dt=DT, dtype=jnp.float64)
-        x = problem.coordinates(where(truth))
-        res = lambda z: problem.residuals(z, data)  # noqa: E731
-        eps = 1e-6
-        steps = jnp.concatenate([jnp.zeros((1, p)), eps * jnp.eye(p), -eps * jnp.eye(p)])
-        fns = {
-            "simulation": jax.jit(res),
-            "forward (fit_physics)": jax.jit(lambda z: problem.gauss_newton(z, data)),
-            "finite differences": jax.jit(lambda z: jax.vmap(lambda s: res(z + s))(steps)),
-            "reverse, whole J": jax.jit(jax.jacrev(res)),
-            "reverse, gradient only": jax.jit(jax.grad(lambda z: problem.loss(z, data))),
-        }
-        row = {}
-        for name, fn in fns.items():
-            t = time.perf_counter()
-            C.block(fn(x))
-            compile_s = time.perf_counter() - t
-            row[name] = dict(C.time_median(lambda fn=fn: fn(x), repeats=repeats), compile_s=compile_s)
-        base = row["simulation"]["median_s"]
-        for name, r in row.items():
-            r["x_simulation"] = r["median_s"] / base
-            r["per_sample_s"] = r["median_s"] / q
-            r["per_sample_per_param_s"] = r["median_s"] / (q * p)
-        out[str(p)] = row
+        out[str(p)] = _costs(problem, data, problem.coordinates(where(truth)), q, repeats)
     return out
+
+
+def _costs(problem, data, x, q: int, repeats: int) -> dict:
+    p = x.shape[0]
+    res = lambda z: problem.residuals(z, data)  # noqa: E731
+    eps = 1e-6
+    steps = jnp.concatenate([jnp.zeros((1, p)), eps * jnp.eye(p), -eps * jnp.eye(p)])
+    fns = {
+        "simulation": jax.jit(res),
+        "forward (fit_physics)": jax.jit(lambda z: problem.gauss_newton(z, data)),
+        "finite differences": jax.jit(lambda z: jax.vmap(lambda s: res(z + s))(steps)),
+        "reverse, whole J": jax.jit(jax.jacrev(res)),
+        "reverse, gradient only": jax.jit(jax.grad(lambda z: problem.loss(z, data))),
+    }
+    row = {}
+    for name, fn in fns.items():
+        t = time.perf_counter()
+        C.block(fn(x))
+        compile_s = time.perf_counter() - t
+        timing = C.time_median(lambda fn=fn: fn(x), repeats=repeats)
+        row[name] = dict(timing, compile_s=compile_s)
+    base = row["simulation"]["median_s"]
+    for r in row.values():
+        r["x_simulation"] = r["median_s"] / base
+        r["per_sample_s"] = r["median_s"] / q
+        r["per_sample_per_param_s"] = r["median_s"] / (q * p)
+    return row
 
 
 def fit_times(q: int, runs: int) -> dict:

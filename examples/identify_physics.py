@@ -84,7 +84,9 @@ def main(argv=None):
 
     # 2. physics-only
     truth = jd.deterministic_part(plant)
-    guess_values = tuple(jnp.asarray(v) * jnp.asarray(f) for v, f in zip(WHERE(truth), FACTORS))
+    guess_values = tuple(
+        jnp.asarray(v) * jnp.asarray(f) for v, f in zip(WHERE(truth), FACTORS, strict=True)
+    )
     guess = eqx.tree_at(WHERE, truth, guess_values)
     t = time.perf_counter()
     phys = jd.fit_physics(guess, u_tr, y_tr, dt=DT, where=WHERE, servo=servo,
@@ -92,10 +94,10 @@ def main(argv=None):
     timings["fit_physics_s"] = time.perf_counter() - t
     print(f"fit_physics: {timings['fit_physics_s']:.1f} s, stop {phys.stop_reason}", flush=True)
     params = {}
-    for name, v, s, g, tv in zip(phys.names, np.concatenate([np.ravel(x) for x in phys.params]),
-                                 np.concatenate([np.ravel(x) for x in phys.std]),
-                                 np.concatenate([np.ravel(x) for x in guess_values]),
-                                 np.concatenate([np.ravel(x) for x in WHERE(truth)])):  # fmt: skip
+    flat = lambda tree: np.concatenate([np.ravel(x) for x in tree])  # noqa: E731
+    rows = zip(phys.names, flat(phys.params), flat(phys.std), flat(guess_values),
+               flat(WHERE(truth)), strict=True)  # fmt: skip
+    for name, v, s, g, tv in rows:
         params[name] = dict(start=float(g), fitted=float(v), std=float(s), deterministic=float(tv))
         print(f"  {name:16s} start {g:.4g}  fitted {v:.5g} +- {s:.2g}  (plant {tv:.5g})")
 
@@ -119,7 +121,9 @@ def main(argv=None):
     print(f"fit_hybrid: {timings['fit_hybrid_s']:.1f} s, stop {hyb.stop_reason}", flush=True)
 
     # 5. scores
-    sim_phys = lambda u, x0, t0: jd.simulate(phys.robot, u, dt=DT, servo=servo, x0=x0, t0=t0).theta  # noqa: E731
+    def sim_phys(u, x0, t0):
+        return jd.simulate(phys.robot, u, dt=DT, servo=servo, x0=x0, t0=t0).theta
+
     sim_hyb = lambda u, x0, t0: hyb.model.simulate(u, x0=x0, t0=t0)[0]  # noqa: E731
     sim_drn = lambda u, x0, t0: drn(u)  # noqa: E731 -- a DRN starts from zero histories
     det_val = jd.simulate(truth, u_va, dt=DT, servo=servo, t0=t_val).theta
@@ -133,19 +137,24 @@ def main(argv=None):
     for cls, items in recs.items():
         row = {}
         for name, sim in (("physics", sim_phys), ("drn", sim_drn), ("hybrid", sim_hyb)):
-            row[name] = np.mean([fit_percent(r["y"], sim(r["u"], r["x0"], r["t0"])) for r in items], 0).tolist()
+            row[name] = np.mean(
+                [fit_percent(r["y"], sim(r["u"], r["x0"], r["t0"])) for r in items], 0
+            ).tolist()
         row["reference"] = np.mean([fit_percent(r["y"], r["ref"]) for r in items], 0).tolist()
         table[cls] = row
 
     lines = ["| record | joint | physics | DRN | hybrid | reference |", "|---|---|---|---|---|---|"]
     for rec, row in table.items():
         for j in range(2):
-            lines.append(f"| {rec} | {j + 1} | " + " | ".join(
-                f"{row[m][j]:.1f}" for m in ("physics", "drn", "hybrid", "reference")) + " |")  # fmt: skip
+            cells = " | ".join(
+                f"{row[m][j]:.1f}" for m in ("physics", "drn", "hybrid", "reference")
+            )
+            lines.append(f"| {rec} | {j + 1} | {cells} |")
     md = "\n".join(lines)
     print(md)
     result = dict(params=params, fit=table, timings=timings, physics_stop=str(phys.stop_reason),
-                  hybrid_stop=str(hyb.stop_reason), sigma=phys.sigma, n_train=n_train,
+                  hybrid_stop=str(hyb.stop_reason), sigma=phys.sigma,
+                  physics_history=phys.history, hybrid_history=hyb.history, n_train=n_train,
                   n_test=n_test, per_class=per_class, jax=jax.__version__)  # fmt: skip
     (out / "physics.json").write_text(json.dumps(result, indent=1))
     (out / "physics.md").write_text(md + "\n")
@@ -160,13 +169,17 @@ def main(argv=None):
     recs_names = list(table)
     xs = np.arange(len(recs_names))
     for j, ax in enumerate(axes):
-        for k, (m, label) in enumerate((("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"))):
+        for k, (m, label) in enumerate(
+            (("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"))
+        ):
             ax.bar(xs + (k - 1) * 0.27, [table[r][m][j] for r in recs_names], 0.27, label=label)
         ax.plot(xs, [table[r]["reference"][j] for r in recs_names], "k_", ms=28, mew=2,
                 label="reference")  # fmt: skip
         ax.set_xticks(xs, recs_names, rotation=15)
         ax.set_title(f"joint {j + 1}")
-        ax.set_ylim(min(50, min(min(v[j] for v in row.values()) for row in table.values()) - 5), 100)
+        ax.set_ylim(
+            min(50, min(min(v[j] for v in row.values()) for row in table.values()) - 5), 100
+        )
     axes[0].set_ylabel("free-run FIT [%]")
     axes[1].legend(loc="lower left", fontsize=8)
     fig.tight_layout()

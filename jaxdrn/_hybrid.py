@@ -21,7 +21,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
-from ._physics import AbstractProblem, Record, _residuals_and_jacobian
+from ._physics import SimulationError
 from ._robot import Robot
 from ._simulate import _rk4_inductive, _rk4_quasi_static
 from ._uncertainty import SumOf, Uncertainty
@@ -149,7 +149,7 @@ def _rollout(model: HybridModel, u, state, t0):
     return theta, dtheta, tau
 
 
-class HybridProblem(AbstractProblem):
+class HybridProblem(SimulationError):
     """Free-run angle error of a `HybridModel` over its DRN weights (flat, `ravel_pytree` order).
 
     **Attributes:**
@@ -169,18 +169,6 @@ class HybridProblem(AbstractProblem):
         m = self.model_at(x)
         out = [jnp.ravel(_rollout(m, r.u, r.x0, r.t0)[0] - r.theta) for r in data]
         return jnp.concatenate(out)
-
-    def loss(self, x, data):
-        """F(x), +inf (never NaN) when a simulation is not finite."""
-        r = self.residuals(x, data)
-        f = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf)
-
-    def gauss_newton(self, x, data):
-        """F, J^T J and J^T r with J from forward sensitivities through the hybrid's rollout."""
-        r, jac = _residuals_and_jacobian(self, x, data)
-        f = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), jac.T @ jac, jac.T @ r
 
 
 def hybrid_x(model: HybridModel) -> jax.Array:

@@ -102,8 +102,10 @@ def check_hybrid_config(config) -> dict:
         raise ValueError(f"hybrid configuration: hidden = {drn['hidden']} is out of range.")
     for item in config["leaves"] if isinstance(config["leaves"], list) else [None]:
         ok = isinstance(item, list) and len(item) == 2 and isinstance(item[0], list)
-        if not ok or item[1] not in _DTYPES or not all(
-            isinstance(n, int) and 0 <= n <= 1 << 20 for n in item[0]
+        if (
+            not ok
+            or item[1] not in _DTYPES
+            or not all(isinstance(n, int) and 0 <= n <= 1 << 20 for n in item[0])
         ):
             raise ValueError(f"hybrid configuration: invalid leaf entry {item!r}.")
     return config

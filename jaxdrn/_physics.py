@@ -88,7 +88,36 @@ def _derivative(kind: str, z, scale):
     return jnp.broadcast_to(scale, jnp.shape(z))
 
 
-class PhysicsProblem(AbstractProblem):
+class SimulationError(AbstractProblem):
+    """Base of least-squares problems on a simulation error: subclasses give `residuals(x, data)`.
+
+    The loss is F = r^T r, +inf (never NaN) when a simulation is not finite, so that an optimiser
+    rejects such a trial point; J = dr/dx comes from forward sensitivities of `residuals`.
+    """
+
+    def residuals(self, x, data):
+        """The residuals at x, shape (N,)."""
+        raise NotImplementedError
+
+    def loss(self, x, data):
+        """F(x), the sum of squared residuals (+inf when not finite)."""
+        r = self.residuals(x, data)
+        f = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(f), f, jnp.inf)
+
+    def gauss_newton(self, x, data):
+        """F, J^T J and J^T r, with the exact forward-mode Jacobian J = dr/dx (N, P)."""
+        r, jac = _residuals_and_jacobian(self, x, data)
+        f = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(f), f, jnp.inf), jac.T @ jac, jac.T @ r
+
+    def loss_and_grad(self, x, data):
+        """F and grad F = 2 J^T r, from one forward-sensitivity pass."""
+        f, _, jtr = self.gauss_newton(x, data)
+        return f, 2.0 * jtr
+
+
+class PhysicsProblem(SimulationError):
     """Free-run simulation error of the measured joint angles over selected robot parameters.
 
     Build it with `physics_problem`. The flat vector x holds the selected parameters in
@@ -133,7 +162,7 @@ class PhysicsProblem(AbstractProblem):
         return tuple(out)
 
     def coordinates(self, params) -> jax.Array:
-        """The flat vector x of physical values given in `where`'s structure (inverse of `params`)."""
+        """The flat x of physical values given in `where`'s structure (inverse of `params`)."""
         params = tuple(params)
         if len(params) != len(self.shapes):
             raise ValueError(f"expected {len(self.shapes)} parameter leaves; got {len(params)}.")
@@ -181,23 +210,6 @@ class PhysicsProblem(AbstractProblem):
     def residuals(self, x, data) -> jax.Array:
         """theta_sim - theta of every record, flattened and concatenated, shape (N,)."""
         return jnp.concatenate([jnp.ravel(self.simulate(x, r) - r.theta) for r in data])
-
-    def loss(self, x, data):
-        """F(x), the sum of squared residuals; +inf (never NaN) when a simulation is not finite."""
-        r = self.residuals(x, data)
-        f = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf)
-
-    def gauss_newton(self, x, data):
-        """F, J^T J and J^T r with the exact forward-mode Jacobian J = dr/dx (N, P)."""
-        r, jac = _residuals_and_jacobian(self, x, data)
-        f = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), jac.T @ jac, jac.T @ r
-
-    def loss_and_grad(self, x, data):
-        """F and grad F = 2 J^T r, from one forward-sensitivity pass."""
-        f, _, jtr = self.gauss_newton(x, data)
-        return f, 2.0 * jtr
 
 
 def _residuals_and_jacobian(problem: PhysicsProblem, x, data):

@@ -64,7 +64,9 @@ def prepare_records(robot, u, theta, *, dt, x0=None, t0=0.0, dtype, name="") -> 
             raise TypeError(f"`{pre}u` and `{pre}theta` must both be arrays or both be lists.")
         us, ys = (list(u), list(theta)) if several else ([u], [theta])
         if len(us) != len(ys) or not us:
-            raise ValueError(f"`{pre}u` and `{pre}theta` must hold the same number (>= 1) of records.")
+            raise ValueError(
+                f"`{pre}u` and `{pre}theta` must hold the same number (>= 1) of records."
+            )
     n = len(us)
     x0s, t0s = _as_list(x0, n, f"{pre}x0"), _as_list(t0, n, f"{pre}t0")
     rows = 3 if robot.inductance else 2
@@ -90,17 +92,23 @@ def prepare_records(robot, u, theta, *, dt, x0=None, t0=0.0, dtype, name="") -> 
         else:
             sizes = (4, 6) if robot.inductance else (4,)
             if np.ndim(xk) != 1 or np.shape(xk)[0] not in sizes:
-                raise ValueError(f"`{pre}x0{tag}` must have shape ({sizes[0]},); got {np.shape(xk)}.")
+                raise ValueError(
+                    f"`{pre}x0{tag}` must have shape ({sizes[0]},); got {np.shape(xk)}."
+                )
             check_finite(f"{pre}x0{tag}", xk)
-            flat = jnp.concatenate([jnp.asarray(xk, dtype), jnp.zeros(2 * rows - np.size(xk), dtype)])
+            flat = jnp.concatenate(
+                [jnp.asarray(xk, dtype), jnp.zeros(2 * rows - np.size(xk), dtype)]
+            )
             state = jnp.reshape(flat, (rows, 2))
         check_finite(f"{pre}t0{tag}", tk)
-        out.append(Record(jnp.asarray(uk, dtype), jnp.asarray(yk, dtype), state, jnp.asarray(tk, dtype)))
+        out.append(
+            Record(jnp.asarray(uk, dtype), jnp.asarray(yk, dtype), state, jnp.asarray(tk, dtype))
+        )
     return tuple(out)
 
 
 def validation_records(robot, validation, *, dt, dtype):
-    """`validation` given as `(u, theta)`, `(u, theta, x0, t0)` or measured records, as `Record`s."""
+    """`validation` as `(u, theta)`, `(u, theta, x0, t0)` or measured records, as `Record`s."""
     if validation is None:
         return None
     if _is_record_like(validation) or (

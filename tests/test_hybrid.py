@@ -8,7 +8,7 @@ import pytest
 from helpers import central_difference, tree_allclose
 
 import jaxdrn
-from jaxdrn import HybridModel, PDServo, deterministic_part, default_robot
+from jaxdrn import HybridModel, PDServo, default_robot, deterministic_part
 from jaxdrn._hybrid import HybridProblem, hybrid_x
 from jaxdrn._physics_fit import prepare_records
 
@@ -38,8 +38,11 @@ def test_gauss_newton_against_finite_differences():
     u, theta = _data()
     model = _hybrid()
     # non-zero output weights, so every weight matters
-    model = eqx.tree_at(lambda m: (m.drn.w2, m.drn.b2), model,
-                        (0.3 * jnp.ones_like(model.drn.w2), jnp.array([0.05, -0.02])))
+    model = eqx.tree_at(
+        lambda m: (m.drn.w2, m.drn.b2),
+        model,
+        (0.3 * jnp.ones_like(model.drn.w2), jnp.array([0.05, -0.02])),
+    )
     problem = HybridProblem(model)
     data = prepare_records(BARE, u, theta, dt=DT, dtype=jnp.float64)
     x = hybrid_x(model)
@@ -75,7 +78,9 @@ def test_hybrid_bad_input():
     with pytest.raises(ValueError, match="free run"):
         _hybrid()(jnp.ones((5, 2)), mode="series-parallel")
     with pytest.raises(TypeError, match="HybridModel"):
-        jaxdrn.fit_hybrid(jaxdrn.DRN(2, key=jax.random.PRNGKey(0)), jnp.ones((5, 2)), jnp.ones((5, 2)))
+        jaxdrn.fit_hybrid(
+            jaxdrn.DRN(2, key=jax.random.PRNGKey(0)), jnp.ones((5, 2)), jnp.ones((5, 2))
+        )
 
 
 def test_save_load_round_trip(tmp_path):
@@ -84,7 +89,7 @@ def test_save_load_round_trip(tmp_path):
 
     from jaxdrn._hybrid_io import hybrid_config, hybrid_template
 
-    model = _hybrid(default_robot(), hidden=2)
+    model = _hybrid(TRUTH)  # shapes shared with the other tests: one compilation
     model = eqx.tree_at(lambda m: m.drn.w2, model, 0.1 * jnp.ones_like(model.drn.w2))
     cfg = json.loads(json.dumps(hybrid_config(model)))
     buf = io.BytesIO()
@@ -92,9 +97,13 @@ def test_save_load_round_trip(tmp_path):
     buf.seek(0)
     loaded = eqx.tree_deserialise_leaves(buf, hybrid_template(cfg))
     assert tree_allclose(loaded, model, rtol=0, atol=0)
-    u = jnp.ones((10, 2))
+    u = _data()[0]
     np.testing.assert_array_equal(loaded(u), model(u))
-    user = eqx.tree_at(lambda r: r.uncertainty, BARE, jaxdrn.UserTerm(lambda *a: jnp.zeros(2)),
-                       is_leaf=lambda x: x is None)
+    user = eqx.tree_at(
+        lambda r: r.uncertainty,
+        BARE,
+        jaxdrn.UserTerm(lambda *a: jnp.zeros(2)),
+        is_leaf=lambda x: x is None,
+    )
     with pytest.raises(TypeError, match="UserTerm"):
         hybrid_config(_hybrid(user))

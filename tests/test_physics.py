@@ -8,7 +8,7 @@ import pytest
 from helpers import central_difference
 
 import jaxdrn
-from jaxdrn import PDServo, deterministic_part, default_robot, fit_physics, physics_problem
+from jaxdrn import PDServo, default_robot, deterministic_part, fit_physics, physics_problem
 
 DT = 0.05
 TRUTH = deterministic_part(default_robot())  # mT 0.25 kg, R 1.16 Ohm, Fc 0.3 N m
@@ -25,13 +25,17 @@ def _record(q=Q, seed=0, robot=TRUTH, noise=0.0, t0=0.0):
 
 
 def _guess(factors=(1.5, (0.7, 1.4), 0.6)):
-    values = tuple(jnp.asarray(v) * jnp.asarray(f) for v, f in zip(WHERE(TRUTH), factors))
+    values = tuple(
+        jnp.asarray(v) * jnp.asarray(f) for v, f in zip(WHERE(TRUTH), factors, strict=True)
+    )
     return eqx.tree_at(WHERE, TRUTH, values)
 
 
 def test_gauss_newton_against_finite_differences():
     u, theta = _record(q=Q, noise=1e-3)
-    problem, _ = physics_problem(_guess(), WHERE, dt=DT, servo=PDServo(), transform=("log", "softplus", "none"))
+    problem, _ = physics_problem(
+        _guess(), WHERE, dt=DT, servo=PDServo(), transform=("log", "softplus", "none")
+    )
     data = jaxdrn._physics_fit.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
     x = problem.coordinates(WHERE(_guess()))
     f, jtj, jtr = eqx.filter_jit(problem.gauss_newton)(x, data)
@@ -39,22 +43,24 @@ def test_gauss_newton_against_finite_differences():
     assert np.isclose(f, loss(x), rtol=1e-12)
     fd = central_difference(lambda z: loss(jnp.asarray(z)), x, eps=1e-6)
     np.testing.assert_allclose(2 * np.asarray(jtr), fd, rtol=1e-6, atol=1e-9)
-    # J itself against finite differences of the residuals, and against reverse mode
+    grad = jax.jit(jax.grad(loss))(x)  # reverse mode agrees with the forward sensitivities
+    np.testing.assert_allclose(2 * np.asarray(jtr), np.asarray(grad), rtol=1e-9, atol=1e-12)
+    # J^T J against the Gram matrix of J from central differences of the residuals
     res = jax.jit(lambda z: problem.residuals(z, data))
-    jac = jax.jit(jax.jacfwd(res))(x)
-    np.testing.assert_allclose(np.asarray(jtj), np.asarray(jac.T @ jac), rtol=1e-10)
-    np.testing.assert_allclose(np.asarray(jac), np.asarray(jax.jit(jax.jacrev(res))(x)), rtol=1e-8, atol=1e-12)
+    cols = []
     for i in range(x.shape[0]):
         e = jnp.zeros_like(x).at[i].set(1e-6)
-        col = (res(x + e) - res(x - e)) / 2e-6
-        np.testing.assert_allclose(np.asarray(jac[:, i]), np.asarray(col), rtol=1e-5, atol=1e-9)
+        cols.append((res(x + e) - res(x - e)) / 2e-6)
+    jac = np.stack([np.asarray(c) for c in cols], axis=1)
+    np.testing.assert_allclose(np.asarray(jtj), jac.T @ jac, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(jtr), jac.T @ np.asarray(res(x)), rtol=1e-5, atol=1e-9)
 
 
 def test_reparameterisation_round_trip():
     problem, _ = physics_problem(_guess(), WHERE, dt=DT, transform=("log", "softplus", "none"))
     values = WHERE(_guess())
     x = problem.coordinates(values)
-    for a, b in zip(problem.params(x), values):
+    for a, b in zip(problem.params(x), values, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-13)
     assert problem.names == ("arm.mT", "motors.R[0]", "motors.R[1]", "uncertainty.Fc")
     robot = problem.robot_at(x)
@@ -67,7 +73,7 @@ def test_reparameterisation_round_trip():
 def test_recovery_noise_free():
     u, theta = _record()
     res = fit_physics(_guess(), u, theta, dt=DT, where=WHERE, servo=PDServo())
-    for p, t in zip(res.params, WHERE(TRUTH)):
+    for p, t in zip(res.params, WHERE(TRUTH), strict=True):
         np.testing.assert_allclose(p, t, rtol=1e-5)
     assert res.history["loss"][-1] < 1e-12 * res.history["loss"][0]
     assert isinstance(res.robot, jaxdrn.Robot)
@@ -80,9 +86,17 @@ def test_recovery_noisy_two_records_with_x0_t0():
     u2 = jaxdrn.make_signal("random_steps", 2, Q, dt=DT, amplitude=9.0, hold_min=5, hold_max=20)
     th2 = jaxdrn.simulate(TRUTH, u2, dt=DT, servo=PDServo(), x0=x0, t0=15.0).theta
     th2 = th2 + 1e-3 * jax.random.normal(jax.random.PRNGKey(7), th2.shape)
-    res = fit_physics(_guess(), [u1, u2], [th1, th2], dt=DT, where=WHERE, servo=PDServo(),
-                      x0=[None, x0], t0=[0.0, 15.0])
-    for p, s, t in zip(res.params, res.std, WHERE(TRUTH)):
+    res = fit_physics(
+        _guess(),
+        [u1, u2],
+        [th1, th2],
+        dt=DT,
+        where=WHERE,
+        servo=PDServo(),
+        x0=[None, x0],
+        t0=[0.0, 15.0],
+    )
+    for p, s, t in zip(res.params, res.std, WHERE(TRUTH), strict=True):
         assert np.all(np.abs(p - t) < 4 * s)
         assert np.all(s < 0.05 * np.asarray(t))
     assert 0.8e-3 < res.sigma < 1.2e-3
@@ -92,8 +106,16 @@ def test_several_starts_best_by_validation():
     u, theta = _record(noise=1e-3)
     uv, thv = _record(seed=5, noise=1e-3, t0=10.0)
     starts = [WHERE(_guess()), WHERE(_guess((0.5, (1.5, 0.6), 1.5)))]
-    res = fit_physics(TRUTH, u, theta, dt=DT, where=WHERE, servo=PDServo(), starts=starts,
-                      validation=(uv, thv, None, 10.0))
+    res = fit_physics(
+        TRUTH,
+        u,
+        theta,
+        dt=DT,
+        where=WHERE,
+        servo=PDServo(),
+        starts=starts,
+        validation=(uv, thv, None, 10.0),
+    )
     assert len(res.start_losses) == 2 and res.start == int(np.argmin(res.start_losses))
     assert "val_loss" in res.history
     np.testing.assert_allclose(res.params[0], 0.25, rtol=0.03)
@@ -121,8 +143,12 @@ def test_where_errors():
 def test_not_identifiable_named():
     u, theta = _record()
     # R and K_t enter the quasi-static model only as K_t / R: one combination is undetermined
-    with pytest.raises(ValueError, match=r"motors\.R\[0\].*motors\.K_t\[0\]|motors\.K_t\[0\].*motors\.R\[0\]"):
-        fit_physics(TRUTH, u, theta, dt=DT, servo=PDServo(), where=lambda r: (r.motors.R, r.motors.K_t))
+    with pytest.raises(
+        ValueError, match=r"motors\.R\[0\].*motors\.K_t\[0\]|motors\.K_t\[0\].*motors\.R\[0\]"
+    ):
+        fit_physics(
+            TRUTH, u, theta, dt=DT, servo=PDServo(), where=lambda r: (r.motors.R, r.motors.K_t)
+        )
     # the inductance has no effect without the inductance model
     with pytest.raises(ValueError, match=r"motors\.L\[0\] has no effect"):
         fit_physics(TRUTH, u, theta, dt=DT, servo=PDServo(), where=lambda r: (r.arm.mT, r.motors.L))
@@ -148,3 +174,27 @@ def test_standard_errors_match_spread():
     ratio = values.std(axis=0, ddof=1) / stds.mean(axis=0)
     # 20 realisations: the sample std is within about +-35 % of the true one (chi distribution)
     assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
+
+
+def test_records_from_arrays_lists_and_measured_records():
+    from types import SimpleNamespace
+
+    from jaxdrn._physics_fit import prepare_records
+
+    u, theta = _record()
+    kw = dict(dt=DT, dtype=jnp.float64)
+    (a,) = prepare_records(TRUTH, u, theta, **kw)
+    (b,) = prepare_records(TRUTH, SimpleNamespace(u=u, y=theta, dt=DT), None, **kw)
+    np.testing.assert_array_equal(a.u, b.u)
+    np.testing.assert_array_equal(a.theta, b.theta)
+    two = prepare_records(TRUTH, [u, u], [theta, theta], x0=[None, jnp.ones(4)], t0=[0, 3], **kw)
+    np.testing.assert_array_equal(two[1].x0, jnp.ones((2, 2)))
+    assert float(two[1].t0) == 3.0
+    with pytest.raises(ValueError, match="dt"):
+        prepare_records(TRUTH, SimpleNamespace(u=u, y=theta, dt=0.01), None, **kw)
+    with pytest.raises(ValueError, match="x0"):
+        prepare_records(TRUTH, [u, u], [theta, theta], x0=[None], **kw)
+    with pytest.raises(TypeError, match="both"):
+        prepare_records(TRUTH, [u], theta, **kw)
+    with pytest.raises(ValueError, match=r"theta\[0, 1\] is NaN"):
+        prepare_records(TRUTH, u, theta.at[0, 1].set(jnp.nan), **kw)
