@@ -141,3 +141,14 @@ def hybrid_template(config: dict) -> HybridModel:
     # are fine here; the file's values replace them
     fresh = [jnp.zeros(tuple(s), jnp.dtype(d)) for s, d in config["leaves"]]
     return jax.tree_util.tree_unflatten(treedef, fresh)
+
+
+def register() -> None:
+    """Teach `save_model`/`load_model` the hybrid (kind `"hybrid"`), where the registry exists."""
+    from . import _io
+
+    if hasattr(_io, "register_model_kind"):
+        _io.register_model_kind(
+            KIND, HybridModel, config=hybrid_config, template=hybrid_template,
+            check=check_hybrid_config,
+        )  # fmt: skip

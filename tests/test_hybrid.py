@@ -107,3 +107,15 @@ def test_save_load_round_trip(tmp_path):
     )
     with pytest.raises(TypeError, match="UserTerm"):
         hybrid_config(_hybrid(user))
+
+
+def test_save_model_load_model(tmp_path):
+    model = _hybrid(TRUTH)
+    model = eqx.tree_at(lambda m: m.drn.w2, model, 0.1 * jnp.ones_like(model.drn.w2))
+    path = tmp_path / "hybrid.jaxdrn"
+    jaxdrn.save_model(path, model)
+    loaded = jaxdrn.load_model(path)
+    assert isinstance(loaded, HybridModel)
+    assert tree_allclose(loaded, model, rtol=0, atol=0)
+    u = _data()[0]
+    np.testing.assert_array_equal(loaded(u), model(u))
