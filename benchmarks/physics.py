@@ -80,7 +80,7 @@ def _costs(problem, data, x, q: int, repeats: int) -> dict:
         t = time.perf_counter()
         C.block(fn(x))
         compile_s = time.perf_counter() - t
-        timing = C.time_median(lambda fn=fn: fn(x), repeats=repeats)
+        timing = C.time_median(lambda fn=fn: fn(x), repeats=repeats, max_seconds=20)
         row[name] = dict(timing, compile_s=compile_s)
     base = row["simulation"]["median_s"]
     for r in row.values():

@@ -207,6 +207,7 @@ def fit_hybrid(
     optimiser=None,
     stopping=None,
     validation=None,
+    progress=False,
 ) -> HybridFit:
     """Train the network of a `HybridModel` (its physics fixed) on measured joint angles.
 
@@ -214,15 +215,16 @@ def fit_hybrid(
 
     - `model`: the hybrid (e.g. `HybridModel(fit_physics(...).robot, key=..., dt=...)`).
     - `u`, `theta`, `x0`, `t0`: the training records, as for `fit_physics`.
-    - `optimiser`: the optimiser (default Levenberg-Marquardt).
-    - `stopping`: the stopping rules.
+    - `optimiser`: a `jaxdrn.LevenbergMarquardt` (the default) or an optax transformation.
+    - `stopping`: a `jaxdrn.Stopping` (default `Stopping()`).
     - `validation`: optional `(u, theta)` or `(u, theta, x0, t0)` for early stopping.
+    - `progress`: as for `jaxdrn.train`.
 
     **Returns:**
 
     A `HybridFit`.
     """
-    from ._physics_fit import _train_standin, prepare_records, validation_records
+    from ._physics_fit import prepare_records, train_starts, validation_records
 
     if not isinstance(model, HybridModel):
         raise TypeError(f"`model` must be a jaxdrn.HybridModel; got {type(model).__name__}.")
@@ -230,5 +232,8 @@ def fit_hybrid(
     data = prepare_records(model.robot, u, theta, dt=model.dt, x0=x0, t0=t0, dtype=dtype)
     val = validation_records(model.robot, validation, dt=model.dt, dtype=dtype)
     problem = HybridProblem(model)
-    x_best, _, hist, stop = _train_standin(problem, hybrid_x(model), data, val)
+    x_best, hist, stop, _, _ = train_starts(
+        problem, hybrid_x(model)[None], data, val, optimiser=optimiser, stopping=stopping,
+        progress=progress,
+    )  # fmt: skip
     return HybridFit(problem.model_at(x_best), hist, stop)

@@ -19,26 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._problem import AbstractProblem
 from ._robot import Robot
 from ._simulate import _simulate
 
 TRANSFORMS = ("log", "softplus", "none")
-
-
-# TEMPORARY stand-in for the engine's protocol (jaxdrn/_problem.py, not yet on this branch);
-# deleted when the engine lands.
-class AbstractProblem(eqx.Module):
-    """A least-squares identification problem over a flat parameter vector x, shape (P,)."""
-
-    def loss(self, x, data):
-        raise NotImplementedError
-
-    def gauss_newton(self, x, data):
-        raise NotImplementedError
-
-    def loss_and_grad(self, x, data):
-        f, _, jtr = self.gauss_newton(x, data)
-        return f, 2.0 * jtr
 
 
 class Record(NamedTuple):

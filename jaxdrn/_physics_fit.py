@@ -11,6 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._engine import train
+from ._members import train_ensemble
+from ._options import LevenbergMarquardt, Stopping
 from ._physics import PhysicsProblem, Record, physics_problem
 from ._validate import check_finite, check_positive, check_shape
 
@@ -253,44 +256,35 @@ def _structure(problem: PhysicsProblem, flat, single: bool):
     return out[0] if single else tuple(out)
 
 
-@eqx.filter_jit
-def _standin_step(pr, x, f, jtj, jtr, mu, d):
-    from ._lm import lm_step
+def train_starts(problem, x_starts, data, val, *, optimiser, stopping, progress=False):
+    """Train one or several starting points with the engine; the best by its criterion.
 
-    loss = lambda z: pr.loss(z, d)
-    return lm_step(loss, x, f, jtj, jtr, mu, mu_dec=0.1, mu_inc=10.0, mu_max=1e10)
+    **Arguments:**
 
+    - `problem`: the `AbstractProblem`.
+    - `x_starts`: starting points, shape (K, P).
+    - `data`, `val`: training and validation data (validation may be None).
+    - `optimiser`, `stopping`, `progress`: as for `jaxdrn.train` (None: the defaults).
 
-# TEMPORARY stand-in for the engine's `train` (not yet on this branch); deleted when it lands.
-def _train_standin(problem, x, data, val, *, epochs=100, mu=1e-3, min_grad=1e-7, max_fail=6):
-    hist = {"loss": [], "val_loss": [], "mu": []}
-    best_x, best_v, fail, stop = x, np.inf, 0, "epochs"
-    mu = jnp.asarray(mu, x.dtype)
-    for k in range(epochs + 1):
-        f, jtj, jtr = _gauss_newton(problem, x, data)
-        v = float(_loss(problem, x, val)) if val is not None else float(f)
-        hist["loss"].append(float(f))
-        hist["val_loss"].append(v)
-        hist["mu"].append(float(mu))
-        if v < best_v:
-            best_x, best_v, fail = x, v, 0
-        else:
-            fail += 1
-        if k == epochs:
-            break
-        if float(jnp.linalg.norm(2 * jtr)) < min_grad:
-            stop = "min_grad"
-            break
-        if float(mu) > 1e10:
-            stop = "mu_max"
-            break
-        if val is not None and fail >= max_fail:
-            stop = "validation"
-            break
-        x, _, mu, _ = _standin_step(problem, x, f, jtj, jtr, mu, data)
-    if val is None:
-        del hist["val_loss"]
-    return best_x, best_v, hist, stop
+    **Returns:**
+
+    `(x_best, history, stop_reason, criteria, best)`: the chosen start's best point, history and
+    stop reason, every start's criterion (validation loss with validation, else training loss),
+    and the chosen start's index.
+    """
+    optimiser = LevenbergMarquardt() if optimiser is None else optimiser
+    stopping = Stopping() if stopping is None else stopping
+    kw = dict(optimiser=optimiser, stopping=stopping, validation=val, progress=progress)
+    if x_starts.shape[0] == 1:
+        out = train(problem, x_starts[0], data, **kw)
+        key = "val_loss" if val is not None else "loss"
+        crit = [float(np.nanmin(np.asarray(out.history[key], dtype=float)))]
+        return out.x_best, out.history, out.stop_reason, crit, 0
+    ens = train_ensemble(problem, x_starts, data, **kw)
+    best = int(ens.best)
+    out = ens.member(best)
+    crit = [float(v) for v in np.asarray(ens.best_val)]
+    return out.x_best, out.history, out.stop_reason, crit, best
 
 
 def fit_physics(
@@ -310,6 +304,7 @@ def fit_physics(
     transform="log",
     substeps: int = 10,
     rcond: float | None = None,
+    progress=False,
 ) -> PhysicsFit:
     """Fit selected physical parameters of a robot to measured joint angles (grey-box).
 
@@ -329,8 +324,8 @@ def fit_physics(
     - `servo`: the joint servo of the experiment (e.g. `PDServo()`), `None` for open loop.
     - `x0`: initial state of each record (default at rest at theta = 0), one or one per record.
     - `t0`: time of each record's first sample [s].
-    - `optimiser`: the optimiser (default Levenberg-Marquardt).
-    - `stopping`: the stopping rules.
+    - `optimiser`: a `jaxdrn.LevenbergMarquardt` (the default) or an optax transformation.
+    - `stopping`: a `jaxdrn.Stopping` (default `Stopping()`).
     - `validation`: optional `(u, theta)` or `(u, theta, x0, t0)` records for early stopping and
         for choosing among `starts`.
     - `starts`: optional sequence of K starting guesses, each in `where`'s structure; all are
@@ -339,6 +334,7 @@ def fit_physics(
         or "none", or one per selected leaf.
     - `substeps`: RK4 steps per sample (as for `simulate`).
     - `rcond`: relative eigenvalue threshold of the identifiability check (default eps ** 0.6).
+    - `progress`: as for `jaxdrn.train`.
 
     **Returns:**
 
@@ -364,10 +360,9 @@ def fit_physics(
     if notes:
         raise ValueError("fit_physics: parameters not identifiable from these data: "
                          + "; ".join(notes) + ". Fix some of them or add excitation.")  # fmt: skip
-    results = [_train_standin(problem, xs, data, val) for xs in x_starts]
-    crit = [r[1] for r in results]
-    best = int(np.argmin(crit))
-    x_best, _, hist, stop = results[best]
+    x_best, hist, stop, crit, best = train_starts(
+        problem, x_starts, data, val, optimiser=optimiser, stopping=stopping, progress=progress
+    )
     cov, std, sigma = standard_errors(problem, x_best, data, rcond=rcond)
     values = np.concatenate([np.ravel(np.asarray(p)) for p in problem.params(x_best)])
     return PhysicsFit(
