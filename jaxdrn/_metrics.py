@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 
 from ._drn import DRN, _as_signal
+from ._hybrid import HybridModel
 from ._loss import check_data, check_drn
 from ._validate import check_choice
 
@@ -54,7 +55,8 @@ def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
     **Returns:** the metrics dict, arrays of shape (n_out,).
     """
     check_choice("mode", mode, ("free-run", "one-step"))
-    check_drn(model)
+    if not isinstance(model, HybridModel):  # a hybrid runs like a DRN, in free run only
+        check_drn(model)
     check_data(u, y)
     us, ys = (u, y) if isinstance(u, (list, tuple)) else ([u], [y])
     if not isinstance(ys, (list, tuple)) or len(us) != len(ys):

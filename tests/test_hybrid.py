@@ -119,3 +119,12 @@ def test_save_model_load_model(tmp_path):
     assert tree_allclose(loaded, model, rtol=0, atol=0)
     u = _data()[0]
     np.testing.assert_array_equal(loaded(u), model(u))
+
+
+def test_evaluate_accepts_the_hybrid():
+    u, theta = _data()
+    model = _hybrid(TRUTH)
+    scores = jaxdrn.evaluate(model, u, theta)
+    np.testing.assert_allclose(scores["fit"], 100.0, atol=1e-8)
+    with pytest.raises(ValueError, match="free run"):
+        jaxdrn.evaluate(model, u, theta, mode="one-step")
