@@ -79,15 +79,18 @@ def test_recovery_noise_free():
     assert isinstance(res.robot, jaxdrn.Robot)
 
 
-def test_recovery_noisy_two_records_with_x0_t0():
-    # two records, the second starting away from rest and later in time
+def test_two_records_two_starts_with_validation():
+    # two records, the second starting away from rest and later in time; two starting guesses
+    # trained together (vmapped), the better by a validation record from another time window
     u1, th1 = _record(seed=1, noise=1e-3)
     x0 = jnp.array([0.2, -0.1, 0.0, 0.0])
     u2 = jaxdrn.make_signal("random_steps", 2, Q, dt=DT, amplitude=9.0, hold_min=5, hold_max=20)
     th2 = jaxdrn.simulate(TRUTH, u2, dt=DT, servo=PDServo(), x0=x0, t0=15.0).theta
     th2 = th2 + 1e-3 * jax.random.normal(jax.random.PRNGKey(7), th2.shape)
+    uv, thv = _record(seed=5, noise=1e-3, t0=30.0)
+    starts = [WHERE(_guess()), WHERE(_guess((0.5, (1.5, 0.6), 1.5)))]
     res = fit_physics(
-        _guess(),
+        TRUTH,
         [u1, u2],
         [th1, th2],
         dt=DT,
@@ -95,30 +98,15 @@ def test_recovery_noisy_two_records_with_x0_t0():
         servo=PDServo(),
         x0=[None, x0],
         t0=[0.0, 15.0],
+        starts=starts,
+        validation=(uv, thv, None, 30.0),
     )
+    assert len(res.start_losses) == 2 and res.start == int(np.argmin(res.start_losses))
+    assert "val_loss" in res.history
     for p, s, t in zip(res.params, res.std, WHERE(TRUTH), strict=True):
         assert np.all(np.abs(p - t) < 4 * s)
         assert np.all(s < 0.05 * np.asarray(t))
     assert 0.8e-3 < res.sigma < 1.2e-3
-
-
-def test_several_starts_best_by_validation():
-    u, theta = _record(noise=1e-3)
-    uv, thv = _record(seed=5, noise=1e-3, t0=10.0)
-    starts = [WHERE(_guess()), WHERE(_guess((0.5, (1.5, 0.6), 1.5)))]
-    res = fit_physics(
-        TRUTH,
-        u,
-        theta,
-        dt=DT,
-        where=WHERE,
-        servo=PDServo(),
-        starts=starts,
-        validation=(uv, thv, None, 10.0),
-    )
-    assert len(res.start_losses) == 2 and res.start == int(np.argmin(res.start_losses))
-    assert "val_loss" in res.history
-    np.testing.assert_allclose(res.params[0], 0.25, rtol=0.03)
 
 
 def test_where_errors():
