@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxdrn
-from jaxdrn._physics_fit import prepare_records
+from jaxdrn._physics_data import prepare_records
 
 DT = 0.05
 SETS = {

@@ -22,6 +22,8 @@ from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
 from ._physics import SimulationError
+from ._physics_data import prepare_records, validation_records
+from ._physics_fit import train_starts
 from ._robot import Robot
 from ._simulate import _rk4_inductive, _rk4_quasi_static
 from ._uncertainty import SumOf, Uncertainty
@@ -224,8 +226,6 @@ def fit_hybrid(
 
     A `HybridFit`.
     """
-    from ._physics_fit import prepare_records, train_starts, validation_records
-
     if not isinstance(model, HybridModel):
         raise TypeError(f"`model` must be a jaxdrn.HybridModel; got {type(model).__name__}.")
     dtype = jnp.result_type(model.robot.arm.m1)

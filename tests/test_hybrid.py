@@ -10,7 +10,7 @@ from helpers import central_difference, tree_allclose
 import jaxdrn
 from jaxdrn import HybridModel, PDServo, default_robot, deterministic_part
 from jaxdrn._hybrid import HybridProblem, hybrid_x
-from jaxdrn._physics_fit import prepare_records
+from jaxdrn._physics_data import prepare_records
 
 DT = 0.05
 TRUTH = deterministic_part(default_robot())

@@ -36,7 +36,7 @@ def test_gauss_newton_against_finite_differences():
     problem, _ = physics_problem(
         _guess(), WHERE, dt=DT, servo=PDServo(), transform=("log", "softplus", "none")
     )
-    data = jaxdrn._physics_fit.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
+    data = jaxdrn._physics_data.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
     x = problem.coordinates(WHERE(_guess()))
     f, jtj, jtr = eqx.filter_jit(problem.gauss_newton)(x, data)
     loss = jax.jit(lambda z: problem.loss(z, data))
@@ -145,7 +145,7 @@ def test_not_identifiable_named():
 def test_non_finite_simulation_is_inf_not_nan():
     u, theta = _record()
     problem, _ = physics_problem(TRUTH, WHERE, dt=DT, servo=PDServo())
-    data = jaxdrn._physics_fit.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
+    data = jaxdrn._physics_data.prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
     x = problem.coordinates(WHERE(TRUTH)).at[1].set(-60.0)  # R = 1e-26 Ohm: the RK4 blows up
     assert float(problem.loss(x, data)) == np.inf
 
@@ -160,6 +160,7 @@ def test_standard_errors_match_spread():
     values = np.array([np.concatenate([np.ravel(p) for p in f.params]) for f in fits])
     stds = np.array([np.concatenate([np.ravel(s) for s in f.std]) for f in fits])
     ratio = values.std(axis=0, ddof=1) / stds.mean(axis=0)
+    print("spread / standard error:", ratio)
     # 20 realisations: the sample std is within about +-35 % of the true one (chi distribution)
     assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
 
@@ -167,7 +168,7 @@ def test_standard_errors_match_spread():
 def test_records_from_arrays_lists_and_measured_records():
     from types import SimpleNamespace
 
-    from jaxdrn._physics_fit import prepare_records
+    from jaxdrn._physics_data import prepare_records
 
     u, theta = _record()
     kw = dict(dt=DT, dtype=jnp.float64)
