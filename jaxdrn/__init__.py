@@ -20,6 +20,7 @@ from ._experiment import home_command as home_command
 from ._experiment import make_dataset as make_dataset
 from ._experiment import make_signal as make_signal
 from ._experiment import PDServo as PDServo
+from ._experiment import PServo as PServo
 from ._motor import MotorParams as MotorParams
 from ._robot import default_robot as default_robot
 from ._robot import deterministic_part as deterministic_part
@@ -70,6 +71,22 @@ from ._options import Stopping as Stopping
 from ._problem import AbstractProblem as AbstractProblem
 from ._stop import StopReason as StopReason
 from ._train import DRNProblem as DRNProblem
+
+# --- online identification: RTRL sample by sample, payload schedules ---
+from ._uncertainty import PayloadSchedule as PayloadSchedule
+from ._online import AbstractOnlineRule as AbstractOnlineRule
+from ._online import OnlineInfo as OnlineInfo
+from ._online import OnlineState as OnlineState
+from ._online_guard import Safeguards as Safeguards
+from ._online_rules import OnlineGradient as OnlineGradient
+from ._online_rules import OnlineRLS as OnlineRLS
+from ._online_fit import fit_online as fit_online
+from ._online_fit import OnlineResult as OnlineResult
+
+# --- linear baseline: ARX by least squares ---
+from ._arx import ARX as ARX
+from ._arx import choose_arx as choose_arx
+from ._arx import fit_arx as fit_arx
 
 # --- grey-box identification: physical parameters through the differentiable plant ---
 from ._physics import PhysicsProblem as PhysicsProblem

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._drn import DRN
+from ._drn import DRN, stack_drns
 from ._loss import SeqData, check_drn
 from ._members import train_ensemble
 from ._options import Checkpoint, Stopping
@@ -32,12 +32,20 @@ def init_ensemble(keys, hidden: int = 10, **kwargs) -> DRN:
 
     **Returns:** a `DRN` whose arrays have a leading axis of size K.
     """
-    keys = jnp.asarray(keys)
+    try:
+        keys = jnp.asarray(keys)
+    except TypeError:  # e.g. a DRN passed first: the keys come first, then `hidden`
+        raise TypeError(
+            f"`keys` must be an array of K PRNG keys (the first argument); got "
+            f"{type(keys).__name__}."
+        ) from None
     typed = jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)  # jax.random.key vs PRNGKey
     if keys.ndim != (1 if typed else 2) or keys.shape[0] == 0:
         raise ValueError(
             f"`keys` must hold K >= 1 keys, shape (K,) typed or (K, 2) raw; got {keys.shape}."
         )
+    if not typed and keys.dtype != jnp.uint32:
+        raise TypeError(f"`keys` must be PRNG keys (typed, or raw uint32); got dtype {keys.dtype}.")
     return eqx.filter_vmap(lambda k: DRN(hidden, key=k, **kwargs))(keys)
 
 
@@ -196,9 +204,7 @@ def fit_ensemble(
     An `EnsembleResult`.
     """
     if isinstance(models, (list, tuple)):
-        if not models or not all(isinstance(m, DRN) for m in models):
-            raise TypeError("`models` must be a non-empty list of jaxdrn.DRN or a batched DRN.")
-        models = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *models)
+        models = stack_drns(models)  # names the field in which members differ
     check_drn(models, batched=True, name="models")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     optimiser, stopping, checkpoint = options(

@@ -10,11 +10,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._arm import with_payload
+from ._convert import as_array
 from ._motor import _per_joint
 from ._robot import Robot, default_robot, inverse_dynamics
 from ._sharding import gather_members, member_sharding, resolve_mesh, shard_members
 from ._signals import _key, aprbs, chirp, multisine, random_steps
-from ._simulate import simulate
+from ._simulate import check_rk4_step, simulate
 from ._validate import (
     check_choice,
     check_finite,
@@ -30,12 +31,16 @@ SIGNALS = ("aprbs", "random_steps", "multisine", "chirp")
 
 
 class PDServo(eqx.Module):
-    """The conventional decentralized PD joint servo named in the paper's introduction.
+    """A decentralized PD joint servo (the paper's introduction names PD joint control).
 
     A command p [V] in [-10, 10] is a position reference `theta_ref = p * pi/20` rad (so +-10 V maps
     to +-pi/2 rad); the armature voltage is `kp (theta_ref - theta) - kd dtheta` per joint, and the
     amplifier saturates it at `motors.u_max` (done by `simulate`). Evaluated at every RK4 stage: an
-    analog (or kHz-rate digital) servo loop, much faster than the 10 ms identification sample.
+    analog (or kHz-rate digital) servo loop, much faster than the identification sample.
+
+    With the default `kd = 0` this is a **proportional (P) servo**: the damping of the servoed
+    joint comes from the motors' back-EMF and friction alone, not from a derivative term.
+    `PServo()` builds the same servo under that name; pass `kd > 0` for a true PD servo.
 
     **Arguments:**
 
@@ -61,6 +66,23 @@ class PDServo(eqx.Module):
     def __call__(self, theta, dtheta, command):
         """Armature voltage demanded for `command` at state (`theta`, `dtheta`), shape (2,)."""
         return self.kp * (self.ref_scale * command - theta) - self.kd * dtheta
+
+
+class PServo(PDServo):
+    """The default joint servo under its proper name: proportional only (`PDServo` with kd = 0).
+
+    `PServo(kp)` equals `PDServo(kp, kd=0.0)` and is accepted wherever a `PDServo` is.
+
+    **Arguments:**
+
+    - `kp`: proportional gains [V/rad], scalar or shape (2,).
+    - `ref_scale`: reference per command volt [rad/V].
+    """
+
+    def __init__(self, kp=(8.0, 8.0), ref_scale=np.pi / 20):
+        self.kp = kp
+        self.kd = (0.0, 0.0)
+        self.ref_scale = ref_scale
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,6 +211,7 @@ def make_signal(name, key, n_samples, *, dt, amplitude, hold_min, hold_max):
 def _signal(arg, name, key, n, **kw):
     if isinstance(arg, str):
         return make_signal(arg, key, n, **kw)
+    arg = as_array(name, arg)
     check_shape(name, arg, (n, 2))
     check_finite(name, arg)
     return jnp.asarray(arg)
@@ -312,11 +335,14 @@ def make_dataset(
         y_tr, v_tr, y_va, v_va = both(robot)
         pl = None
     else:
-        pl = jnp.asarray(payloads)
+        pl = as_array("payloads", payloads)
         check_shape("payloads", pl, (None,))
         if pl.shape[0] == 0:
             raise ValueError("`payloads` is empty; give at least one payload, or None.")
         check_positive("payloads", pl, allow_zero=True)
+        # simulate cannot check the RK4 step under vmap: check the lightest and heaviest variant
+        for m in {float(jnp.min(pl)), float(jnp.max(pl))}:
+            check_rk4_step(with_payload(robot, m), servo, dt, substeps)
         y_tr, v_tr, y_va, v_va = _payload_runs(lambda m: both(with_payload(robot, m)), pl, mesh)
         u_tr = jnp.broadcast_to(u_tr, (pl.shape[0], n_train, 2))
         u_va = jnp.broadcast_to(u_va, (pl.shape[0], n_val, 2))
