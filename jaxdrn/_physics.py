@@ -189,7 +189,11 @@ class PhysicsProblem(SimulationError):
     def simulate(self, x, record: Record) -> jax.Array:
         """Simulated joint angles of one record at x, shape (Q, 2)."""
         robot = self.robot_at(x)
-        traj = _simulate(robot, record.u, self.dt, record.x0, self.servo, self.substeps, record.t0)
+        # the rollout itself: `simulate`'s host-side checks cannot run on traced parameters, and a
+        # non-finite trial point must reach the optimiser as F = inf, not as an exception
+        traj, _ = _simulate(
+            robot, record.u, self.dt, record.x0, self.servo, self.substeps, record.t0
+        )
         return traj.theta
 
     def residuals(self, x, data) -> jax.Array:

@@ -16,6 +16,7 @@ from ._members import train_ensemble
 from ._options import LevenbergMarquardt, Stopping
 from ._physics import PhysicsProblem, physics_problem
 from ._physics_data import prepare_records, validation_records
+from ._simulate import check_rk4_step
 from ._validate import check_positive
 
 
@@ -239,6 +240,8 @@ def fit_physics(
     problem, single = physics_problem(
         robot, where, dt=dt, servo=servo, substeps=substeps, transform=transform
     )
+    # an RK4 step beyond the plant's stability limit at the start is a named error, not NaN
+    check_rk4_step(robot, servo, float(dt), problem.substeps)
     dtype = problem.scales[0].dtype
     rcond = default_rcond(dtype) if rcond is None else float(rcond)
     data = prepare_records(robot, u, theta, dt=dt, x0=x0, t0=t0, dtype=dtype)

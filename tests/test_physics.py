@@ -187,3 +187,9 @@ def test_records_from_arrays_lists_and_measured_records():
         prepare_records(TRUTH, [u], theta, **kw)
     with pytest.raises(ValueError, match=r"theta\[0, 1\] is NaN"):
         prepare_records(TRUTH, u, theta.at[0, 1].set(jnp.nan), **kw)
+
+
+def test_unstable_substeps_named():
+    u, theta = _record()
+    with pytest.raises(ValueError, match="substeps"):
+        fit_physics(TRUTH, u, theta, dt=DT, where=WHERE, servo=PDServo(), substeps=2)
