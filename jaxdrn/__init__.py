@@ -104,3 +104,16 @@ from ._identify import identify as identify
 from ._identify import normalisation as normalisation
 from ._fit_records import fit_records as fit_records
 from ._fit_records import RecordsFit as RecordsFit
+
+# --- grey-box identification: physical parameters through the differentiable plant ---
+from ._physics import PhysicsProblem as PhysicsProblem
+from ._physics import physics_problem as physics_problem
+from ._physics_fit import fit_physics as fit_physics
+from ._physics_fit import PhysicsFit as PhysicsFit
+from ._hybrid import fit_hybrid as fit_hybrid
+from ._hybrid import HybridFit as HybridFit
+from ._hybrid import HybridModel as HybridModel
+from ._hybrid import HybridProblem as HybridProblem
+from ._hybrid_io import register as _register_hybrid
+
+_register_hybrid()
