@@ -153,7 +153,7 @@ def _variant_data(template, u, y, validation):
 def fit_ensemble(
     models,
     u,
-    y,
+    y=None,
     *,
     variants: bool = False,
     optimiser=None,
@@ -184,11 +184,13 @@ def fit_ensemble(
 
     - `models`: the K initial networks, as a `DRN` with a leading member axis (`init_ensemble`)
         or a list of DRNs of one configuration.
-    - `u`, `y`: the training data as for `fit` (an array or a list of experiments), shared by
-        all members; with `variants=True`, lists of V such datasets, and every initialisation is
-        trained on every variant (K * V members).
+    - `u`, `y`: the training data as for `fit` (an array or a list of experiments, or an
+        `IOData` or a list of them with `y` left out), shared by all members; with
+        `variants=True`, lists of V array datasets, and every initialisation is trained on
+        every variant (K * V members).
     - `variants`: whether `u`, `y` (and `validation`) hold V dataset variants (e.g. payloads).
-    - `validation`: `(u_val, y_val)` as for `fit`; with `variants=True`, a list of V such pairs.
+    - `validation`: `(u_val, y_val)`, an `IOData` or a list of them, as for `fit`; with
+        `variants=True`, a list of V `(u_val, y_val)` pairs.
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
         K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
         formed within each device's share of the members.

@@ -12,6 +12,8 @@ from ._bptt import bptt_loss_and_grad
 from ._convert import as_experiments
 from ._drn import DRN
 from ._loss import as_dataset, check_data, check_drn, raw_sequences
+from ._predict import initial_window
+from ._records_in import model_records
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
@@ -200,7 +202,7 @@ def _convert_data(model, u, y):
 
 
 def loss_and_grad(
-    model: DRN, u, y, *, gradient: str | None = None, u_init=None, y_init=None, method=None
+    model: DRN, u, y=None, *, gradient: str | None = None, u_init=None, y_init=None, method=None
 ):
     """F of eq. (12) (closed-loop sum of squared errors) and its gradient, shaped like the model.
 
@@ -208,11 +210,14 @@ def loss_and_grad(
 
     - `model`: the DRN.
     - `u`, `y`: inputs and targets; one array each, or lists/tuples of arrays for several
-        experiments (F is then summed over them).
+        experiments (F is then summed over them). Or `u` is an `IOData` or a list of them and
+        `y` is left out: each record starts from its initial window (its first h samples, as
+        in `predict`) and F sums over the rest of every record.
     - `gradient`: `"rtrl"` (the default: eqs. 13-14 forward in time with hand-derived explicit
         derivatives), `"vjp"` (RTRL, explicit derivatives by one reverse pass per step), `"jvp"`
         (RTRL with `jax.jvp` forward tangents) or `"bptt"` (reverse mode through the scan).
-    - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros).
+    - `u_init`, `y_init`: initial histories as in `DRN.__call__` (default zeros; not with
+        `IOData`, whose windows give them).
     - `method`: the older name of `gradient`.
 
     **Returns:**
@@ -221,6 +226,24 @@ def loss_and_grad(
     """
     method = derivative_choice(gradient, "method", method)
     check_drn(model)
+    records = model_records(model, u, y)
+    if records is not None:
+        if u_init is not None or y_init is not None:
+            raise TypeError(
+                "`u_init`/`y_init` cannot be given with IOData: each record's first samples "
+                "are its initial window."
+            )
+        f, g = 0.0, None
+        for r in records:  # F of eq. (12) sums over the records, each from its own window
+            u_init, y_init, ur, yr = (
+                jnp.asarray(a, model.w1.dtype) for a in initial_window(model, r)
+            )
+            fr, gr = _loss_and_grad(model, ur, yr, u_init, y_init, method)
+            f = f + fr
+            g = gr if g is None else jax.tree_util.tree_map(jnp.add, g, gr)
+        return f, g
+    if y is None:
+        raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
     u, y = _convert_data(model, u, y)
     check_data(u, y)
     check_finite("u_init", u_init)  # traced inside the jit below, so checked here

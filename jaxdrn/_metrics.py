@@ -1,5 +1,7 @@
 """Identification metrics per output channel, and free-run / one-step-ahead evaluation of a DRN."""
 
+import math
+
 import jax.numpy as jnp
 
 from ._convert import as_array
@@ -45,23 +47,52 @@ def metrics(y, y_hat) -> dict:
     }
 
 
-def evaluate(model: DRN, u, y, *, mode: str = "free-run") -> dict:
+def evaluate(model: DRN, u, y=None, *, mode: str | None = None, k=None) -> dict:
     """Run a DRN on data and score it with `metrics`.
 
     **Arguments:**
 
     - `model`: the DRN.
     - `u`, `y`: inputs and measured outputs; arrays or lists of experiments (their samples are
-        pooled per channel).
-    - `mode`: `"free-run"` (closed-loop simulation from zero initial conditions) or `"one-step"`
-        (series-parallel, one-step-ahead prediction from the measured past outputs).
+        pooled per channel). Or `u` is an `IOData` or a list of them and `y` is left out: each
+        record starts from its initial window (its first h samples, as in `predict`) and the
+        rest is scored, both in free run and k steps ahead (`prediction_metrics`).
+    - `mode`: arrays only: `"free-run"` (the default: closed-loop simulation from zero initial
+        conditions) or `"one-step"` (series-parallel, one-step-ahead prediction from the
+        measured past outputs).
+    - `k`: `IOData` only: the prediction horizon of the k-step-ahead metrics (default 1, the
+        one-step-ahead prediction; any positive integer or `math.inf`).
 
     **Returns:**
 
-    The metrics dict, arrays of shape (n_out,).
+    For arrays, the metrics dict, arrays of shape (n_out,). For `IOData`, a dict with
+    `"free_run"` and `"k_step"` (metrics dicts as `prediction_metrics` gives), `"k"` and
+    `"initial_window"` (the samples of each record not scored).
     """
-    check_choice("mode", mode, ("free-run", "one-step"))
+    from ._predict import check_k, prediction_metrics, window_length  # it builds on this module
+    from ._records_in import model_records
+
     check_drn(model)
+    records = model_records(model, u, y)
+    if records is not None:
+        if mode is not None:
+            raise TypeError(
+                "`mode` applies to arrays; with IOData both free-run and k-step metrics are "
+                "reported (choose the horizon with `k`)."
+            )
+        k = 1 if k is None else check_k(k)
+        return {
+            "free_run": prediction_metrics(model, records, math.inf),
+            "k_step": prediction_metrics(model, records, k),
+            "k": k,
+            "initial_window": window_length(model),
+        }
+    if k is not None:
+        raise TypeError("`k` applies to IOData; with arrays choose `mode` instead.")
+    if y is None:
+        raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
+    mode = "free-run" if mode is None else mode
+    check_choice("mode", mode, ("free-run", "one-step"))
     check_data(u, y)
     us, ys = (u, y) if isinstance(u, (list, tuple)) else ([u], [y])
     if not isinstance(ys, (list, tuple)) or len(us) != len(ys):

@@ -22,6 +22,7 @@ from ._io import model_config
 from ._loss import as_dataset, check_data, check_drn
 from ._options import Checkpoint, Stopping, keyword_options
 from ._problem import AbstractProblem
+from ._records_in import model_records
 from ._rtrl import gauss_newton
 from ._rtrl_lanes import member_fn
 from ._rtrl_lanes import supported as lanes_supported
@@ -108,17 +109,34 @@ _unravel = eqx.filter_jit(lambda template, *xs: tuple(ravel_pytree(template)[1](
 def prepare_data(model: DRN, u, y, validation):
     """Check and stack training and validation data (see `jaxdrn._loss.as_dataset`).
 
+    Arrays are rolled out from zero initial conditions; `IOData` records (or lists of them)
+    from their own initial windows (`jaxdrn._fit_records.window_data`).
+
     **Returns:**
 
     (training `SeqData`, validation `SeqData` or None).
     """
-    u, y = (as_experiments(a, label=k, dtype=model.w1.dtype) for k, a in (("u", u), ("y", y)))
-    check_data(u, y)
-    data = _as_dataset(model, u, y)
+    from ._fit_records import window_data  # that module builds on this one
+
+    records = model_records(model, u, y)
+    if records is not None:
+        data = window_data(model, records)
+    else:
+        if y is None:
+            raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
+        u, y = (as_experiments(a, label=k, dtype=model.w1.dtype) for k, a in (("u", u), ("y", y)))
+        check_data(u, y)
+        data = _as_dataset(model, u, y)
     val = None
     if validation is not None:
+        dt = None if records is None else records[0].dt
+        held = model_records(model, validation, name="validation", dt=dt)
+        if held is not None:
+            return data, window_data(model, held)
         if not isinstance(validation, (tuple, list)) or len(validation) != 2:
-            raise TypeError("`validation` must be a pair (u_val, y_val).")
+            raise TypeError(
+                "`validation` must be a pair (u_val, y_val), an IOData or a list of IOData."
+            )
         validation = [
             as_experiments(a, label=k, dtype=model.w1.dtype, name="validation")
             for k, a in zip(("u", "y"), validation, strict=True)
@@ -146,7 +164,7 @@ def options(
 def fit(
     model: DRN,
     u,
-    y,
+    y=None,
     *,
     optimiser=None,
     gradient: str = "rtrl",
@@ -175,15 +193,19 @@ def fit(
     - `model`: the initial network (its key fixes the run: same model, data and options give
         bit-identical results on the same machine).
     - `u`, `y`: inputs and targets; one array each, or lists/tuples of arrays for several
-        experiments (each rolled out from zero initial conditions; F sums over them).
+        experiments (each rolled out from zero initial conditions; F sums over them). Or `u`
+        is an `IOData` or a list of them and `y` is left out: each record starts from its
+        first h samples (h = the largest input or feedback delay; the initial window, as in
+        `predict`) and F sums over the rest.
     - `optimiser`: `jaxdrn.LevenbergMarquardt(...)` (the default: exact RTRL Jacobians, MATLAB
         trainlm semantics) or any `optax.GradientTransformation`, e.g. `optax.adam(1e-2)` or
         `optax.sgd(1e-3)` (plain gradient descent, as the paper).
     - `gradient`: how derivatives are computed: `"rtrl"`, `"vjp"` or `"jvp"` (RTRL variants, see
         `loss_and_grad`) or `"bptt"` (LM always uses RTRL Jacobians; `"vjp"`/`"jvp"` select how).
     - `stopping`: `jaxdrn.Stopping(epochs=100, goal=0.0, min_grad=1e-7, max_fail=6)`.
-    - `validation`: optional `(u_val, y_val)` (arrays or lists); then training stops after
-        `max_fail` epochs without a new best validation loss and the best network is returned.
+    - `validation`: optional `(u_val, y_val)` (arrays or lists), an `IOData` or a list of
+        them (started from their initial windows); then training stops after `max_fail`
+        epochs without a new best validation loss and the best network is returned.
     - `checkpoint`: `jaxdrn.Checkpoint(path, every=10, resume=False)`: the training state and
         best model are written there atomically every `every` epochs and at the end.
     - `progress`: True prints a line to stderr after each chunk; a callable instead receives
