@@ -19,6 +19,7 @@ from ._drn import DRN, stack_drns
 from ._loss import SeqData, check_drn
 from ._members import train_ensemble
 from ._options import Checkpoint, Stopping
+from ._records_in import is_records
 from ._train import DRNProblem, FitResult, options, prepare_data
 
 
@@ -136,6 +137,11 @@ class EnsembleResult:
 
 
 def _variant_data(template, u, y, validation):
+    if is_records(u) or any(is_records(v) for v in (u if isinstance(u, (list, tuple)) else [])):
+        raise TypeError(
+            "with `variants=True`, `u` and `y` must be lists of array datasets; for IOData "
+            "records, train on each variant's records in its own call."
+        )
     if not isinstance(u, (list, tuple)) or not isinstance(y, (list, tuple)) or len(u) != len(y):
         raise TypeError("with `variants=True`, `u` and `y` must be equally long lists.")
     if not u:

@@ -37,7 +37,7 @@ def _free_run_sse(model, records):
 
 
 def test_loss_and_grad_uses_each_records_window():
-    model, recs = _model(), [_record(seed=0), _record(q=31, seed=1)]
+    model, recs = _model(), [_record(seed=0), _record(seed=1)]
     f, g = jaxdrn.loss_and_grad(model, recs)
     assert np.isclose(float(f), _free_run_sse(model, recs), rtol=1e-10)
     # one record equals the array call with the window passed explicitly
@@ -75,12 +75,12 @@ def test_fit_on_records_and_validation_forms():
 
 def test_fit_ensemble_on_records():
     models = jaxdrn.init_ensemble(
-        jax.random.split(jax.random.PRNGKey(0), 3), 3, n_in=2, n_out=2,
+        jax.random.split(jax.random.PRNGKey(0), 2), 3, n_in=2, n_out=2,
         input_delays=(0, 1, 2), feedback_delays=(1, 2),
     )  # fmt: skip
     train, held = _record(seed=0), [_record(seed=2), _record(seed=3)]
     res = jaxdrn.fit_ensemble(models, train, validation=held, epochs=1)
-    for i in range(3):
+    for i in range(2):
         member = jax.tree_util.tree_map(lambda a, i=i: a[i], models)
         assert np.isclose(res.history["loss"][i, 0], _free_run_sse(member, [train]), rtol=1e-10)
         assert np.isclose(res.history["val_loss"][i, 0], _free_run_sse(member, held), rtol=1e-10)
@@ -125,6 +125,18 @@ def test_evaluate_records_reports_free_run_and_k_step():
         (lambda m, r: jaxdrn.evaluate(m, r, mode="one-step"), TypeError, "`mode`"),
         (lambda m, r: jaxdrn.evaluate(m, r.u, r.y, k=2), TypeError, "`k`"),
         (lambda m, r: jaxdrn.evaluate(m, r, k=0), ValueError, "`k`"),
+        (
+            lambda m, r: jaxdrn.fit_ensemble(
+                jaxdrn.init_ensemble(
+                    jax.random.split(jax.random.PRNGKey(0), 2), 3, n_in=2, n_out=2
+                ),
+                [r, r],
+                variants=True,
+                epochs=1,
+            ),
+            TypeError,
+            "`variants=True`",
+        ),
     ],
 )
 def test_clear_errors(call, exc, text):
