@@ -70,6 +70,7 @@ nav:
   - User guide:
       - The plant: plant.md
       - Models and training: models-and-training.md
+      - The training engine: training-engine.md
       - Identify your own system: identify.md
       - Grey-box identification: grey-box.md
       - Online identification: online.md
@@ -87,3 +88,4 @@ nav:
       - Persistence: api/persistence.md
       - Metrics: api/metrics.md
       - Identification: api/identification.md
+      - Grey-box identification: api/grey-box.md

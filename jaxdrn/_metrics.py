@@ -6,7 +6,6 @@ import jax.numpy as jnp
 
 from ._convert import as_array
 from ._drn import DRN, as_signal
-from ._hybrid import HybridModel
 from ._loss import check_data, check_drn
 from ._validate import check_choice
 
@@ -70,7 +69,9 @@ def evaluate(model: DRN, u, y=None, *, mode: str | None = None, k=None) -> dict:
     `"free_run"` and `"k_step"` (metrics dicts as `prediction_metrics` gives), `"k"` and
     `"initial_window"` (the samples of each record not scored).
     """
-    from ._predict import check_k, prediction_metrics, window_length  # it builds on this module
+    # these build on this module (and the hybrid on the whole engine): imported when called
+    from ._hybrid import HybridModel
+    from ._predict import check_k, prediction_metrics, window_length
     from ._records_in import model_records
 
     if not isinstance(model, HybridModel):  # a hybrid runs like a DRN, in free run only
