@@ -434,7 +434,8 @@ def robustness(per_seed: list, key: str) -> dict:
             out[n][cls] = {
                 "fit": fit,
                 "mean": float(np.mean(fit)),
-                "std": float(np.std(fit, ddof=1)) if len(fit) > 1 else 0.0,
+                # one seed has no spread: null, not a 0.0 that would read as "no variation"
+                "std": float(np.std(fit, ddof=1)) if len(fit) > 1 else None,
                 "reference": ref,
                 "reference_mean": float(np.mean(ref)),
                 "mean_minus_reference": float(np.mean(fit) - np.mean(ref)),
@@ -461,6 +462,8 @@ def targets(block: dict) -> dict:
 
 
 def _ms(e: dict) -> str:
+    if e["std"] is None:  # a single seed
+        return f"{e['mean']:.1f}"
     return f"{e['mean']:.1f} ± {e['std']:.1f}"
 
 
