@@ -114,6 +114,5 @@ from ._hybrid import fit_hybrid as fit_hybrid
 from ._hybrid import HybridFit as HybridFit
 from ._hybrid import HybridModel as HybridModel
 from ._hybrid import HybridProblem as HybridProblem
-from ._hybrid_io import register as _register_hybrid
-
-_register_hybrid()
+# importing the hybrid's file format registers it with save_model/load_model
+from . import _hybrid_io as _hybrid_io

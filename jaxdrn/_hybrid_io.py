@@ -144,11 +144,13 @@ def hybrid_template(config: dict) -> HybridModel:
 
 
 def register() -> None:
-    """Teach `save_model`/`load_model` the hybrid (kind `"hybrid"`), where the registry exists."""
+    """Teach `save_model`/`load_model` the hybrid (kind `"hybrid"`); done when this module loads."""
     from . import _io
 
-    if hasattr(_io, "register_model_kind"):
-        _io.register_model_kind(
-            KIND, HybridModel, config=hybrid_config, template=hybrid_template,
-            check=check_hybrid_config,
-        )  # fmt: skip
+    _io.register_model_kind(
+        KIND, HybridModel, config=hybrid_config, template=hybrid_template,
+        check=check_hybrid_config,
+    )  # fmt: skip
+
+
+register()
