@@ -114,5 +114,6 @@ from ._hybrid import fit_hybrid as fit_hybrid
 from ._hybrid import HybridFit as HybridFit
 from ._hybrid import HybridModel as HybridModel
 from ._hybrid import HybridProblem as HybridProblem
+
 # importing the hybrid's file format registers it with save_model/load_model
 from . import _hybrid_io as _hybrid_io

@@ -368,10 +368,18 @@ FILE_CASES = [
     ("header-not-json", b"JAXDRN-FILE 1\n{not json\n", ValueError, "header"),
     ("header-list", b"JAXDRN-FILE 1\n[1, 2]\n", ValueError, "header"),
     ("sections-not-list", b'JAXDRN-FILE 1\n{"sections": 3}\n', ValueError, "header"),
-    ("section-incomplete", b'JAXDRN-FILE 1\n{"kind": "model", "sections": [{"name": "model"}]}\n',
-     ValueError, "header"),
-    ("wrong-kind", b'JAXDRN-FILE 1\n{"kind": "notes", "sections": []}\n', ValueError,
-     "no jaxdrn model"),
+    (
+        "section-incomplete",
+        b'JAXDRN-FILE 1\n{"kind": "model", "sections": [{"name": "model"}]}\n',
+        ValueError,
+        "header",
+    ),
+    (
+        "wrong-kind",
+        b'JAXDRN-FILE 1\n{"kind": "notes", "sections": []}\n',
+        ValueError,
+        "no jaxdrn model",
+    ),
 ]
 
 
