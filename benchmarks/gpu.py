@@ -21,6 +21,7 @@ import _common as C
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from jax.flatten_util import ravel_pytree
 
 import jaxdrn
@@ -79,7 +80,9 @@ def run(quick: bool = False) -> dict:
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(1), k), M)
         u, y = _signals(q, jnp.float64)
         for method in ("adam", "lm"):
-            kw = dict(method=method, epochs=3, learning_rate=1e-2)
+            # one optimiser object per method, so the timed call reuses the compiled program
+            opt = optax.adam(1e-2) if method == "adam" else jaxdrn.LevenbergMarquardt()
+            kw = dict(optimiser=opt, stopping=jaxdrn.Stopping(epochs=3))
             C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)
             t0 = time.perf_counter()
             out = jaxdrn.fit_ensemble(models, u, y, **kw)
@@ -88,8 +91,9 @@ def run(quick: bool = False) -> dict:
             done = int(np.nanmax(np.sum(np.isfinite(out.history["loss"]), axis=1)))
             res[f"fit_ensemble_{method}_s_per_epoch"] = wall / max(done, 1)
         model = jaxdrn.DRN(M, key=jax.random.key(2))
-        jaxdrn.fit(model, u, y, method="lm", epochs=10)
-        t = C.time_median(lambda: jaxdrn.fit(model, u, y, method="lm", epochs=10).model, repeats=3)
+        kw = dict(optimiser=jaxdrn.LevenbergMarquardt(), stopping=jaxdrn.Stopping(epochs=10))
+        jaxdrn.fit(model, u, y, **kw)
+        t = C.time_median(lambda: jaxdrn.fit(model, u, y, **kw).model, repeats=3)
         res["fit_lm_per_iteration_s"] = t["median_s"] / 10
     res["summary"] = {
         "card": res["card"],

@@ -248,9 +248,10 @@ def long_records(qs, epochs: int) -> list[dict]:
         x = ravel_pytree(model)[0][None]
         lane = lambda x, u, y: lanes_pass(model, x, raw_sequences(model, u, y), want="gn", chunk=1)
         _, rec_lane = C.compile_stats(lane, x, u, y)
-        jaxdrn.fit(model, u, y, method="lm", epochs=epochs)  # compile
+        lm = jaxdrn.LevenbergMarquardt()
+        jaxdrn.fit(model, u, y, optimiser=lm, stopping=jaxdrn.Stopping(epochs=epochs))  # compile
         t0 = time.perf_counter()
-        res = jaxdrn.fit(model, u, y, method="lm", epochs=epochs)
+        res = jaxdrn.fit(model, u, y, optimiser=lm, stopping=jaxdrn.Stopping(epochs=epochs))
         wall = time.perf_counter() - t0
         rows.append(
             {

@@ -108,7 +108,7 @@ def main(argv=None):
                               output_scaling=(0.0, 1.57))  # fmt: skip
     t = time.perf_counter()
     ens = jd.fit_ensemble(models, u_tr, y_tr, validation=(u_va, y_va),
-                          epochs=5 if args.quick else 200)  # fmt: skip
+                          stopping=jd.Stopping(epochs=5 if args.quick else 200))  # fmt: skip
     timings["fit_drn_s"] = time.perf_counter() - t
     drn = ens.best_model
     print(f"DRN ensemble: {timings['fit_drn_s']:.1f} s", flush=True)

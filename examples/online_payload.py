@@ -87,7 +87,10 @@ def train_frozen(args, data, joint, start=None):
         model = jd.DRN(10, key=jax.random.PRNGKey(seed), **SCALING) if start is None else start
         u, y = data.u_train[:, joint], data.y_train[:, joint]
         val = (data.u_val[:, joint], data.y_val[:, joint])
-        result = jd.fit(model, u, y, method="lm", epochs=args.epochs, validation=val)
+        result = jd.fit(
+            model, u, y, optimiser=jd.LevenbergMarquardt(),
+            stopping=jd.Stopping(epochs=args.epochs), validation=val,
+        )  # fmt: skip
         fit = float(jd.evaluate(result.model, *val)["fit"][0])
         if best is None or fit > best[0]:
             best = (fit, result.model)
