@@ -18,6 +18,7 @@ import numpy as np
 
 from ._data import IOData, as_records
 from ._drn import DRN
+from ._loss import check_drn
 from ._metrics import metrics
 
 
@@ -47,13 +48,6 @@ def initial_window(model: DRN, record: IOData):
     u_init = record.u[h - hi : h][::-1]
     y_init = record.y[h - hf : h][::-1]
     return u_init, y_init, record.u[h:], record.y[h:]
-
-
-def check_model(model) -> DRN:
-    """Raise TypeError unless `model` is one (unbatched) DRN."""
-    if not isinstance(model, DRN) or model.w1.ndim != 2:
-        raise TypeError(f"`model` must be a single jaxdrn.DRN; got {type(model).__name__}.")
-    return model
 
 
 def check_k(k) -> int | float:
@@ -130,7 +124,7 @@ def predict(model: DRN, data, k=math.inf):
     **Returns:** the predicted records, `IOData` (samples h.. of each record, `y` predicted, `u`
     as measured) or a list of them, matching `data`.
     """
-    check_model(model)
+    check_drn(model)
     k = check_k(k)
     records = as_records(data)
     for r in records:

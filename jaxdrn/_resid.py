@@ -16,7 +16,8 @@ import math
 import numpy as np
 
 from ._data import as_records
-from ._predict import check_k, check_model, measured_tail, predict
+from ._loss import check_drn
+from ._predict import check_k, measured_tail, predict
 
 Z99 = 2.5758293035489  # two-sided 99 % quantile of N(0, 1)
 
@@ -115,7 +116,7 @@ def residual_analysis(model, data, *, k=1, max_lag: int = 25, bins: int = 30) ->
 
     **Returns:** a `ResidualAnalysis`.
     """
-    check_model(model)
+    check_drn(model)
     k = check_k(k)
     if isinstance(max_lag, bool) or not isinstance(max_lag, (int, np.integer)) or max_lag < 1:
         raise ValueError(f"`max_lag` must be an integer >= 1; got {max_lag!r}.")
@@ -238,7 +239,7 @@ def compare(model, data, *, k=math.inf, path=None):
 
     from ._metrics import metrics
 
-    check_model(model)
+    check_drn(model)
     records = as_records(data)
     pred = predict(model, records, k)
     meas = measured_tail(model, records)
