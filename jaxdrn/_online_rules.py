@@ -5,11 +5,12 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from ._online import FEEDBACK, AbstractOnlineRule
 from ._online_guard import Safeguards, _number, _trace
-from ._validate import check_choice
+from ._validate import check_choice, is_concrete
 
 
 class OnlineRLS(AbstractOnlineRule):
@@ -23,7 +24,9 @@ class OnlineRLS(AbstractOnlineRule):
 
     - `forgetting`: lambda in (0, 1]; 1 weighs all samples equally (a fixed plant).
     - `init_cov`: P at the start, `init_cov * I` (large: trust the data; small: trust the
-        starting network).
+        starting network); or one non-negative value per parameter, shape (n_params,) in the
+        order of `ravel_pytree(model)`, for P = diag(init_cov): a zero holds that parameter
+        fixed (its row and column of P stay zero), e.g. to update only the output layer.
     - `safeguards`: a `Safeguards`.
     - `feedback`: `"a priori"` or `"a posteriori"` (see `AbstractOnlineRule`).
     """
@@ -38,15 +41,26 @@ class OnlineRLS(AbstractOnlineRule):
         self.forgetting = _number("forgetting", forgetting)
         if not isinstance(self.forgetting, jax.Array) and not float(self.forgetting) <= 1.0:
             raise ValueError(f"`forgetting` must be in (0, 1]; got {forgetting!r}.")
-        self.init_cov = _number("init_cov", init_cov)
+        self.init_cov = _init_cov(init_cov)
         self.safeguards = _check_safeguards(safeguards)
         self.feedback = check_choice("feedback", feedback, FEEDBACK)
 
     def initial_cov(self, n_params, dtype):
-        return jnp.asarray(self.init_cov, dtype) * jnp.eye(n_params, dtype=dtype)
+        p0 = self._p0(n_params, dtype)
+        return jnp.diag(p0) if p0.ndim else p0 * jnp.eye(n_params, dtype=dtype)
 
     def initial_trace(self, n_params, dtype):
-        return jnp.asarray(self.init_cov, dtype) * n_params
+        p0 = self._p0(n_params, dtype)
+        return jnp.sum(p0) if p0.ndim else p0 * n_params
+
+    def _p0(self, n_params, dtype):
+        p0 = jnp.asarray(self.init_cov, dtype)
+        if p0.ndim and p0.shape != (n_params,):
+            raise ValueError(
+                f"`init_cov` has shape {p0.shape} but the network has {n_params} parameters; "
+                f"give a scalar or shape ({n_params},)."
+            )
+        return p0
 
     def gain(self, cov, psi, e):
         lam = jnp.asarray(self.forgetting, cov.dtype)
@@ -102,6 +116,23 @@ class OnlineGradient(AbstractOnlineRule):
         if self.normalised:
             step = step / (1.0 + jnp.sum(psi * psi))
         return step, cov, jnp.zeros((), psi.dtype)
+
+
+def _init_cov(value):
+    """A positive scalar, or per-parameter values (n_params,), non-negative, not all zero."""
+    if isinstance(value, (jax.Array, np.ndarray, list, tuple)) and np.ndim(value) >= 1:
+        if isinstance(value, jax.Array) and not is_concrete(value):
+            return value
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim != 1:
+            raise ValueError(f"`init_cov` must be a scalar or shape (n_params,); got {arr.shape}.")
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0) or not np.any(arr > 0):
+            raise ValueError(
+                "`init_cov` per parameter must be finite and non-negative, with at least one "
+                "positive entry."
+            )
+        return arr
+    return _number("init_cov", value)
 
 
 def _check_safeguards(safeguards):
