@@ -19,10 +19,12 @@ Memory: XLA's ``temp_size_in_bytes`` of each compiled function: the online scan 
 Axes (around m = 10, W = 200): W in {50, 200, 1000}, m in {5, 10, 20, 40}. Compile first, then the
 median of repeats of ``block_until_ready``; float64. The machine may be shared: compare ratios.
 
-Tracking: ``examples/online_payload.py`` run as it is (a DRN trained off line at the nominal
-payload, then identified on line while the payload drifts from 0 to 2 kg, and after a 1.5 kg
-step); its per-quarter RMSE and forgetting-factor sweep go into the JSON, its figure to
-``docs/online_payload.png`` (full runs).
+Tracking: ``examples/online_payload.py`` run as it is, with ``--variants`` on full runs (a DRN
+trained off line at the nominal payload, then identified on line while the payload drifts from 0
+to 2 kg, and after a 1.5 kg step; the floor of the plant's deterministic part; the other
+structures and rules on further drift records); its per-quarter RMSE, floor, forgetting-factor
+sweep and variants go into the JSON, its figure to ``docs/online_payload.png`` (full runs).
+The tracking part alone: ``python examples/online_payload.py --variants --out DIR``.
 
 Run: ``python benchmarks/online.py [--quick]``; writes ``results/online.json``.
 """
@@ -131,7 +133,7 @@ def _tracking(quick: bool) -> dict:
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     with tempfile.TemporaryDirectory() as folder:
-        result = example.main(["--out", folder] + (["--quick"] if quick else []))
+        result = example.main(["--out", folder, "--variants"] + (["--quick"] if quick else []))
         figure = C.out_dir(True) / FIGURE.name if quick else FIGURE
         shutil.copyfile(Path(folder) / FIGURE.name, figure)
     return result
@@ -181,11 +183,12 @@ def headline(result: dict) -> list[dict]:
     drift = result["tracking"]["records"]["drift"]
     for joint, entry in drift.items():
         ratio = entry["last_quarter_ratio"]
+        floor = entry["floor"]["rmse"][3] / entry["frozen"]["rmse"][3]
         rows.append(
             {
                 "target": f"0-2 kg payload drift, {joint}: online last-quarter error <= 1/4 frozen",
                 "measured": f"{entry['online']['rmse'][3]:.4f} / {entry['frozen']['rmse'][3]:.4f}"
-                f" rad = {ratio:.2f}",
+                f" rad = {ratio:.2f} (plant floor {floor:.2f})",
                 "verdict": ratio <= 0.25,
             }
         )
@@ -193,36 +196,48 @@ def headline(result: dict) -> list[dict]:
 
 
 def blocks(result: dict) -> dict[str, str]:
-    """Generated blocks of docs/online.md: timing and memory, tracking, forgetting sweep."""
-    return {
+    """Generated blocks of docs/online.md: timing and memory, tracking, forgetting sweep,
+    variants."""
+    tr = result["tracking"]
+    out = {
         "online-cost": markdown(result),
-        "online-tracking": _tracking_table(result["tracking"]),
-        "online-forgetting": _sweep_table(result["tracking"]),
+        "online-tracking": _tracking_table(tr),
+        "online-forgetting": _sweep_table(tr),
     }
+    if "variants" in tr:
+        out["online-variants"] = _variants_table(tr)
+    return out
+
+
+def _setting(tr: dict) -> str:
+    st = tr["settings"]
+    return (
+        f"{st['model'].upper()} DRN, OnlineRLS (forgetting {st['forgetting']}, init_cov "
+        f"{st['init_cov']}, {st['feedback']} feedback)"
+    )
 
 
 def _tracking_table(tr: dict) -> str:
+    joints = lambda rec: {k: v for k, v in rec.items() if k.startswith("joint")}
     lines = [
         "RMSE [rad] of the free-run error per quarter of the record, frozen DRN → DRN identified "
-        f"on line (OnlineRLS, forgetting {tr['settings']['forgetting']}, init_cov "
-        f"{tr['settings']['init_cov']}); {tr['settings']['samples']} samples at dt = 0.05 s. "
-        "Frozen networks' validation FIT at the nominal payload: "
+        f"on line ({_setting(tr)}); {tr['settings']['samples']} samples at dt = 0.05 s. "
+        "Frozen network's validation FIT at the nominal payload: "
         + ", ".join(f"{v:.1f}%" for v in tr["validation_fit_nominal"])
-        + ".",
+        + ". Floor: the plant's deterministic part with the payload schedule known, against the "
+        "full plant (what a model driven by the command alone can reach at best).",
         "",
         "| record | joint | 1st quarter | 2nd | 3rd | 4th | 4th: online / frozen "
-        "| 4th, a posteriori feedback |",
+        "| 4th: floor (/ frozen) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name, joints in tr["records"].items():
-        for joint, e in joints.items():
+    for name, rec in tr["records"].items():
+        for joint, e in joints(rec).items():
             pairs = zip(e["frozen"]["rmse"], e["online"]["rmse"], strict=True)
             cells = [f"{f:.4f} → {o:.4f}" for f, o in pairs]
-            post = e.get("a_posteriori_last_quarter_rmse")
+            floor = e["floor"]["rmse"][3]
             cells.append(f"{e['last_quarter_ratio']:.2f}")
-            cells.append(
-                "—" if post is None else f"{post:.4f} ({post / e['frozen']['rmse'][3]:.2f})"
-            )
+            cells.append(f"{floor:.4f} ({floor / e['frozen']['rmse'][3]:.2f})")
             lines.append(f"| {name} | {joint} | " + " | ".join(cells) + " |")
     ref = tr.get("reference")
     if ref:
@@ -242,10 +257,10 @@ def _tracking_table(tr: dict) -> str:
 
 def _sweep_table(tr: dict) -> str:
     sw = tr["forgetting_sweep"]
-    joints = [k for k in sw if k.startswith("joint")]
+    joints = [f"joint {j + 1}" for j in range(len(sw["frozen_last_quarter_rmse"]))]
     lines = [
-        "Last-quarter RMSE [rad] on the drift record against the forgetting factor "
-        "(frozen: "
+        f"Last-quarter RMSE [rad] on the drift record against the forgetting factor ({_setting(tr)}"
+        " otherwise; frozen: "
         + ", ".join(
             f"{j} {v:.4f}" for j, v in zip(joints, sw["frozen_last_quarter_rmse"], strict=True)
         )
@@ -254,11 +269,47 @@ def _sweep_table(tr: dict) -> str:
         "| forgetting | memory ≈ 1/(1-λ) [samples] | " + " | ".join(joints) + " |",
         "|---|---|" + "---|" * len(joints),
     ]
-    for i, lam in enumerate(sw["forgetting"]):
+    for lam, rmse in zip(sw["forgetting"], sw["online_last_quarter_rmse"], strict=True):
         memory = "∞" if lam >= 1.0 else f"{1.0 / (1.0 - lam):.0f}"
-        lines.append(
-            f"| {lam} | {memory} | " + " | ".join(f"{sw[j][i]:.4f}" for j in joints) + " |"
-        )
+        lines.append(f"| {lam} | {memory} | " + " | ".join(f"{v:.4f}" for v in rmse) + " |")
+    return "\n".join(lines)
+
+
+def _variants_table(tr: dict) -> str:
+    va = tr["variants"]
+    cf = va["confirmation"]
+    mean = lambda rows, j: sum(r[j] for r in rows) / len(rows)
+    lines = [
+        "Last-quarter error online / frozen on the 0 → 2 kg drift, each variant against its own "
+        f"frozen network (trained as above), mean over {len(va['keys'])} drift records "
+        f"(command seeds {', '.join(map(str, va['keys']))}; the default was chosen on these), "
+        "the spread in brackets (min–max).",
+        "",
+        "| variant | joint 1 | joint 2 |",
+        "|---|---|---|",
+    ]
+    for row in va["rows"]:
+        cells = []
+        for j in (0, 1):
+            col = [r[j] for r in row["ratios"]]
+            cells.append(f"{mean(row['ratios'], j):.3f} ({min(col):.3f}–{max(col):.3f})")
+        lines.append(f"| {row['variant']} | " + " | ".join(cells) + " |")
+    if cf["keys"]:
+        lines += [
+            "",
+            f"The default on {len(cf['keys'])} further drift records kept for confirmation "
+            f"(seeds {', '.join(map(str, cf['keys']))}), mean (min–max):",
+            "",
+            "| joint | online / frozen | online [rad] | frozen [rad] | floor [rad] |",
+            "|---|---|---|---|---|",
+        ]
+        for j in (0, 1):
+            col = [r[j] for r in cf["ratio"]]
+            lines.append(
+                f"| joint {j + 1} | {mean(cf['ratio'], j):.3f} ({min(col):.3f}–{max(col):.3f}) "
+                f"| {mean(cf['online'], j):.4f} | {mean(cf['frozen'], j):.4f} "
+                f"| {mean(cf['floor'], j):.4f} |"
+            )
     return "\n".join(lines)
 
 

@@ -288,3 +288,5 @@ def test_payload_example_runs(tmp_path):
             assert all(np.isfinite(entry["online"]["rmse"]))
     drift = result["records"]["drift"]["joint 1"]
     assert drift["online"]["rmse"][3] < drift["frozen"]["rmse"][3]  # it tracks
+    # the floor (the plant's deterministic part, schedule known) is what the command allows
+    assert 0.0 < drift["floor"]["rmse"][3] < drift["online"]["rmse"][3]
