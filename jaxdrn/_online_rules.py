@@ -69,17 +69,50 @@ class OnlineRLS(AbstractOnlineRule):
         # With s = L L^T and g = P psi^T L^-T: K e = g L^-1 e and K psi P = g g^T. Every entry
         # g_i g_j is computed as g_j g_i, so P stays exactly symmetric, and trace(P) follows
         # from |g|^2 without a pass over the new P.
-        if psi.shape[0] == 1:  # no factorisation for a 1 x 1 system
-            root = jnp.sqrt(s[0, 0])
-            g, v = p_psi / root, e / root
-            outer = g[:, 0, None] * g[None, :, 0]
+        n_out = psi.shape[0]
+        if n_out <= _UNROLLED:
+            g, v = _unrolled_solve(s, p_psi, e)
         else:
             chol = jnp.linalg.cholesky(s)
             g = jax.scipy.linalg.solve_triangular(chol, p_psi.T, lower=True).T
             v = jax.scipy.linalg.solve_triangular(chol, e, lower=True)
+        if n_out <= _UNROLLED:  # a sum of rank-one terms, not a reduction over a P x P x n_out
+            outer = sum(g[:, k, None] * g[None, :, k] for k in range(n_out))
+        else:
             outer = jnp.sum(g[:, None, :] * g[None, :, :], axis=-1)
         trace = (_trace(cov) - jnp.sum(g * g)) / lam
         return g @ v, (cov - outer) / lam, trace
+
+
+# Up to this many outputs the n_out x n_out Cholesky factor and the two triangular solves are
+# written out on scalars: inside a scan, a LAPACK call per sample costs more than the whole
+# P x P update of a small network.
+_UNROLLED = 4
+
+
+def _unrolled_solve(s, p_psi, e):
+    """g = p_psi L^-T and v = L^-1 e for s = L L^T (Cholesky), unrolled over the n_out rows.
+
+    **Arguments:**
+
+    - `s`: the symmetric positive definite (n_out, n_out) matrix.
+    - `p_psi`: (n_params, n_out).
+    - `e`: (n_out,).
+
+    **Returns:** (g (n_params, n_out), v (n_out,)).
+    """
+    n = s.shape[0]
+    chol = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = s[j, j] - sum(chol[j][k] * chol[j][k] for k in range(j))
+        chol[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            chol[i][j] = (s[i, j] - sum(chol[i][k] * chol[j][k] for k in range(j))) / chol[j][j]
+    g, v = [], []
+    for i in range(n):
+        g.append((p_psi[:, i] - sum(chol[i][k] * g[k] for k in range(i))) / chol[i][i])
+        v.append((e[i] - sum(chol[i][k] * v[k] for k in range(i))) / chol[i][i])
+    return jnp.stack(g, axis=1), jnp.stack(v)
 
 
 class OnlineGradient(AbstractOnlineRule):
