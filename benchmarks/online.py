@@ -51,20 +51,24 @@ EXAMPLE = C.HERE.parent / "examples" / "online_payload.py"
 FIGURE = C.HERE.parent / "docs" / "online_payload.png"
 
 
-def _data(q, seed=0):
-    u = jax.random.uniform(jax.random.PRNGKey(seed), (q,), minval=-1.0, maxval=1.0)
-    y = jd.DRN(10, key=jax.random.PRNGKey(seed + 1))(u)
+def _data(q, seed=0, n=1):
+    shape = (q,) if n == 1 else (q, n)
+    u = jax.random.uniform(jax.random.PRNGKey(seed), shape, minval=-1.0, maxval=1.0)
+    y = jd.DRN(10, key=jax.random.PRNGKey(seed + 1), n_in=n, n_out=n)(u)
     return u, y
 
 
-def _online_case(m, q, rule, repeats):
-    model = jd.DRN(m, key=jax.random.PRNGKey(0))
-    u, y = _data(q)
+def _online_case(m, q, rule, repeats, n=1):
+    model = jd.DRN(m, key=jax.random.PRNGKey(0), n_in=n, n_out=n)
+    u, y = _data(q, n=n)
     state = rule.init(model)
     fn = lambda st, uu, yy: _run(rule, st.model, st, uu, yy)[1]
     compiled, rec = C.compile_stats(fn, state, u, y)
     t = C.time_median(lambda: compiled(state, u, y), repeats=repeats)
-    return {**rec, **t, "per_sample_s": t["median_s"] / q, "Q": q, "m": m, "P": model.n_params}
+    return {
+        **rec, **t, "per_sample_s": t["median_s"] / q, "Q": q, "m": m, "P": model.n_params,
+        "n_out": n,
+    }  # fmt: skip
 
 
 def _stepwise_case(m, repeats):
@@ -119,6 +123,9 @@ def run(quick: bool) -> dict:
             for w in windows if m == 10 else (200,):
                 add(variant, **_window_case(m, w, kind, repeats))
         print(f"m = {m} done", flush=True)
+    # the payload example's network: two inputs, two outputs (the RLS gain solves 2 x 2)
+    post = jd.OnlineRLS(0.998, init_cov=0.001, feedback="a posteriori")
+    add("online_rls_mimo", **_online_case(10, q_online, post, repeats, n=2))
     for q in q_memory:
         rec = _online_case(10, q, rls, 1)
         add("online_rls_memory", **{k: rec[k] for k in ("Q", "m", "temp_bytes", "output_bytes")})
@@ -343,6 +350,13 @@ def markdown(result: dict) -> str:
             c = _find(cases, v, m=10, W=w)
             cells += [C.fmt_s(c["per_sample_s"]), C.fmt_bytes(c.get("temp_bytes"))]
         lines.append(f"| {w} | " + " | ".join(cells) + " |")
+    mimo = _find(cases, "online_rls_mimo")
+    if mimo:
+        lines += [
+            "",
+            f"MIMO DRN (2 inputs, 2 outputs, m = 10, P = {mimo['P']}, a-posteriori feedback, the "
+            f"payload example's network): {C.fmt_s(mimo['per_sample_s'])} per sample.",
+        ]
     mem = result["summary"]["online_temp_bytes_by_Q"]
     lines += [
         "",
