@@ -10,7 +10,10 @@
    values of the plant's deterministic part; everything else is the nominal robot.
 3. DRN-only: one MIMO DRN (m = 10) on the same block, an ensemble, best member by the validation
    record. 4. The hybrid: the fitted physics with a DRN torque (`HybridModel`), trained by
-   `fit_hybrid` on the same block and stopped on the validation record.
+   `fit_hybrid` on the same block, (a) stopped on the validation record, (b) without
+   validation stopping (all epochs, the last weights), and the joint fit: the physical
+   parameters and the network trained together by the same engine, (c) stopped on the
+   validation record, (d) without validation stopping.
 5. Test records, one window of time each after the training and validation records (each settled
    at the home command first): three per input class (APRBS, random steps, multisine, chirp).
    Each model, and the reference (`deterministic_part` of the plant, the practical limit of a
@@ -41,6 +44,9 @@ CLASSES = ("aprbs", "random_steps", "multisine", "chirp")
 WHERE = lambda r: (r.arm.mT, r.motors.R, r.motors.K_b, r.motors.J_a, r.uncertainty.Fc)  # noqa: E731
 # the starting guess: each fitted value times these factors (20-60 % away from the truth)
 FACTORS = (1.6, (0.7, 1.4), (1.3, 0.8), (1.4, 0.6), 0.6)
+COLUMNS = {"physics": "physics", "drn": "DRN", "hybrid": "hybrid", "hybrid_nostop":
+           "hybrid, no val. stop", "joint": "joint", "joint_nostop": "joint, no val. stop",
+           "reference": "reference"}  # fmt: skip
 
 
 def test_records(robot, servo, n, per_class, t_start):
@@ -113,48 +119,67 @@ def main(argv=None):
     drn = ens.best_model
     print(f"DRN ensemble: {timings['fit_drn_s']:.1f} s", flush=True)
 
-    # 4. the hybrid on the fitted physics
+    # 4. the hybrid on the fitted physics: with and without validation stopping, and the joint
+    # fit (physics parameters and network together), with and without
     hyb0 = jd.HybridModel(phys.robot, key=jax.random.PRNGKey(1), hidden=4, servo=servo, dt=DT)
-    t = time.perf_counter()
-    hyb = jd.fit_hybrid(hyb0, u_tr, y_tr, validation=(u_va, y_va, None, t_val))
-    timings["fit_hybrid_s"] = time.perf_counter() - t
-    print(f"fit_hybrid: {timings['fit_hybrid_s']:.1f} s, stop {hyb.stop_reason}", flush=True)
+    hyb_epochs = jd.Stopping(epochs=5 if args.quick else 100)
+    variants = {
+        "hybrid": dict(validation=(u_va, y_va, None, t_val)),
+        "hybrid_nostop": dict(stopping=hyb_epochs),
+        "joint": dict(validation=(u_va, y_va, None, t_val), where=WHERE),
+        "joint_nostop": dict(stopping=hyb_epochs, where=WHERE),
+    }
+    hybs = {}
+    for name, kw in variants.items():
+        t = time.perf_counter()
+        hybs[name] = jd.fit_hybrid(hyb0, u_tr, y_tr, **kw)
+        timings[f"fit_{name}_s"] = time.perf_counter() - t
+        h = hybs[name]
+        kept = int(np.argmin(h.history.get("val_loss", h.history["loss"])))
+        print(f"fit_hybrid {name}: {timings[f'fit_{name}_s']:.1f} s, stop {h.stop_reason}, "
+              f"{len(h.history['loss']) - 1} epochs, kept epoch {kept}", flush=True)  # fmt: skip
 
     # 5. scores
     def sim_phys(u, x0, t0):
         return jd.simulate(phys.robot, u, dt=DT, servo=servo, x0=x0, t0=t0).theta
 
-    sim_hyb = lambda u, x0, t0: hyb.model.simulate(u, x0=x0, t0=t0)[0]  # noqa: E731
+    def sim_of(h):
+        return lambda u, x0, t0: h.model.simulate(u, x0=x0, t0=t0)[0]
+
     sim_drn = lambda u, x0, t0: drn(u)  # noqa: E731 -- a DRN starts from zero histories
+    sims = {"physics": sim_phys, "drn": sim_drn} | {k: sim_of(h) for k, h in hybs.items()}
     det_val = jd.simulate(truth, u_va, dt=DT, servo=servo, t0=t_val).theta
-    table = {"validation": {
-        "physics": fit_percent(y_va, sim_phys(u_va, None, t_val)),
-        "drn": fit_percent(y_va, sim_drn(u_va, None, t_val)),
-        "hybrid": fit_percent(y_va, sim_hyb(u_va, None, t_val)),
-        "reference": fit_percent(y_va, det_val),
-    }}  # fmt: skip
+    table = {"validation": {k: fit_percent(y_va, f(u_va, None, t_val)) for k, f in sims.items()}}
+    table["validation"]["reference"] = fit_percent(y_va, det_val)
     recs = test_records(plant, servo, n_test, per_class, t_val + n_train * DT)
     for cls, items in recs.items():
         row = {}
-        for name, sim in (("physics", sim_phys), ("drn", sim_drn), ("hybrid", sim_hyb)):
+        for name, sim in sims.items():
             row[name] = np.mean(
                 [fit_percent(r["y"], sim(r["u"], r["x0"], r["t0"])) for r in items], 0
             ).tolist()
         row["reference"] = np.mean([fit_percent(r["y"], r["ref"]) for r in items], 0).tolist()
         table[cls] = row
 
-    lines = ["| record | joint | physics | DRN | hybrid | reference |", "|---|---|---|---|---|---|"]
+    cols = list(COLUMNS)
+    lines = ["| record | joint | " + " | ".join(COLUMNS.values()) + " |",
+             "|---|---|" + "---|" * len(cols)]  # fmt: skip
     for rec, row in table.items():
         for j in range(2):
-            cells = " | ".join(
-                f"{row[m][j]:.1f}" for m in ("physics", "drn", "hybrid", "reference")
-            )
+            cells = " | ".join(f"{row[m][j]:.1f}" for m in cols)
             lines.append(f"| {rec} | {j + 1} | {cells} |")
     md = "\n".join(lines)
     print(md)
-    result = dict(params=params, fit=table, timings=timings, physics_stop=str(phys.stop_reason),
-                  hybrid_stop=str(hyb.stop_reason), sigma=phys.sigma,
-                  physics_history=phys.history, hybrid_history=hyb.history, n_train=n_train,
+    # the joint fit's physical values, beside fit_physics' ones
+    joint_params = {
+        k: dict(zip(hybs[k].names, flat(WHERE(hybs[k].model.robot)).tolist(), strict=True))
+        for k in ("joint", "joint_nostop")
+    }
+    result = dict(params=params, joint_params=joint_params, fit=table, timings=timings,
+                  physics_stop=str(phys.stop_reason), sigma=phys.sigma,
+                  hybrid_stop={k: str(h.stop_reason) for k, h in hybs.items()},
+                  physics_history=phys.history,
+                  hybrid_history={k: h.history for k, h in hybs.items()}, n_train=n_train,
                   n_test=n_test, per_class=per_class, jax=jax.__version__)  # fmt: skip
     (out / "physics.json").write_text(json.dumps(result, indent=1))
     (out / "physics.md").write_text(md + "\n")
@@ -169,10 +194,10 @@ def main(argv=None):
     recs_names = list(table)
     xs = np.arange(len(recs_names))
     for j, ax in enumerate(axes):
-        for k, (m, label) in enumerate(
-            (("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"))
-        ):
-            ax.bar(xs + (k - 1) * 0.27, [table[r][m][j] for r in recs_names], 0.27, label=label)
+        bars = (("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"),
+                ("hybrid_nostop", "hybrid, no val. stop"), ("joint", "joint"))  # fmt: skip
+        for k, (m, label) in enumerate(bars):
+            ax.bar(xs + (k - 2) * 0.16, [table[r][m][j] for r in recs_names], 0.16, label=label)
         ax.plot(xs, [table[r]["reference"][j] for r in recs_names], "k_", ms=28, mew=2,
                 label="reference")  # fmt: skip
         ax.set_xticks(xs, recs_names, rotation=15)

@@ -21,7 +21,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
-from ._physics import SimulationError
+from ._physics import PhysicsProblem, SimulationError, physics_problem
 from ._physics_data import prepare_records, validation_records
 from ._physics_fit import train_starts
 from ._robot import Robot
@@ -152,19 +152,30 @@ def _rollout(model: HybridModel, u, state, t0):
 
 
 class HybridProblem(SimulationError):
-    """Free-run angle error of a `HybridModel` over its DRN weights (flat, `ravel_pytree` order).
+    """Free-run angle error of a `HybridModel` over its DRN weights, and optionally over
+    physical parameters of its robot trained together with them.
+
+    x is the flat network weights (`ravel_pytree` order); with `physics`, the coordinates of the
+    selected robot parameters (as for `PhysicsProblem`) come first.
 
     **Attributes:**
 
-    - `model`: the hybrid whose network is trained (its physics stays fixed).
+    - `model`: the hybrid whose network is trained.
+    - `physics`: `None` (the physics stays fixed) or the `PhysicsProblem` of the robot
+        parameters trained jointly with the network.
     """
 
     model: HybridModel
+    physics: PhysicsProblem | None = None
 
     def model_at(self, x) -> HybridModel:
-        """The hybrid with the network weights x."""
-        drn = ravel_pytree(self.model.drn)[1](x)
-        return eqx.tree_at(lambda m: m.drn, self.model, drn)
+        """The hybrid at x (network weights, and robot parameters with `physics`)."""
+        p = 0 if self.physics is None else self.physics.n_params
+        drn = ravel_pytree(self.model.drn)[1](x[p:])
+        model = eqx.tree_at(lambda m: m.drn, self.model, drn)
+        if self.physics is not None:
+            model = eqx.tree_at(lambda m: m.robot, model, self.physics.robot_at(x[:p]))
+        return model
 
     def residuals(self, x, data):
         """theta_sim - theta of every record, flattened and concatenated."""
@@ -173,14 +184,19 @@ class HybridProblem(SimulationError):
         return jnp.concatenate(out)
 
 
-def hybrid_x(model: HybridModel) -> jax.Array:
-    """The flat network weights of a hybrid (the x of `HybridProblem`)."""
-    return ravel_pytree(model.drn)[0]
+def hybrid_x(model: HybridModel, physics: PhysicsProblem | None = None) -> jax.Array:
+    """The x of `HybridProblem(model, physics)` at the model's current values."""
+    net = ravel_pytree(model.drn)[0]
+    if physics is None:
+        return net
+    leaves = jax.tree_util.tree_leaves(model.robot)
+    current = tuple(leaves[i] for i in physics.indices)
+    return jnp.concatenate([physics.coordinates(current).astype(net.dtype), net])
 
 
 def n_weights(model: HybridModel) -> int:
     """Number of trained weights of the hybrid's network."""
-    return int(np.size(hybrid_x(model)))
+    return int(np.size(ravel_pytree(model.drn)[0]))
 
 
 @dataclasses.dataclass
@@ -192,11 +208,13 @@ class HybridFit:
     - `model`: the trained `HybridModel` (best by validation loss when validation was given).
     - `history`: per-epoch lists, "loss", "val_loss" with validation, "mu" for LM.
     - `stop_reason`: why training stopped.
+    - `names`: the robot parameters trained with the network (`where=`), one per scalar, or ().
     """
 
     model: HybridModel
     history: dict
     stop_reason: object
+    names: tuple[str, ...] = ()
 
 
 def fit_hybrid(
@@ -209,9 +227,12 @@ def fit_hybrid(
     optimiser=None,
     stopping=None,
     validation=None,
+    where=None,
+    transform="log",
     progress=False,
 ) -> HybridFit:
-    """Train the network of a `HybridModel` (its physics fixed) on measured joint angles.
+    """Train the network of a `HybridModel` on measured joint angles, its physics fixed or
+    selected physical parameters trained together with it (a joint fit).
 
     **Arguments:**
 
@@ -220,6 +241,10 @@ def fit_hybrid(
     - `optimiser`: a `jaxdrn.LevenbergMarquardt` (the default) or an optax transformation.
     - `stopping`: a `jaxdrn.Stopping` (default `Stopping()`).
     - `validation`: optional `(u, theta)` or `(u, theta, x0, t0)` for early stopping.
+    - `where`: `None` (train the network only) or robot parameters to train jointly with the
+        network, as for `fit_physics` (e.g. `lambda r: (r.arm.mT, r.uncertainty.Fc)`); their
+        current values in `model.robot` are the start.
+    - `transform`: their reparameterisation, as for `fit_physics`.
     - `progress`: as for `jaxdrn.train`.
 
     **Returns:**
@@ -231,9 +256,14 @@ def fit_hybrid(
     dtype = jnp.result_type(model.robot.arm.m1)
     data = prepare_records(model.robot, u, theta, dt=model.dt, x0=x0, t0=t0, dtype=dtype)
     val = validation_records(model.robot, validation, dt=model.dt, dtype=dtype)
-    problem = HybridProblem(model)
+    physics = None
+    if where is not None:
+        physics, _ = physics_problem(model.robot, where, dt=model.dt, servo=model.servo,
+                                     substeps=model.substeps, transform=transform)  # fmt: skip
+    problem = HybridProblem(model, physics)
     x_best, hist, stop, _, _ = train_starts(
-        problem, hybrid_x(model)[None], data, val, optimiser=optimiser, stopping=stopping,
-        progress=progress,
+        problem, hybrid_x(model, physics)[None], data, val, optimiser=optimiser,
+        stopping=stopping, progress=progress,
     )  # fmt: skip
-    return HybridFit(problem.model_at(x_best), hist, stop)
+    names = () if physics is None else physics.names
+    return HybridFit(problem.model_at(x_best), hist, stop, names)
