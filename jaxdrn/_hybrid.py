@@ -97,6 +97,11 @@ class HybridModel(eqx.Module):
 
     n_in = 2
     n_out = 2
+    # On measured records (`jaxdrn.predict` and what builds on it) the state at sample t is
+    # estimated from the measured angles y(t), y(t - 1): the hybrid's "feedback delays" are 2
+    # measured samples, so each record's first two samples are its initial window.
+    max_input_delay = 0
+    max_feedback_delay = 2
 
     def simulate(self, u, *, x0=None, t0=0.0):
         """Simulate the hybrid; returns `(theta, dtheta, tau)`, each (Q, 2).
@@ -124,31 +129,45 @@ class HybridModel(eqx.Module):
         return self.simulate(u)[0]
 
 
-@eqx.filter_jit
-def _rollout(model: HybridModel, u, state, t0):
+def _sample(model: HybridModel, x, past, uk, t):
+    """One sample of the hybrid: the DRN torque from (command, state, past torques), then the
+    robot's RK4 substeps with it held. `past` (hist, 2) holds the normalised past torques, row
+    d - 1 = tau(t - d). Returns the new state, the new `past` and the normalised torque."""
     robot, drn, servo, h = model.robot, model.drn, model.servo, model.dt / model.substeps
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static
-    scale_in = jnp.asarray(FEATURE_SCALE, u.dtype)
-    scale_out = jnp.asarray(TORQUE_SCALE, u.dtype)
-    hist = max(drn.feedback_delays)
+    z_in = jnp.concatenate([uk, x[0], x[1]]) / jnp.asarray(FEATURE_SCALE, x.dtype)
+    z_fb = jnp.concatenate([past[d - 1] for d in drn.feedback_delays])
+    c = drn.cell(z_in, z_fb)  # eqs. (9)-(11)
+    rob = _with_torque(robot, jnp.asarray(TORQUE_SCALE, x.dtype) * c)
+    sub = lambda j, x: step(rob, servo, x, uk, t + j * h, h).astype(x.dtype)  # noqa: E731
+    x = jax.lax.fori_loop(0, model.substeps, sub, x)
+    return x, jnp.concatenate([c[None], past[:-1]], axis=0), c
 
-    def sample(carry, inp):
-        x, past = carry  # past: (hist, 2) normalised torques, row k-1 = tau(t-k)
+
+def _history_rows(model: HybridModel) -> int:
+    return max(model.drn.feedback_delays)
+
+
+@eqx.filter_jit
+def _rollout_states(model: HybridModel, u, state, t0):
+    """Free run from `state` (zero past torques): the states after each sample (Q, rows, 2) and
+    the normalised torques (Q, 2)."""
+
+    def body(carry, inp):
+        x, past = carry
         uk, k = inp
-        t = t0 + k * model.dt
-        z_in = jnp.concatenate([uk, x[0], x[1]]) / scale_in
-        z_fb = jnp.concatenate([past[d - 1] for d in drn.feedback_delays])
-        c = drn.cell(z_in, z_fb)  # eqs. (9)-(11)
-        rob = _with_torque(robot, scale_out * c)
-        sub = lambda j, x: step(rob, servo, x, uk, t + j * h, h).astype(x.dtype)
-        x = jax.lax.fori_loop(0, model.substeps, sub, x)
-        past = jnp.concatenate([c[None], past[:-1]], axis=0)
-        return (x, past), (x[0], x[1], scale_out * c)
+        x, past, c = _sample(model, x, past, uk, t0 + k * model.dt)
+        return (x, past), (x, c)
 
     ks = jnp.arange(u.shape[0], dtype=u.dtype)
-    init = (state, jnp.zeros((hist, 2), u.dtype))
-    _, (theta, dtheta, tau) = jax.lax.scan(sample, init, (u, ks))
-    return theta, dtheta, tau
+    init = (state, jnp.zeros((_history_rows(model), 2), u.dtype))
+    _, (xs, cs) = jax.lax.scan(body, init, (u, ks))
+    return xs, cs
+
+
+def _rollout(model: HybridModel, u, state, t0):
+    xs, cs = _rollout_states(model, u, state, t0)
+    return xs[:, 0], xs[:, 1], jnp.asarray(TORQUE_SCALE, u.dtype) * cs
 
 
 class HybridProblem(SimulationError):

@@ -96,8 +96,20 @@ _one_step = eqx.filter_jit(
 )
 
 
+def check_model(model) -> None:
+    """Raise TypeError unless `model` is a single DRN or a `HybridModel`."""
+    from ._hybrid import HybridModel  # imported when called: the hybrid builds on this module
+
+    if not isinstance(model, HybridModel):
+        check_drn(model)
+
+
 def predict_arrays(model: DRN, record: IOData, k) -> np.ndarray:
     """k-step-ahead predictions of one record from sample h on, (Q - h, n_out), physical units."""
+    if not isinstance(model, DRN):  # a HybridModel (see `check_model`)
+        from ._hybrid_predict import predict_record
+
+        return predict_record(model, record, k)
     u_init, y_init, u, y = initial_window(model, record)
     if k == math.inf or k >= u.shape[0]:
         c = _free_run(model, u, u_init, y_init)
@@ -116,7 +128,8 @@ def predict(model: DRN, data, k=math.inf):
 
     **Arguments:**
 
-    - `model`: a trained DRN.
+    - `model`: a trained DRN, or a `HybridModel` (its window is 2 samples, from which the state
+      is estimated; see the grey-box docs for what k means for it).
     - `data`: an `IOData` or a list of them.
     - `k`: prediction horizon: 1 (one-step-ahead, series-parallel), any integer, or `math.inf`
       (free-run simulation: only the initial window is measured).
@@ -124,7 +137,7 @@ def predict(model: DRN, data, k=math.inf):
     **Returns:** the predicted records, `IOData` (samples h.. of each record, `y` predicted, `u`
     as measured) or a list of them, matching `data`.
     """
-    check_drn(model)
+    check_model(model)
     k = check_k(k)
     records = as_records(data)
     for r in records:

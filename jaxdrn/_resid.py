@@ -16,8 +16,7 @@ import math
 import numpy as np
 
 from ._data import as_records
-from ._loss import check_drn
-from ._predict import check_k, measured_tail, predict
+from ._predict import check_k, check_model, measured_tail, predict
 
 Z99 = 2.5758293035489  # two-sided 99 % quantile of N(0, 1)
 
@@ -106,7 +105,7 @@ def residual_analysis(model, data, *, k=1, max_lag: int = 25, bins: int = 30) ->
 
     **Arguments:**
 
-    - `model`: a trained DRN.
+    - `model`: a trained DRN or `HybridModel`.
     - `data`: test records, an `IOData` or a list of them (not the training data, for an honest
       test). Each record's initial window is measured, not predicted.
     - `k`: horizon of the residuals: 1 (one-step-ahead prediction errors, as MATLAB's `resid`)
@@ -116,7 +115,7 @@ def residual_analysis(model, data, *, k=1, max_lag: int = 25, bins: int = 30) ->
 
     **Returns:** a `ResidualAnalysis`.
     """
-    check_drn(model)
+    check_model(model)
     k = check_k(k)
     if isinstance(max_lag, bool) or not isinstance(max_lag, (int, np.integer)) or max_lag < 1:
         raise ValueError(f"`max_lag` must be an integer >= 1; got {max_lag!r}.")
@@ -228,7 +227,7 @@ def compare(model, data, *, k=math.inf, path=None):
 
     **Arguments:**
 
-    - `model`: a trained DRN.
+    - `model`: a trained DRN or `HybridModel`.
     - `data`: an `IOData` or a list of them (one column of plots each).
     - `k`: prediction horizon (default the free-run simulation).
     - `path`: optional file to save the figure to.
@@ -239,7 +238,7 @@ def compare(model, data, *, k=math.inf, path=None):
 
     from ._metrics import metrics
 
-    check_drn(model)
+    check_model(model)
     records = as_records(data)
     pred = predict(model, records, k)
     meas = measured_tail(model, records)

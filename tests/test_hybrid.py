@@ -1,5 +1,7 @@
 """The hybrid physics + DRN model: physics at initialisation, sensitivities, training, save/load."""
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -128,3 +130,72 @@ def test_evaluate_accepts_the_hybrid():
     np.testing.assert_allclose(scores["fit"], 100.0, atol=1e-8)
     with pytest.raises(ValueError, match="free run"):
         jaxdrn.evaluate(model, u, theta, mode="one-step")
+
+
+def _trained_like():
+    # non-zero output weights, so the torque and its fed-back history matter
+    model = _hybrid(TRUTH)
+    return eqx.tree_at(
+        lambda m: (m.drn.w2, m.drn.b2),
+        model,
+        (0.3 * jnp.ones_like(model.drn.w2), jnp.array([0.05, -0.02])),
+    )
+
+
+def test_predict_k_steps_against_a_plain_loop():
+    from jaxdrn import _hybrid as H
+
+    u, theta = _data()
+    record = jaxdrn.IOData(u, theta, DT)
+    model = _trained_like()
+    # free run: the state from the window (angles y[1], velocity (y[1] - y[0]) / dt), t0 = 2 dt
+    x0 = jnp.concatenate([theta[1], (theta[1] - theta[0]) / DT])
+    free = model.simulate(u[2:], x0=x0, t0=2 * DT)[0]
+    np.testing.assert_allclose(jaxdrn.predict(model, record).y, free, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jaxdrn.predict(model, record, 10_000).y, free, atol=1e-12)
+    free_c = H._rollout_states(model, u[2:], jnp.reshape(x0, (2, 2)), 2 * DT)[1]
+    k = 3
+    pred = jaxdrn.predict(model, record, k).y
+    sample = eqx.filter_jit(H._sample)
+    assert pred.shape == (Q - 2, 2)
+    for n in (0, 1, 2, 7, Q - 3):
+        if n < k - 1:  # fewer than k samples after the window: predicted from the window
+            ref = free[n]
+        else:  # re-started k samples earlier from the measured state, past torques of the free run
+            j = n - k + 1
+            x = jnp.stack([theta[1 + j], (theta[1 + j] - theta[j]) / DT])
+            past = jnp.stack([free_c[j - 1] if j >= 1 else jnp.zeros(2)])
+            for i in range(k):
+                x, past, _ = sample(model, x, past, u[2 + j + i], (2 + j + i) * DT)
+            ref = x[0]
+        np.testing.assert_allclose(pred[n], ref, rtol=0, atol=1e-12)
+    two = jaxdrn.predict(model, [record, record], k)
+    assert len(two) == 2
+    np.testing.assert_array_equal(two[1].y, pred)
+    assert math.isclose(float(jaxdrn.evaluate(model, record)["initial_window"]), 2)
+
+
+def test_residual_analysis_and_compare_accept_the_hybrid():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    u, theta = _data()
+    theta = theta + 1e-3 * jax.random.normal(jax.random.PRNGKey(3), theta.shape)
+    record = jaxdrn.IOData(u, theta, DT)
+    model = _hybrid(TRUTH)  # the true physics: free-run residuals are the sensor noise
+    scores = jaxdrn.evaluate(model, record)
+    assert np.all(scores["free_run"]["fit"] > 99) and np.all(scores["k_step"]["fit"] > 95)
+    res = jaxdrn.residual_analysis(model, record, k=math.inf, max_lag=10)
+    assert res.residuals.shape == (Q - 2, 2)
+    assert np.all(np.abs(res.residuals).max(axis=0) < 5e-3)
+    fig, fits = jaxdrn.compare(model, record)
+    assert np.all(fits[0] > 99)
+    plt.close(fig)
+    with pytest.raises(ValueError, match="initial window"):
+        jaxdrn.predict(model, jaxdrn.IOData(u[:2], theta[:2], DT))
+    with pytest.raises(ValueError, match="dt"):
+        jaxdrn.predict(model, jaxdrn.IOData(u, theta, 0.01))
+    with pytest.raises(TypeError, match="DRN"):
+        jaxdrn.predict("model", record)
