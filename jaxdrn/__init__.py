@@ -110,6 +110,8 @@ from ._physics import PhysicsProblem as PhysicsProblem
 from ._physics import physics_problem as physics_problem
 from ._physics_fit import fit_physics as fit_physics
 from ._physics_fit import PhysicsFit as PhysicsFit
+from ._physics_design import predicted_std as predicted_std
+from ._physics_design import sweep_command as sweep_command
 from ._hybrid import fit_hybrid as fit_hybrid
 from ._hybrid import HybridFit as HybridFit
 from ._hybrid import HybridModel as HybridModel

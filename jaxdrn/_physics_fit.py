@@ -106,10 +106,11 @@ _gauss_newton = eqx.filter_jit(lambda problem, x, data: problem.gauss_newton(x, 
 _loss = eqx.filter_jit(lambda problem, x, data: problem.loss(x, data))
 
 
-def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float):
+def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float, sigma=None):
     """Gauss-Newton covariance of the physical values at x, and the noise estimate.
 
-    Cov(x) = sigma^2 (J^T J)^-1 with sigma^2 = F / (N - P); the physical values p(x) get
+    Cov(x) = sigma^2 (J^T J)^-1 with sigma^2 = F / (N - P) (or the given `sigma`, for a
+    predicted covariance); the physical values p(x) get
     diag(dp/dx) Cov(x) diag(dp/dx) (delta method). Undetermined directions (see
     `identifiability`) give a warning and infinite standard errors for the parameters involved.
 
@@ -120,7 +121,7 @@ def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float):
     f, jtj, _ = _gauss_newton(problem, x, data)
     n = sum(int(np.size(r.theta)) for r in data)
     p = problem.n_params
-    sigma2 = float(f) / max(n - p, 1)
+    sigma2 = float(f) / max(n - p, 1) if sigma is None else float(sigma) ** 2
     bad, notes = identifiability(jtj, problem.names, rcond)
     jtj = np.asarray(jtj, np.float64)
     d = np.sqrt(np.clip(np.diag(jtj), 1e-300, None))

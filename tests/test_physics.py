@@ -193,3 +193,73 @@ def test_unstable_substeps_named():
     u, theta = _record()
     with pytest.raises(ValueError, match="substeps"):
         fit_physics(TRUTH, u, theta, dt=DT, where=WHERE, servo=PDServo(), substeps=2)
+
+
+def test_predicted_std_against_finite_difference_jacobian():
+    # an independent route: J by central differences of `simulate` in the physical values (no
+    # reparameterisation), cov = noise^2 (J^T J)^-1
+    u = _record()[0]
+    servo = PDServo()
+    std = jaxdrn.predicted_std(TRUTH, u, dt=DT, where=WHERE, noise=1e-3, servo=servo)
+    p0 = np.concatenate([np.ravel(v) for v in WHERE(TRUTH)])
+    sim = jax.jit(
+        lambda p: jaxdrn.simulate(
+            eqx.tree_at(WHERE, TRUTH, (p[0], p[1:3], p[3])), u, dt=DT, servo=servo
+        ).theta.ravel()
+    )
+    cols = []
+    for i in range(p0.size):
+        h = 1e-6 * p0[i]
+        e = np.zeros_like(p0)
+        e[i] = h
+        cols.append((np.asarray(sim(jnp.asarray(p0 + e))) - np.asarray(sim(jnp.asarray(p0 - e))))
+                    / (2 * h))  # fmt: skip
+    jac = np.stack(cols, axis=1)
+    expected = 1e-3 * np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
+    got = np.concatenate([np.ravel(s) for s in std])
+    np.testing.assert_allclose(got, expected, rtol=1e-4)
+    with pytest.raises(ValueError, match="noise"):
+        jaxdrn.predicted_std(TRUTH, u, dt=DT, where=WHERE, noise=0.0, servo=servo)
+
+
+def test_sweep_command():
+    u = np.asarray(jaxdrn.sweep_command(1000))
+    assert u.shape == (1000, 2) and np.max(np.abs(u)) == 10.0
+    np.testing.assert_array_equal(u[:, 0], u[:, 1])  # joints in phase by default
+    # overshoot 1.2: a dwell at each end for (1.2 - 1) / 1.2 of a half period (200 samples)
+    assert np.sum(u[:400, 0] == 10.0) + np.sum(u[:400, 0] == -10.0) in range(64, 70)
+    # between the dwells a constant rate: 2 * 12 V per half period
+    ramp = np.diff(u[40:160, 0])
+    np.testing.assert_allclose(ramp, -24.0 / 200, rtol=1e-12)
+    lagged = np.asarray(jaxdrn.sweep_command(400, lag=0.25, overshoot=1.0, amplitude=5.0))
+    np.testing.assert_allclose(lagged[100:, 1], lagged[:300, 0], atol=1e-12)
+    with pytest.raises(ValueError, match="overshoot"):
+        jaxdrn.sweep_command(100, overshoot=0.5)
+    with pytest.raises(ValueError, match="period"):
+        jaxdrn.sweep_command(100, period=1)
+
+
+def _start(run):
+    # each fitted scalar 20-60 % above or below the truth, drawn per run
+    rng = np.random.default_rng(run)
+    f = 1.0 + rng.choice([-1.0, 1.0], 4) * rng.uniform(0.2, 0.6, 4)
+    p = np.concatenate([np.ravel(v) for v in WHERE(TRUTH)]) * f
+    return eqx.tree_at(WHERE, TRUTH, (jnp.asarray(p[0]), jnp.asarray(p[1:3]), jnp.asarray(p[3])))
+
+
+@pytest.mark.slow
+def test_recovery_target_with_the_sweep_input():
+    # the target: 1000 servo samples, 1e-3 rad noise, payload, armature resistance and Coulomb
+    # friction within 1 % of the truth and the truth within 4 standard errors, from starts
+    # 20-60 % away; 16 seeded noise realisations and starts (wall time: benchmarks/physics_recovery)
+    u = jaxdrn.sweep_command(1000)
+    clean = jaxdrn.simulate(TRUTH, u, dt=DT, servo=PDServo()).theta
+    true = np.concatenate([np.ravel(v) for v in WHERE(TRUTH)])
+    for run in range(16):
+        noise = 1e-3 * jax.random.normal(jax.random.PRNGKey(1000 + run), clean.shape)
+        res = fit_physics(_start(run), u, clean + noise, dt=DT, where=WHERE, servo=PDServo())
+        value = np.concatenate([np.ravel(p) for p in res.params])
+        std = np.concatenate([np.ravel(s) for s in res.std])
+        assert np.all(np.abs(value / true - 1) < 0.01), (run, value / true - 1)
+        assert np.all(np.abs(value - true) < 4 * std), (run, (value - true) / std)
+        assert np.all(std / true < 1 / 2.6 / 100), (run, std / true)
