@@ -171,5 +171,12 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def blocks(result: dict) -> dict[str, str]:
+    """The docs' generated block `physics-recovery`."""
+    env = result["environment"]
+    return {"physics-recovery": markdown(result) + f"\n\n(`benchmarks/physics_recovery.py`, run "
+            f"{env['date_utc'][:10]}, {env['cpu_model']}.)"}  # fmt: skip
+
+
 if __name__ == "__main__":
     C.main("physics_recovery", __doc__, run)

@@ -68,6 +68,17 @@ def test_records(robot, servo, n, per_class, t_start):
     return out
 
 
+def fit_markdown(table: dict) -> str:
+    """The FIT table (records x joints, one column per model and the reference) as Markdown."""
+    lines = ["| record | joint | " + " | ".join(COLUMNS.values()) + " |",
+             "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
+    for rec, row in table.items():
+        for j in range(2):
+            cells = " | ".join(f"{row[m][j]:.1f}" for m in COLUMNS)
+            lines.append(f"| {rec} | {j + 1} | {cells} |")
+    return "\n".join(lines)
+
+
 def fit_percent(y, y_hat):
     return [float(v) for v in jd.metrics(y, y_hat)["fit"]]
 
@@ -149,7 +160,12 @@ def main(argv=None):
     sim_drn = lambda u, x0, t0: drn(u)  # noqa: E731 -- a DRN starts from zero histories
     sims = {"physics": sim_phys, "drn": sim_drn} | {k: sim_of(h) for k, h in hybs.items()}
     det_val = jd.simulate(truth, u_va, dt=DT, servo=servo, t0=t_val).theta
-    table = {"validation": {k: fit_percent(y_va, f(u_va, None, t_val)) for k, f in sims.items()}}
+    det_tr = jd.simulate(truth, u_tr, dt=DT, servo=servo).theta
+    table = {
+        "training": {k: fit_percent(y_tr, f(u_tr, None, 0.0)) for k, f in sims.items()},
+        "validation": {k: fit_percent(y_va, f(u_va, None, t_val)) for k, f in sims.items()},
+    }
+    table["training"]["reference"] = fit_percent(y_tr, det_tr)
     table["validation"]["reference"] = fit_percent(y_va, det_val)
     recs = test_records(plant, servo, n_test, per_class, t_val + n_train * DT)
     for cls, items in recs.items():
@@ -161,14 +177,7 @@ def main(argv=None):
         row["reference"] = np.mean([fit_percent(r["y"], r["ref"]) for r in items], 0).tolist()
         table[cls] = row
 
-    cols = list(COLUMNS)
-    lines = ["| record | joint | " + " | ".join(COLUMNS.values()) + " |",
-             "|---|---|" + "---|" * len(cols)]  # fmt: skip
-    for rec, row in table.items():
-        for j in range(2):
-            cells = " | ".join(f"{row[m][j]:.1f}" for m in cols)
-            lines.append(f"| {rec} | {j + 1} | {cells} |")
-    md = "\n".join(lines)
+    md = fit_markdown(table)
     print(md)
     # the joint fit's physical values, beside fit_physics' ones
     joint_params = {

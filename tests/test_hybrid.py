@@ -18,6 +18,7 @@ DT = 0.05
 TRUTH = deterministic_part(default_robot())
 BARE = eqx.tree_at(lambda r: r.uncertainty, TRUTH, None, is_leaf=lambda x: x is None)
 Q = 150
+JOINT = lambda r: (r.arm.mT, r.uncertainty.Fc)  # noqa: E731
 
 
 def _data(robot=TRUTH, seed=0):
@@ -37,17 +38,20 @@ def test_untrained_hybrid_is_the_physics():
 
 
 def test_gauss_newton_against_finite_differences():
+    # the joint problem: x holds two physics coordinates, then every network weight (the
+    # network-only problem is the same rollout with no physics part)
+    from jaxdrn._physics import physics_problem
+
     u, theta = _data()
-    model = _hybrid()
-    # non-zero output weights, so every weight matters
-    model = eqx.tree_at(
-        lambda m: (m.drn.w2, m.drn.b2),
-        model,
-        (0.3 * jnp.ones_like(model.drn.w2), jnp.array([0.05, -0.02])),
-    )
-    problem = HybridProblem(model)
-    data = prepare_records(BARE, u, theta, dt=DT, dtype=jnp.float64)
-    x = hybrid_x(model)
+    wrong = eqx.tree_at(JOINT, TRUTH, (jnp.asarray(0.35), jnp.asarray(0.25)))
+    model = eqx.tree_at(lambda m: m.robot, _trained_like(), wrong)
+    physics, _ = physics_problem(wrong, JOINT, dt=DT, servo=PDServo())
+    problem = HybridProblem(model, physics)
+    data = prepare_records(TRUTH, u, theta, dt=DT, dtype=jnp.float64)
+    x = hybrid_x(model, physics)
+    assert x.shape == (physics.n_params + jaxdrn._hybrid.n_weights(model),)
+    np.testing.assert_allclose(x[:2], jnp.log(jnp.array([0.35, 0.25])), rtol=1e-14)
+    np.testing.assert_array_equal(x[2:], hybrid_x(model))
     f, jtj, jtr = eqx.filter_jit(problem.gauss_newton)(x, data)
     loss = jax.jit(lambda z: problem.loss(z, data))
     assert np.isclose(f, loss(x), rtol=1e-12)
@@ -199,3 +203,13 @@ def test_residual_analysis_and_compare_accept_the_hybrid():
         jaxdrn.predict(model, jaxdrn.IOData(u, theta, 0.01))
     with pytest.raises(TypeError, match="DRN"):
         jaxdrn.predict("model", record)
+
+
+@pytest.mark.slow
+def test_joint_fit_recovers_the_payload():
+    u, theta = _data()
+    wrong = eqx.tree_at(JOINT, TRUTH, (jnp.asarray(0.35), jnp.asarray(0.25)))
+    res = jaxdrn.fit_hybrid(_hybrid(wrong), u, theta, where=JOINT)
+    assert res.names == ("arm.mT", "uncertainty.Fc")
+    assert abs(float(res.model.robot.arm.mT) - 0.25) < 0.02
+    assert float(jnp.sum((res.model(u) - theta) ** 2)) < 1e-6

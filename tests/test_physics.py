@@ -255,6 +255,9 @@ def test_recovery_target_with_the_sweep_input():
     u = jaxdrn.sweep_command(1000)
     clean = jaxdrn.simulate(TRUTH, u, dt=DT, servo=PDServo()).theta
     true = np.concatenate([np.ravel(v) for v in WHERE(TRUTH)])
+    # the design: every standard error below 1 % / 2.6 (the previous APRBS input: payload 0.83 %)
+    se = jaxdrn.predicted_std(TRUTH, u, dt=DT, where=WHERE, noise=1e-3, servo=PDServo())
+    assert np.all(np.concatenate([np.ravel(s) for s in se]) / true < 0.01 / 2.6)
     for run in range(16):
         noise = 1e-3 * jax.random.normal(jax.random.PRNGKey(1000 + run), clean.shape)
         res = fit_physics(_start(run), u, clean + noise, dt=DT, where=WHERE, servo=PDServo())
@@ -262,4 +265,3 @@ def test_recovery_target_with_the_sweep_input():
         std = np.concatenate([np.ravel(s) for s in res.std])
         assert np.all(np.abs(value / true - 1) < 0.01), (run, value / true - 1)
         assert np.all(np.abs(value - true) < 4 * std), (run, (value - true) / std)
-        assert np.all(std / true < 1 / 2.6 / 100), (run, std / true)
