@@ -58,6 +58,11 @@ def _with_torque(robot: Robot, tau) -> Robot:
 class HybridModel(eqx.Module):
     """Robot physics plus a DRN torque; called like a DRN, `model(u) -> theta` (Q, 2).
 
+    On measured records it works with `jaxdrn.predict`, `evaluate`, `residual_analysis` and
+    `compare`: each record's first two samples give the initial state (measured angles, velocity
+    by backward difference), and a k-step-ahead prediction re-starts the simulation k samples
+    earlier from the state estimated there.
+
     **Arguments:**
 
     - `robot`: the (fitted) `Robot`.
