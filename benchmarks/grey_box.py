@@ -12,10 +12,8 @@ Run: ``python benchmarks/grey_box.py [--quick]``; writes ``results/grey_box.json
 
 from __future__ import annotations
 
-import shutil
 import sys
 import tempfile
-from pathlib import Path
 
 import _common as C
 import numpy as np
@@ -23,15 +21,15 @@ import numpy as np
 sys.path.insert(0, str(C.HERE.parent / "examples"))
 import identify_physics  # noqa: E402
 
+FIGURE = C.HERE.parent / "docs" / "grey-box-fit.png"
 TITLE = "Grey-box: physics, DRN, hybrid and joint fit against the reference FIT"
 
 
 def run(quick: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         result = identify_physics.main(["--out", tmp] + (["--quick"] if quick else []))
-        figure = Path(tmp) / "identify_physics.png"
-        if not quick and figure.exists():
-            shutil.copyfile(figure, C.HERE.parent / "docs" / "grey-box-fit.png")
+    if not quick:
+        identify_physics.plot(result["fit"], FIGURE)
     keep = ("params", "joint_params", "fit", "timings", "physics_stop", "hybrid_stop", "sigma",
             "n_train", "n_test", "per_class")  # fmt: skip
     out = {k: result[k] for k in keep}

@@ -192,33 +192,39 @@ def main(argv=None):
                   n_test=n_test, per_class=per_class, jax=jax.__version__)  # fmt: skip
     (out / "physics.json").write_text(json.dumps(result, indent=1))
     (out / "physics.md").write_text(md + "\n")
+    plot(table, out / "identify_physics.png")
+    return result
+
+
+def plot(table: dict, path) -> None:
+    """The FIT figure: bars per model, the reference as black marks, one panel per joint."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return result
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     recs_names = list(table)
     xs = np.arange(len(recs_names))
+    bars = (("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"),
+            ("hybrid_nostop", "hybrid, no val. stop"), ("joint", "joint"))  # fmt: skip
+    # one lower limit for both panels (they share the axis); negative FITs are clipped
+    low = min(table[r][m][j] for r in recs_names for m, _ in bars for j in range(2))
     for j, ax in enumerate(axes):
-        bars = (("physics", "physics"), ("drn", "DRN"), ("hybrid", "hybrid"),
-                ("hybrid_nostop", "hybrid, no val. stop"), ("joint", "joint"))  # fmt: skip
         for k, (m, label) in enumerate(bars):
             ax.bar(xs + (k - 2) * 0.16, [table[r][m][j] for r in recs_names], 0.16, label=label)
         ax.plot(xs, [table[r]["reference"][j] for r in recs_names], "k_", ms=28, mew=2,
                 label="reference")  # fmt: skip
         ax.set_xticks(xs, recs_names, rotation=15)
         ax.set_title(f"joint {j + 1}")
-        ax.set_ylim(
-            min(50, min(min(v[j] for v in row.values()) for row in table.values()) - 5), 100
-        )
+        ax.set_ylim(max(0.0, min(50.0, low - 5)), 100)
     axes[0].set_ylabel("free-run FIT [%]")
-    axes[1].legend(loc="lower left", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "identify_physics.png", dpi=120)
-    return result
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=6, fontsize=8)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
