@@ -122,5 +122,5 @@ def predicted_std(
     leaves = jax.tree_util.tree_leaves(robot)
     x = problem.coordinates(tuple(leaves[i] for i in problem.indices))
     rcond = default_rcond(dtype) if rcond is None else float(rcond)
-    _, std, _ = standard_errors(problem, x, data, rcond=rcond, sigma=float(noise))
+    _, std, _, _ = standard_errors(problem, x, data, rcond=rcond, sigma=float(noise))
     return _structure(problem, std, single)

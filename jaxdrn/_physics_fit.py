@@ -103,7 +103,6 @@ class PhysicsFit:
 
 
 _gauss_newton = eqx.filter_jit(lambda problem, x, data: problem.gauss_newton(x, data))
-_loss = eqx.filter_jit(lambda problem, x, data: problem.loss(x, data))
 
 
 def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float, sigma=None):
@@ -116,7 +115,7 @@ def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float, sigma=Non
 
     **Returns:**
 
-    `(covariance (P, P), std (P,), sigma)` as NumPy arrays / float.
+    `(covariance (P, P), std (P,), sigma, F)` as NumPy arrays / floats, F the loss at x.
     """
     f, jtj, _ = _gauss_newton(problem, x, data)
     n = sum(int(np.size(r.theta)) for r in data)
@@ -140,7 +139,7 @@ def standard_errors(problem: PhysicsProblem, x, data, *, rcond: float, sigma=Non
     std = np.where(bad, np.inf, np.sqrt(np.abs(np.diag(cov))))
     cov[bad, :] = np.inf
     cov[:, bad] = np.inf
-    return cov, std, float(np.sqrt(sigma2))
+    return cov, std, float(np.sqrt(sigma2)), float(f)
 
 
 def _structure(problem: PhysicsProblem, flat, single: bool):
@@ -261,7 +260,8 @@ def fit_physics(
     x_best, hist, stop, crit, best = train_starts(
         problem, x_starts, data, val, optimiser=optimiser, stopping=stopping, progress=progress
     )
-    cov, std, sigma = standard_errors(problem, x_best, data, rcond=rcond)
+    # F comes with J^T J: one compiled program for both
+    cov, std, sigma, loss = standard_errors(problem, x_best, data, rcond=rcond)
     values = np.concatenate([np.ravel(np.asarray(p)) for p in problem.params(x_best)])
     return PhysicsFit(
         robot=problem.robot_at(x_best),
@@ -270,7 +270,7 @@ def fit_physics(
         names=problem.names,
         covariance=cov,
         sigma=sigma,
-        loss=float(_loss(problem, x_best, data)),
+        loss=loss,
         history=hist,
         stop_reason=stop,
         start=best,
