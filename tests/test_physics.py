@@ -265,3 +265,20 @@ def test_recovery_target_with_the_sweep_input():
         std = np.concatenate([np.ravel(s) for s in res.std])
         assert np.all(np.abs(value / true - 1) < 0.01), (run, value / true - 1)
         assert np.all(np.abs(value - true) < 4 * std), (run, (value - true) / std)
+
+
+@pytest.mark.slow
+def test_grey_box_example_quick(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "identify_physics.py"
+    spec = importlib.util.spec_from_file_location("identify_physics", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    result = example.main(["--quick", "--out", str(tmp_path)])
+    assert set(result["fit"]) == {"training", "validation", "aprbs", "random_steps",
+                                  "multisine", "chirp"}  # fmt: skip
+    for row in result["fit"].values():
+        assert set(row) == set(example.COLUMNS)
+    assert (tmp_path / "physics.md").exists() and (tmp_path / "identify_physics.png").exists()
