@@ -25,3 +25,15 @@ def flat(tree):
     """Concatenate the inexact-array leaves of a PyTree into one flat NumPy array."""
     leaves = jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_inexact_array))
     return np.concatenate([np.ravel(np.asarray(leaf)) for leaf in leaves])
+
+
+def load_example(name: str):
+    """Import `examples/<name>.py` as a module (the examples are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference
+from helpers import central_difference, load_example
 
 import jaxdrn
 from jaxdrn import PDServo, default_robot, deterministic_part, fit_physics, physics_problem
@@ -269,13 +269,7 @@ def test_recovery_target_with_the_sweep_input():
 
 @pytest.mark.slow
 def test_grey_box_example_quick(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "examples" / "identify_physics.py"
-    spec = importlib.util.spec_from_file_location("identify_physics", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("identify_physics")
     result = example.main(["--quick", "--out", str(tmp_path)])
     assert set(result["fit"]) == {"training", "validation", "aprbs", "random_steps",
                                   "multisine", "chirp"}  # fmt: skip
