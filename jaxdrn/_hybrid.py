@@ -21,7 +21,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._drn import DRN
-from ._physics import SimulationError
+from ._physics import PhysicsProblem, SimulationError, physics_problem
 from ._physics_data import prepare_records, validation_records
 from ._physics_fit import train_starts
 from ._robot import Robot
@@ -57,6 +57,11 @@ def _with_torque(robot: Robot, tau) -> Robot:
 
 class HybridModel(eqx.Module):
     """Robot physics plus a DRN torque; called like a DRN, `model(u) -> theta` (Q, 2).
+
+    On measured records it works with `jaxdrn.predict`, `evaluate`, `residual_analysis` and
+    `compare`: each record's first two samples give the initial state (measured angles, velocity
+    by backward difference), and a k-step-ahead prediction re-starts the simulation k samples
+    earlier from the state estimated there.
 
     **Arguments:**
 
@@ -97,6 +102,11 @@ class HybridModel(eqx.Module):
 
     n_in = 2
     n_out = 2
+    # On measured records (`jaxdrn.predict` and what builds on it) the state at sample t is
+    # estimated from the measured angles y(t), y(t - 1): the hybrid's "feedback delays" are 2
+    # measured samples, so each record's first two samples are its initial window.
+    max_input_delay = 0
+    max_feedback_delay = 2
 
     def simulate(self, u, *, x0=None, t0=0.0):
         """Simulate the hybrid; returns `(theta, dtheta, tau)`, each (Q, 2).
@@ -124,47 +134,72 @@ class HybridModel(eqx.Module):
         return self.simulate(u)[0]
 
 
-@eqx.filter_jit
-def _rollout(model: HybridModel, u, state, t0):
+def _sample(model: HybridModel, x, past, uk, t):
+    """One sample of the hybrid: the DRN torque from (command, state, past torques), then the
+    robot's RK4 substeps with it held. `past` (hist, 2) holds the normalised past torques, row
+    d - 1 = tau(t - d). Returns the new state, the new `past` and the normalised torque."""
     robot, drn, servo, h = model.robot, model.drn, model.servo, model.dt / model.substeps
     step = _rk4_inductive if robot.inductance else _rk4_quasi_static
-    scale_in = jnp.asarray(FEATURE_SCALE, u.dtype)
-    scale_out = jnp.asarray(TORQUE_SCALE, u.dtype)
-    hist = max(drn.feedback_delays)
+    z_in = jnp.concatenate([uk, x[0], x[1]]) / jnp.asarray(FEATURE_SCALE, x.dtype)
+    z_fb = jnp.concatenate([past[d - 1] for d in drn.feedback_delays])
+    c = drn.cell(z_in, z_fb)  # eqs. (9)-(11)
+    rob = _with_torque(robot, jnp.asarray(TORQUE_SCALE, x.dtype) * c)
+    sub = lambda j, x: step(rob, servo, x, uk, t + j * h, h).astype(x.dtype)  # noqa: E731
+    x = jax.lax.fori_loop(0, model.substeps, sub, x)
+    return x, jnp.concatenate([c[None], past[:-1]], axis=0), c
 
-    def sample(carry, inp):
-        x, past = carry  # past: (hist, 2) normalised torques, row k-1 = tau(t-k)
+
+def _history_rows(model: HybridModel) -> int:
+    return max(model.drn.feedback_delays)
+
+
+@eqx.filter_jit
+def _rollout_states(model: HybridModel, u, state, t0):
+    """Free run from `state` (zero past torques): the states after each sample (Q, rows, 2) and
+    the normalised torques (Q, 2)."""
+
+    def body(carry, inp):
+        x, past = carry
         uk, k = inp
-        t = t0 + k * model.dt
-        z_in = jnp.concatenate([uk, x[0], x[1]]) / scale_in
-        z_fb = jnp.concatenate([past[d - 1] for d in drn.feedback_delays])
-        c = drn.cell(z_in, z_fb)  # eqs. (9)-(11)
-        rob = _with_torque(robot, scale_out * c)
-        sub = lambda j, x: step(rob, servo, x, uk, t + j * h, h).astype(x.dtype)
-        x = jax.lax.fori_loop(0, model.substeps, sub, x)
-        past = jnp.concatenate([c[None], past[:-1]], axis=0)
-        return (x, past), (x[0], x[1], scale_out * c)
+        x, past, c = _sample(model, x, past, uk, t0 + k * model.dt)
+        return (x, past), (x, c)
 
     ks = jnp.arange(u.shape[0], dtype=u.dtype)
-    init = (state, jnp.zeros((hist, 2), u.dtype))
-    _, (theta, dtheta, tau) = jax.lax.scan(sample, init, (u, ks))
-    return theta, dtheta, tau
+    init = (state, jnp.zeros((_history_rows(model), 2), u.dtype))
+    _, (xs, cs) = jax.lax.scan(body, init, (u, ks))
+    return xs, cs
+
+
+def _rollout(model: HybridModel, u, state, t0):
+    xs, cs = _rollout_states(model, u, state, t0)
+    return xs[:, 0], xs[:, 1], jnp.asarray(TORQUE_SCALE, u.dtype) * cs
 
 
 class HybridProblem(SimulationError):
-    """Free-run angle error of a `HybridModel` over its DRN weights (flat, `ravel_pytree` order).
+    """Free-run angle error of a `HybridModel` over its DRN weights, and optionally over
+    physical parameters of its robot trained together with them.
+
+    x is the flat network weights (`ravel_pytree` order); with `physics`, the coordinates of the
+    selected robot parameters (as for `PhysicsProblem`) come first.
 
     **Attributes:**
 
-    - `model`: the hybrid whose network is trained (its physics stays fixed).
+    - `model`: the hybrid whose network is trained.
+    - `physics`: `None` (the physics stays fixed) or the `PhysicsProblem` of the robot
+        parameters trained jointly with the network.
     """
 
     model: HybridModel
+    physics: PhysicsProblem | None = None
 
     def model_at(self, x) -> HybridModel:
-        """The hybrid with the network weights x."""
-        drn = ravel_pytree(self.model.drn)[1](x)
-        return eqx.tree_at(lambda m: m.drn, self.model, drn)
+        """The hybrid at x (network weights, and robot parameters with `physics`)."""
+        p = 0 if self.physics is None else self.physics.n_params
+        drn = ravel_pytree(self.model.drn)[1](x[p:])
+        model = eqx.tree_at(lambda m: m.drn, self.model, drn)
+        if self.physics is not None:
+            model = eqx.tree_at(lambda m: m.robot, model, self.physics.robot_at(x[:p]))
+        return model
 
     def residuals(self, x, data):
         """theta_sim - theta of every record, flattened and concatenated."""
@@ -173,14 +208,19 @@ class HybridProblem(SimulationError):
         return jnp.concatenate(out)
 
 
-def hybrid_x(model: HybridModel) -> jax.Array:
-    """The flat network weights of a hybrid (the x of `HybridProblem`)."""
-    return ravel_pytree(model.drn)[0]
+def hybrid_x(model: HybridModel, physics: PhysicsProblem | None = None) -> jax.Array:
+    """The x of `HybridProblem(model, physics)` at the model's current values."""
+    net = ravel_pytree(model.drn)[0]
+    if physics is None:
+        return net
+    leaves = jax.tree_util.tree_leaves(model.robot)
+    current = tuple(leaves[i] for i in physics.indices)
+    return jnp.concatenate([physics.coordinates(current).astype(net.dtype), net])
 
 
 def n_weights(model: HybridModel) -> int:
     """Number of trained weights of the hybrid's network."""
-    return int(np.size(hybrid_x(model)))
+    return int(np.size(ravel_pytree(model.drn)[0]))
 
 
 @dataclasses.dataclass
@@ -192,11 +232,13 @@ class HybridFit:
     - `model`: the trained `HybridModel` (best by validation loss when validation was given).
     - `history`: per-epoch lists, "loss", "val_loss" with validation, "mu" for LM.
     - `stop_reason`: why training stopped.
+    - `names`: the robot parameters trained with the network (`where=`), one per scalar, or ().
     """
 
     model: HybridModel
     history: dict
     stop_reason: object
+    names: tuple[str, ...] = ()
 
 
 def fit_hybrid(
@@ -209,9 +251,12 @@ def fit_hybrid(
     optimiser=None,
     stopping=None,
     validation=None,
+    where=None,
+    transform="log",
     progress=False,
 ) -> HybridFit:
-    """Train the network of a `HybridModel` (its physics fixed) on measured joint angles.
+    """Train the network of a `HybridModel` on measured joint angles, its physics fixed or
+    selected physical parameters trained together with it (a joint fit).
 
     **Arguments:**
 
@@ -220,6 +265,10 @@ def fit_hybrid(
     - `optimiser`: a `jaxdrn.LevenbergMarquardt` (the default) or an optax transformation.
     - `stopping`: a `jaxdrn.Stopping` (default `Stopping()`).
     - `validation`: optional `(u, theta)` or `(u, theta, x0, t0)` for early stopping.
+    - `where`: `None` (train the network only) or robot parameters to train jointly with the
+        network, as for `fit_physics` (e.g. `lambda r: (r.arm.mT, r.uncertainty.Fc)`); their
+        current values in `model.robot` are the start.
+    - `transform`: their reparameterisation, as for `fit_physics`.
     - `progress`: as for `jaxdrn.train`.
 
     **Returns:**
@@ -231,9 +280,14 @@ def fit_hybrid(
     dtype = jnp.result_type(model.robot.arm.m1)
     data = prepare_records(model.robot, u, theta, dt=model.dt, x0=x0, t0=t0, dtype=dtype)
     val = validation_records(model.robot, validation, dt=model.dt, dtype=dtype)
-    problem = HybridProblem(model)
+    physics = None
+    if where is not None:
+        physics, _ = physics_problem(model.robot, where, dt=model.dt, servo=model.servo,
+                                     substeps=model.substeps, transform=transform)  # fmt: skip
+    problem = HybridProblem(model, physics)
     x_best, hist, stop, _, _ = train_starts(
-        problem, hybrid_x(model)[None], data, val, optimiser=optimiser, stopping=stopping,
-        progress=progress,
+        problem, hybrid_x(model, physics)[None], data, val, optimiser=optimiser,
+        stopping=stopping, progress=progress,
     )  # fmt: skip
-    return HybridFit(problem.model_at(x_best), hist, stop)
+    names = () if physics is None else physics.names
+    return HybridFit(problem.model_at(x_best), hist, stop, names)
