@@ -188,15 +188,29 @@ def headline(result: dict) -> list[dict]:
         },
     ]
     drift = result["tracking"]["records"]["drift"]
-    for joint, entry in drift.items():
+    # The default was chosen on three records; the confirmation records were never used to choose,
+    # so their mean and worst ratio are the claim, the headline record one instance of it.
+    confirm = result["tracking"].get("variants", {}).get("confirmation")
+    for j, (joint, entry) in enumerate(drift.items()):
         ratio = entry["last_quarter_ratio"]
         floor = entry["floor"]["rmse"][3] / entry["frozen"]["rmse"][3]
+        measured = (
+            f"{entry['online']['rmse'][3]:.4f} / {entry['frozen']['rmse'][3]:.4f}"
+            f" rad = {ratio:.2f} (plant floor {floor:.2f})"
+        )
+        verdict = ratio <= 0.25
+        if confirm:
+            others = [r[j] for r in confirm["ratio"]]
+            measured += (
+                f"; {len(others)} further records: mean {sum(others) / len(others):.2f},"
+                f" worst {max(others):.2f}"
+            )
+            verdict = verdict and max(others) <= 0.25
         rows.append(
             {
                 "target": f"0-2 kg payload drift, {joint}: online last-quarter error <= 1/4 frozen",
-                "measured": f"{entry['online']['rmse'][3]:.4f} / {entry['frozen']['rmse'][3]:.4f}"
-                f" rad = {ratio:.2f} (plant floor {floor:.2f})",
-                "verdict": ratio <= 0.25,
+                "measured": measured,
+                "verdict": verdict,
             }
         )
     return rows

@@ -47,8 +47,8 @@ from pathlib import Path
 import _common as C
 
 # Report order; scripts not listed here follow in alphabetical order.
-ORDER = ["peers", "rtrl_vs_bptt", "training", "plant", "scaling", "online", "physics", "limits"]
-ORDER += ["gpu"]
+ORDER = ["peers", "rtrl_vs_bptt", "training", "plant", "scaling", "online"]
+ORDER += ["physics", "physics_recovery", "grey_box", "limits", "gpu"]
 TIMEOUT_S = {"quick": 300, "full": 1800}
 ROOT = C.HERE.parent
 # Files whose generated blocks run_all rewrites (and tests/test_docs.py checks).
