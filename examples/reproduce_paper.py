@@ -80,16 +80,28 @@ class Config:
     structure: str
     design: tuple[tuple[str, float], ...]
     stopping_design: tuple[tuple[str, float], ...] | None = None  # None: the same as `design`
+    # how it is trained: "closed" (free-run error from the first epoch, `fit_ensemble`) or
+    # "open-closed" (series-parallel warm start, then free run, `fit_records`); regularisation
+    # None, a weight decay lam or "bayes" (trainbr, `fit_records`); the model is the mean of
+    # the `committee` members best on the stopping record (1: the single best member)
+    training: str = "closed"
+    regularisation: float | str | None = None
+    committee: int = 1
 
     def stopping(self) -> tuple[tuple[str, float], ...]:
         return self.design if self.stopping_design is None else self.stopping_design
 
     def describe(self) -> str:
         text = lambda d: " + ".join(f"{c} {share:.0%}" for c, share in d)
+        extra = "" if self.training == "closed" else f", {self.training} training"
+        if self.regularisation is not None:
+            extra += f", regularisation {self.regularisation}"
+        if self.committee > 1:
+            extra += f", committee of the {self.committee} best members"
         return (
             f"m = {self.hidden}, input delays {self.input_delays}, feedback delays "
             f"{self.feedback_delays}, {self.structure.upper()}, training block "
-            f"{text(self.design)}, stopping record {text(self.stopping())}"
+            f"{text(self.design)}, stopping record {text(self.stopping())}{extra}"
         )
 
 
@@ -112,6 +124,32 @@ def parse_design(text: str) -> tuple[tuple[str, float], ...]:
     return tuple((c, w / total) for c, w in parts)
 
 
+def parse_delays(text: str) -> tuple[int, ...]:
+    """Parse `0,1,2` into `(0, 1, 2)`."""
+    try:
+        delays = tuple(int(d) for d in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected comma-separated integers; got {text!r}") from None
+    if any(d < 0 for d in delays):
+        raise ValueError(f"delays must be >= 0; got {text!r}")
+    return delays
+
+
+def parse_regularisation(text: str | None) -> float | str | None:
+    """`none`, `bayes` or a weight decay lam >= 0."""
+    if text is None or text == "none":
+        return None
+    if text == "bayes":
+        return text
+    try:
+        lam = float(text)
+    except ValueError:
+        raise ValueError(f"expected none, bayes or a number; got {text!r}") from None
+    if not lam >= 0:
+        raise ValueError(f"the weight decay must be >= 0; got {text!r}")
+    return lam
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     """Command-line options (see the module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -129,6 +167,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--design", default=None, help="training block of the default, e.g. aprbs:3+chirp:1"
     )
     p.add_argument("--stopping-design", default=None, help="stopping record of the default")
+    p.add_argument("--input-delays", default=None, help="of the default, e.g. 0,1")
+    p.add_argument("--feedback-delays", default=None, help="of the default, e.g. 1,2")
+    p.add_argument("--training", choices=("closed", "open-closed"), default=None)
+    p.add_argument("--regularisation", default=None, help="of the default: none, bayes or lam")
+    p.add_argument("--committee", type=int, default=None, help="members averaged (default's)")
     p.add_argument("--n-train", type=int, default=1000, help="observations per record (paper 1000)")
     p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
     p.add_argument("--no-paper-config", action="store_true", help="skip the paper's configuration")
@@ -149,6 +192,25 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.hidden is not None and args.hidden < 1:
         p.error("--hidden must be >= 1")
+    if args.committee is not None and not 1 <= args.committee <= args.members:
+        p.error(f"--committee must be between 1 and --members ({args.members})")
+    extra = {}
+    for flag, parse, field in (
+        ("input_delays", parse_delays, "input_delays"),
+        ("feedback_delays", parse_delays, "feedback_delays"),
+        ("regularisation", parse_regularisation, "regularisation"),
+    ):
+        if getattr(args, flag) is not None:
+            try:
+                extra[field] = parse(getattr(args, flag))
+            except ValueError as err:
+                p.error(f"--{flag.replace('_', '-')}: {err}")
+    if "feedback_delays" in extra and 0 in extra["feedback_delays"]:
+        p.error("--feedback-delays: a fed-back output needs a delay >= 1")
+    if args.training is not None:
+        extra["training"] = args.training
+    if args.committee is not None:
+        extra["committee"] = args.committee
     try:
         design = parse_design(args.design) if args.design else BEST.design
     except ValueError as err:
@@ -163,7 +225,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         structure=args.structure or BEST.structure,
         design=design,
         stopping_design=stop,
+        **extra,
     )
+    if args.config.regularisation is not None or args.config.training != "closed":
+        if args.method != "lm" or args.gradient != "rtrl":
+            p.error("--training open-closed and --regularisation train with LM on RTRL only")
     args.seed_list = list(range(args.seeds)) if args.seeds is not None else [args.seed]
     return args
 
@@ -180,6 +246,7 @@ _make_signal = jax.jit(
 )
 # A model called outside jit compiles its scan on every call (its weights are constants there).
 _run = eqx.filter_jit(lambda model, u: model(u))
+_run_members = eqx.filter_jit(lambda models, u: jax.vmap(lambda m: m(u))(models))
 
 
 def _signal(cls: str, key, n: int):
@@ -306,30 +373,61 @@ def train_config(args, cfg: Config, recs, tag: str, key):
             dtype=jnp.float32 if args.float32 else None,
         )
         t0 = time.perf_counter()
-        res = jd.fit_ensemble(
-            models,
-            _inputs(cfg, tr["u"], j),
-            tr["y"][:, j],
-            validation=(_inputs(cfg, st["u"], j), st["y"][:, j]),
-            optimiser=optimiser(args),
-            gradient=args.gradient,
-            stopping=jd.Stopping(epochs=args.epochs),  # trainlm's rules: 6 validation failures
-        )
-        nets[name] = res.best_model
+        u_tr, u_st = _inputs(cfg, tr["u"], j), _inputs(cfg, st["u"], j)
+        if cfg.training == "closed" and cfg.regularisation is None:
+            res = jd.fit_ensemble(
+                models,
+                u_tr,
+                tr["y"][:, j],
+                validation=(u_st, st["y"][:, j]),
+                optimiser=optimiser(args),
+                gradient=args.gradient,
+                stopping=jd.Stopping(epochs=args.epochs),  # trainlm's rules: 6 validation failures
+            )
+            members, extra = res.models, {"diverged": int(np.sum(res.diverged))}
+            stop_reasons, best_epoch = res.stop_reasons, res.best_epoch
+        else:
+            res = jd.fit_records(
+                models,
+                jd.IOData(u_tr, tr["y"][:, j], DT),
+                jd.IOData(u_st, st["y"][:, j], DT),
+                training=cfg.training,
+                regularisation=cfg.regularisation,
+                epochs=args.epochs,
+                max_fail=6,  # trainlm's rule, as above
+            )
+            members, extra = res.models, {"decay": np.asarray(res.decay).tolist()}
+            stop_reasons, best_epoch = res.stop_reasons, res.best_epoch
+        # rank the members by the free-run error on the stopping record (what is scored later)
+        runs = np.asarray(_run_members(members, jnp.asarray(u_st))).reshape(args.members, -1)
+        err = np.mean((runs - st["y"][None, :, j]) ** 2, axis=1)
+        order = np.argsort(np.where(np.isfinite(err), err, np.inf))
+        chosen = order[: cfg.committee]
+        nets[name] = jax.tree_util.tree_map(lambda a, c=chosen: a[c], members)
         info[name] = {
             "train_s": time.perf_counter() - t0,
             "members": args.members,
-            "best": int(res.best),
-            "best_epoch": int(res.best_epoch[res.best]),
-            "stop_reasons": [str(r) for r in res.stop_reasons],
-            "diverged": int(np.sum(res.diverged)),
+            "best": int(order[0]),
+            "committee": [int(i) for i in chosen],
+            "best_epoch": int(best_epoch[order[0]]),
+            "stop_reasons": [str(r) for r in stop_reasons],
+            **extra,
         }
     return nets, info
 
 
+def best_member(net):
+    """The first (best) member of a committee: a single DRN."""
+    return jax.tree_util.tree_map(lambda a: a[0], net)
+
+
 def predict_config(cfg: Config, nets, u) -> np.ndarray:
-    """Free-run outputs of DRN 1 and DRN 2, stacked as (Q, 2)."""
-    return np.stack([np.asarray(_run(nets[n], _inputs(cfg, u, j))) for j, n in enumerate(NETS)], 1)
+    """Free-run outputs of DRN 1 and DRN 2 (each its committee's mean), stacked as (Q, 2)."""
+    cols = []
+    for j, n in enumerate(NETS):
+        runs = np.asarray(_run_members(nets[n], jnp.asarray(_inputs(cfg, u, j))))
+        cols.append(np.mean(runs.reshape(runs.shape[0], -1), axis=0))
+    return np.stack(cols, 1)
 
 
 def fit_arx(recs, tag: str):
@@ -777,9 +875,14 @@ def main(argv=None) -> dict:
     tables = ["# Learned parameters (layout of the paper's Tables 1-2)", ""]
     for tag, nets in artefacts["nets"].items():
         for j, n in enumerate(NETS):
-            jd.save_model(out / f"{n}{'' if tag == 'default' else '_' + tag}.eqx", nets[n])
+            # a committee is saved as its stack of members (load_model returns the stack)
+            size = jax.tree_util.tree_leaves(nets[n])[0].shape[0]
+            model = nets[n] if size > 1 else best_member(nets[n])
+            jd.save_model(out / f"{n}{'' if tag == 'default' else '_' + tag}.eqx", model)
             tables.append(
-                table_markdown(nets[n], f"{n.upper()} ({JOINTS[j]}), {tag} configuration")
+                table_markdown(
+                    best_member(nets[n]), f"{n.upper()} ({JOINTS[j]}), {tag} configuration"
+                )
             )
     (out / "tables.md").write_text("\n".join(tables))
     if not args.no_plots:

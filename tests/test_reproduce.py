@@ -118,3 +118,43 @@ def test_pservo_is_the_default_servo_by_its_name():
     assert float(p.ref_scale) == float(pd.ref_scale)
     with pytest.raises(ValueError, match="kp"):
         jaxdrn.PServo(kp=-1.0)
+
+
+def test_training_options_parse_and_bad_ones_are_named(capsys):
+    mod = _load()
+    args = mod.parse_args(
+        ["--input-delays", "0,1,2", "--feedback-delays", "1,2,3", "--regularisation", "bayes"]
+        + ["--training", "open-closed", "--committee", "3"]
+    )
+    cfg = args.config
+    assert cfg.input_delays == (0, 1, 2) and cfg.feedback_delays == (1, 2, 3)
+    assert (cfg.regularisation, cfg.training, cfg.committee) == ("bayes", "open-closed", 3)
+    assert "committee of the 3 best" in cfg.describe()
+    assert mod.parse_args(["--regularisation", "1e-3"]).config.regularisation == 1e-3
+    for bad, flag in (
+        (["--committee", "17"], "--committee"),  # more than the 16 members
+        (["--regularisation", "-1"], "--regularisation"),
+        (["--feedback-delays", "0,1"], "--feedback-delays"),
+        (["--input-delays", "a"], "--input-delays"),
+        (["--regularisation", "bayes", "--method", "adam"], "--regularisation"),
+    ):
+        with pytest.raises(SystemExit):
+            mod.parse_args(bad)
+        assert flag in capsys.readouterr().err, bad
+
+
+def test_committee_prediction_is_the_members_mean():
+    import jax
+
+    mod = _load()
+    cfg = mod.BEST
+    members = jaxdrn.init_ensemble(jax.random.split(jax.random.key(1), 3), 3, n_in=1, n_out=1)
+    nets = {"drn1": members, "drn2": jax.tree_util.tree_map(lambda a: a[:1], members)}
+    u = np.asarray(jax.random.uniform(jax.random.key(2), (30, 2), minval=-1.0, maxval=1.0))
+    out = mod.predict_config(cfg, nets, u)
+    single = [
+        np.asarray(mod.best_member(jax.tree_util.tree_map(lambda a, i=i: a[i:], members))(u[:, 0]))
+        for i in range(3)
+    ]
+    np.testing.assert_allclose(out[:, 0], np.mean(single, axis=0).reshape(-1), rtol=1e-12)
+    np.testing.assert_allclose(out[:, 1], np.asarray(mod.best_member(members)(u[:, 1])).reshape(-1))
