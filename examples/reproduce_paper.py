@@ -13,7 +13,8 @@ What it does (docs/reproducing.md explains every step and docs/reading-the-paper
    input class (APRBS, random steps, multisine, chirp) that training and selection never see;
 3. jaxdrn's configuration (the default, its best) and the paper's (m = 10, the delays of eq. 11,
    one SISO network per joint, APRBS training block), each an ensemble of random initialisations
-   trained by Levenberg-Marquardt on exact RTRL Jacobians, the best member by the stopping record;
+   trained by Levenberg-Marquardt on exact RTRL Jacobians (the default after an open-loop,
+   series-parallel warm start), the best member by the stopping record;
 4. baselines on the same records: a linear ARX model (orders chosen on the stopping record, least
    squares on the training block), and the reference FIT: the robot's deterministic part
    (`deterministic_part`: payload at its time average, no disturbance, friction kept) run with the
@@ -106,7 +107,10 @@ class Config:
 
 
 PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
-BEST = Config(6, (0, 1), (1, 2), "siso", (("aprbs", 0.75), ("chirp", 0.25)))
+# jaxdrn's best found (docs/reproducing.md lists the variants tried): the open-loop warm start
+# brings every member near the plant's one-step map before the free-run phase, where LM from a
+# random start often settles in a poorer minimum of the free-run error
+BEST = Config(8, (0, 1), (1, 2), "siso", (("aprbs", 0.75), ("chirp", 0.25)), training="open-closed")
 
 
 def parse_design(text: str) -> tuple[tuple[str, float], ...]:
@@ -227,9 +231,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         stopping_design=stop,
         **extra,
     )
-    if args.config.regularisation is not None or args.config.training != "closed":
-        if args.method != "lm" or args.gradient != "rtrl":
+    if args.method != "lm" or args.gradient != "rtrl":
+        if args.regularisation is not None or args.training == "open-closed":
             p.error("--training open-closed and --regularisation train with LM on RTRL only")
+        # the default's warm start is an LM phase: another method trains closed loop only
+        args.config = dataclasses.replace(args.config, training="closed")
     args.seed_list = list(range(args.seeds)) if args.seeds is not None else [args.seed]
     return args
 
@@ -394,6 +400,7 @@ def train_config(args, cfg: Config, recs, tag: str, key):
                 training=cfg.training,
                 regularisation=cfg.regularisation,
                 epochs=args.epochs,
+                warm_start_epochs=min(30, args.epochs),
                 max_fail=6,  # trainlm's rule, as above
             )
             members, extra = res.models, {"decay": np.asarray(res.decay).tolist()}

@@ -46,7 +46,8 @@ def test_quick_run_writes_finite_outputs(quick):
     assert written["environment"]["jax"]
     tables = (out / "tables.md").read_text()
     assert tables.count("| 10 |") == 2  # the paper's m = 10, one table per joint
-    assert tables.count("| 6 |") == 4  # the default's m = 6 (its last rows), and rows 6 of m = 10
+    assert tables.count("| 8 |") == 4  # the default's m = 8 (its last rows), and rows 8 of m = 10
+    assert tables.count("| 9 |") == 2  # rows 9 of m = 10 only
 
 
 def test_records_are_disjoint_in_time(quick):
@@ -131,12 +132,16 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
     assert (cfg.regularisation, cfg.training, cfg.committee) == ("bayes", "open-closed", 3)
     assert "committee of the 3 best" in cfg.describe()
     assert mod.parse_args(["--regularisation", "1e-3"]).config.regularisation == 1e-3
+    # the default's warm start is LM: another method trains the default closed loop only
+    assert mod.parse_args([]).config.training == "open-closed"
+    assert mod.parse_args(["--method", "adam"]).config.training == "closed"
     for bad, flag in (
         (["--committee", "17"], "--committee"),  # more than the 16 members
         (["--regularisation", "-1"], "--regularisation"),
         (["--feedback-delays", "0,1"], "--feedback-delays"),
         (["--input-delays", "a"], "--input-delays"),
         (["--regularisation", "bayes", "--method", "adam"], "--regularisation"),
+        (["--training", "open-closed", "--gradient", "bptt"], "--training"),
     ):
         with pytest.raises(SystemExit):
             mod.parse_args(bad)
@@ -152,9 +157,8 @@ def test_committee_prediction_is_the_members_mean():
     nets = {"drn1": members, "drn2": jax.tree_util.tree_map(lambda a: a[:1], members)}
     u = np.asarray(jax.random.uniform(jax.random.key(2), (30, 2), minval=-1.0, maxval=1.0))
     out = mod.predict_config(cfg, nets, u)
-    single = [
-        np.asarray(mod.best_member(jax.tree_util.tree_map(lambda a, i=i: a[i:], members))(u[:, 0]))
-        for i in range(3)
-    ]
+    # each member alone (the script's jitted run: one compilation for all three)
+    member = lambda i: jax.tree_util.tree_map(lambda a: a[i], members)
+    single = [np.asarray(mod._run(member(i), u[:, 0])) for i in range(3)]
     np.testing.assert_allclose(out[:, 0], np.mean(single, axis=0).reshape(-1), rtol=1e-12)
-    np.testing.assert_allclose(out[:, 1], np.asarray(mod.best_member(members)(u[:, 1])).reshape(-1))
+    np.testing.assert_allclose(out[:, 1], np.asarray(mod._run(member(0), u[:, 1])).reshape(-1))
