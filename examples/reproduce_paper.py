@@ -3,6 +3,8 @@
     python examples/reproduce_paper.py [--out DIR] [--quick] [--seeds N | --seed S]
                                        [--method lm|adam|gd] [--gradient rtrl|bptt]
                                        [--members K] [--epochs N] [--no-paper-config] [--docs]
+                                       [--hidden M] [--design D] [--training closed|open-closed]
+                                       [--regularisation none|bayes|LAM] [--committee C] ...
 
 What it does (docs/reproducing.md explains every step and docs/reading-the-paper.md every reading):
 1. the default robot with the uncertainty M_u of eq. (8) (time-varying payload, Coulomb friction,
