@@ -163,6 +163,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="a small, fast run (for tests)")
     p.add_argument("--seed", type=int, default=0, help="the seed of a single run (default 0)")
     p.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (robustness)")
+    p.add_argument("--first-seed", type=int, default=0, help="with --seeds: start at this seed")
     p.add_argument("--method", default="lm", choices=("lm", "adam", "gd"))
     p.add_argument("--gradient", default="rtrl", choices=("rtrl", "bptt"))
     p.add_argument("--members", type=int, default=None, help="random initialisations per DRN")
@@ -238,7 +239,12 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--training open-closed and --regularisation train with LM on RTRL only")
         # the default's warm start is an LM phase: another method trains closed loop only
         args.config = dataclasses.replace(args.config, training="closed")
-    args.seed_list = list(range(args.seeds)) if args.seeds is not None else [args.seed]
+    if args.first_seed < 0 or (args.first_seed and args.seeds is None):
+        p.error("--first-seed must be >= 0 and needs --seeds")
+    if args.seeds is not None:
+        args.seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
+    else:
+        args.seed_list = [args.seed]
     return args
 
 

@@ -135,6 +135,7 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
     # the default's warm start is LM: another method trains the default closed loop only
     assert mod.parse_args([]).config.training == "open-closed"
     assert mod.parse_args(["--method", "adam"]).config.training == "closed"
+    assert mod.parse_args(["--seeds", "2", "--first-seed", "5"]).seed_list == [5, 6]
     for bad, flag in (
         (["--committee", "17"], "--committee"),  # more than the 16 members
         (["--regularisation", "-1"], "--regularisation"),
@@ -142,6 +143,7 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
         (["--input-delays", "a"], "--input-delays"),
         (["--regularisation", "bayes", "--method", "adam"], "--regularisation"),
         (["--training", "open-closed", "--gradient", "bptt"], "--training"),
+        (["--first-seed", "5"], "--first-seed"),  # without --seeds
     ):
         with pytest.raises(SystemExit):
             mod.parse_args(bad)
