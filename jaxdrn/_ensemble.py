@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from ._data import IOData
 from ._drn import DRN, stack_drns
 from ._loss import SeqData, check_drn
 from ._members import train_ensemble
@@ -137,18 +138,33 @@ class EnsembleResult:
 
 
 def _variant_data(template, u, y, validation):
-    if is_records(u) or any(is_records(v) for v in (u if isinstance(u, (list, tuple)) else [])):
+    if isinstance(u, IOData):
         raise TypeError(
-            "with `variants=True`, `u` and `y` must be lists of array datasets; for IOData "
-            "records, train on each variant's records in its own call."
+            "with `variants=True`, `u` must be a list of V datasets (an IOData or a list of "
+            "them each); got one IOData."
+        )
+    if isinstance(u, (list, tuple)) and u and all(is_records(v) for v in u):
+        # V record variants, each an IOData or a list of them: the records hold the targets
+        if y is not None:
+            raise TypeError(
+                "with `variants=True` and IOData variants in `u`, leave `y` out (the records "
+                "hold the outputs)."
+            )
+        y = [None] * len(u)
+    elif isinstance(u, (list, tuple)) and any(is_records(v) for v in u):
+        raise TypeError(
+            "with `variants=True`, `u` must hold either V IOData variants or V arrays, not both."
         )
     if not isinstance(u, (list, tuple)) or not isinstance(y, (list, tuple)) or len(u) != len(y):
         raise TypeError("with `variants=True`, `u` and `y` must be equally long lists.")
     if not u:
         raise ValueError("`u` holds no dataset variants.")
     vals = [None] * len(u) if validation is None else validation
-    if not isinstance(vals, (list, tuple)):
-        raise TypeError("with `variants=True`, `validation` must be a list of V (u, y) pairs.")
+    if not isinstance(vals, (list, tuple)) or isinstance(vals, IOData):
+        raise TypeError(
+            "with `variants=True`, `validation` must be a list of V (u, y) pairs or IOData "
+            "variants."
+        )
     if len(vals) != len(u):
         raise ValueError(f"`validation` holds {len(vals)} pairs for {len(u)} dataset variants.")
     pairs = [prepare_data(template, a, b, v) for a, b, v in zip(u, y, vals, strict=True)]
@@ -192,11 +208,12 @@ def fit_ensemble(
         or a list of DRNs of one configuration.
     - `u`, `y`: the training data as for `fit` (an array or a list of experiments, or an
         `IOData` or a list of them with `y` left out), shared by all members; with
-        `variants=True`, lists of V array datasets, and every initialisation is trained on
-        every variant (K * V members).
+        `variants=True`, lists of V array datasets (or `u` a list of V record variants, each
+        an `IOData` or a list of them, with `y` left out), and every initialisation is trained
+        on every variant (K * V members).
     - `variants`: whether `u`, `y` (and `validation`) hold V dataset variants (e.g. payloads).
     - `validation`: `(u_val, y_val)`, an `IOData` or a list of them, as for `fit`; with
-        `variants=True`, a list of V `(u_val, y_val)` pairs.
+        `variants=True`, a list of V `(u_val, y_val)` pairs (or of V `IOData` variants).
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
         K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
         formed within each device's share of the members.

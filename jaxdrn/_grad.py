@@ -10,10 +10,10 @@ from jax.flatten_util import ravel_pytree
 
 from ._bptt import bptt_loss_and_grad
 from ._convert import as_experiments
+from ._data import IOData
 from ._drn import DRN
-from ._loss import as_dataset, check_data, check_drn, raw_sequences
-from ._predict import initial_window
-from ._records_in import model_records
+from ._loss import as_dataset, check_data, check_drn, prepare, raw_sequences, stack
+from ._records_in import model_records, record_windows
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
@@ -115,13 +115,22 @@ def blocked_vmap(fn, k: int, block: int):
 
 
 @eqx.filter_jit
-def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll):
+def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=None):
+    # `inits`: per experiment (u_init, y_init) (records' initial windows), else zeros
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     if lanes:
-        seqs = raw_sequences(template, u, y)
+        if inits is None:
+            seqs = raw_sequences(template, u, y)
+        else:
+            seqs = [s for (ui, yi), a, b in zip(inits, u, y, strict=True)
+                    for s in raw_sequences(template, a, b, u_init=ui, y_init=yi)]  # fmt: skip
         f, g = lanes_loss_and_flat_grad(models, seqs, chunk=lanes, unroll=unroll)
         return f, jax.vmap(ravel_pytree(template)[1])(g)
-    data = as_dataset(template, u, y)
+    if inits is None:
+        data = as_dataset(template, u, y)
+    else:
+        data = stack([prepare(template, a, b, u_init=ui, y_init=yi)
+                      for (ui, yi), a, b in zip(inits, u, y, strict=True)])  # fmt: skip
     unravel = ravel_pytree(template)[1]
     xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
     one = lambda x: flat_loss_and_grad(unravel(x), data, method)
@@ -153,7 +162,7 @@ def derivative_choice(gradient, alias: str, alias_value, choices=GRADIENT_METHOD
 def ensemble_loss_and_grad(
     models: DRN,
     u,
-    y,
+    y=None,
     *,
     gradient: str | None = None,
     method: str | None = None,
@@ -172,7 +181,8 @@ def ensemble_loss_and_grad(
     **Arguments:**
 
     - `models`: DRNs stacked on a leading axis (`jaxdrn.init_ensemble`).
-    - `u`, `y`: inputs and targets as for `loss_and_grad`.
+    - `u`, `y`: inputs and targets as for `loss_and_grad`: arrays, or an `IOData` (or a list of
+        them) as `u` with `y` left out, each record rolled out from its own initial window.
     - `gradient`: as for `loss_and_grad` (`method` is its older name).
     - `block`: members vmapped together (blocked-vmap path).
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
@@ -188,9 +198,18 @@ def ensemble_loss_and_grad(
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
     check_drn(models, batched=True, name="models")
+    fast = chunk if lanes and method == "rtrl" and supported(models) else 0
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    records = model_records(template, u, y)
+    if records is not None:
+        win = record_windows(template, records)
+        inits = [(w[0], w[1]) for w in win]
+        u, y = [w[2] for w in win], [w[3] for w in win]
+        return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll, inits)
+    if y is None:
+        raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
     u, y = _convert_data(models, u, y)
     check_data(u, y)
-    fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
 
 
@@ -234,10 +253,8 @@ def loss_and_grad(
                 "are its initial window."
             )
         f, g = 0.0, None
-        for r in records:  # F of eq. (12) sums over the records, each from its own window
-            u_init, y_init, ur, yr = (
-                jnp.asarray(a, model.w1.dtype) for a in initial_window(model, r)
-            )
+        # F of eq. (12) sums over the records, each from its own window
+        for u_init, y_init, ur, yr in record_windows(model, records):
             fr, gr = _loss_and_grad(model, ur, yr, u_init, y_init, method)
             f = f + fr
             g = gr if g is None else jax.tree_util.tree_map(jnp.add, g, gr)
@@ -280,7 +297,9 @@ def jacobian(
     **Arguments:**
 
     - `model`: the DRN.
-    - `u`: inputs, one array (or a list of arrays: one Jacobian each).
+    - `u`: inputs, one array (or a list of arrays: one Jacobian each); or an `IOData` (or a
+        list of them: one Jacobian each), whose first h samples are the initial window (not
+        given with `u_init`/`y_init`), the rows then being its samples h, h + 1, ...
     - `gradient`: how the explicit derivatives of each step are found, as for `loss_and_grad`:
         `"rtrl"` (the default; hand-derived), `"vjp"` or `"jvp"` (`"bptt"` has no Jacobian).
     - `u_init`, `y_init`: initial histories as in `DRN.__call__`.
@@ -296,6 +315,19 @@ def jacobian(
     else:
         sensitivity = derivative_choice(gradient, "sensitivity", sensitivity, SENSITIVITIES)
     check_drn(model)
+    records = model_records(model, u)
+    if records is not None:
+        if u_init is not None or y_init is not None:
+            raise TypeError(
+                "`u_init`/`y_init` cannot be given with IOData: each record's first samples "
+                "are its initial window."
+            )
+        rows = [
+            _jacobian(model, ur, ui, yi, sensitivity)[0]
+            for ui, yi, ur, _ in record_windows(model, records)
+        ]
+        rows = [r[:, 0, :] for r in rows] if model.n_out == 1 else rows
+        return rows[0] if isinstance(u, IOData) else rows
     u, _ = _convert_data(model, u, None)
     check_data(u)
     check_finite("u_init", u_init)

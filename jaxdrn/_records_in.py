@@ -1,6 +1,7 @@
 """Measured records (`IOData`) where the array API takes `(u, y)`: recognising and checking them.
 
-`fit`, `fit_ensemble`, `loss_and_grad` and `evaluate` take either arrays (rolled out from zero
+`fit`, `fit_ensemble` (with or without dataset variants), `loss_and_grad`,
+`ensemble_loss_and_grad`, `jacobian` and `evaluate` take either arrays (rolled out from zero
 initial conditions, as in jaxdrn 0.1) or records, which start from their own first samples
 (`jaxdrn._predict.initial_window`), so that logs need not begin at rest.
 """
@@ -9,8 +10,10 @@ from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
+
 from ._data import TIME_JITTER, IOData, as_records
-from ._predict import window_length
+from ._predict import initial_window, window_length
 
 
 def is_records(data) -> bool:
@@ -56,3 +59,17 @@ def model_records(model, data, y=None, *, name: str = "u", dt: float | None = No
     if dt is not None and not math.isclose(records[0].dt, dt, rel_tol=TIME_JITTER):
         raise ValueError(f"`{name}` has dt={records[0].dt:g} but the training data has dt={dt:g}.")
     return records
+
+
+def record_windows(model, records) -> list[tuple]:
+    """Every record split into `(u_init, y_init, u, y)` arrays in the model's dtype.
+
+    **Arguments:**
+
+    - `model`: the DRN (or a template member of an ensemble): its delays give the window.
+    - `records`: a list of `IOData` (checked by `model_records`).
+
+    **Returns:** one tuple per record, as `jaxdrn._predict.initial_window` splits it.
+    """
+    dtype = model.w1.dtype
+    return [tuple(jnp.asarray(a, dtype) for a in initial_window(model, r)) for r in records]

@@ -1,4 +1,5 @@
-"""`fit`, `fit_ensemble`, `loss_and_grad` and `evaluate` on `IOData` records (initial windows)."""
+"""`fit`, `fit_ensemble` (also with variants), `loss_and_grad`, `ensemble_loss_and_grad`, `jacobian`
+and `evaluate` on `IOData` records (initial windows)."""
 
 import math
 
@@ -86,6 +87,64 @@ def test_fit_ensemble_on_records():
         assert np.isclose(res.history["val_loss"][i, 0], _free_run_sse(member, held), rtol=1e-10)
 
 
+def _members(n_out=2, k=2):
+    return jaxdrn.init_ensemble(
+        jax.random.split(jax.random.PRNGKey(0), k), 3, n_in=2, n_out=n_out,
+        input_delays=(0, 1, 2), feedback_delays=(1, 2), output_scaling=(0.5, 2.0),
+    )  # fmt: skip
+
+
+def test_fit_ensemble_record_variants():
+    models, k = _members(), 2
+    variants = [_record(seed=0), [_record(seed=1), _record(q=30, seed=4)]]
+    held = [_record(seed=2), [_record(seed=3)]]
+    res = jaxdrn.fit_ensemble(models, variants, variants=True, validation=held, epochs=1)
+    assert list(res.variant) == [0, 0, 1, 1] and list(res.init) == [0, 1, 0, 1]
+    for v, (train, val) in enumerate(zip(variants, held, strict=True)):
+        train, val = (a if isinstance(a, list) else [a] for a in (train, val))
+        for i in range(k):
+            member = jax.tree_util.tree_map(lambda a, i=i: a[i], models)
+            m = v * k + i
+            assert np.isclose(res.history["loss"][m, 0], _free_run_sse(member, train), rtol=1e-10)
+            assert np.isclose(res.history["val_loss"][m, 0], _free_run_sse(member, val), rtol=1e-10)
+
+
+@pytest.mark.parametrize("n_out, lanes", [(1, True), (2, False)])
+def test_ensemble_loss_and_grad_on_records(n_out, lanes):
+    models = _members(n_out=n_out)
+    recs = [_record(seed=0, n_out=n_out), _record(q=31, seed=1, n_out=n_out)]
+    f, g = jaxdrn.ensemble_loss_and_grad(models, recs, lanes=lanes)
+    one_f, one_g = jaxdrn.ensemble_loss_and_grad(models, recs[0], lanes=lanes)
+    for i in range(2):
+        member = jax.tree_util.tree_map(lambda a, i=i: a[i], models)
+        want_f, want_g = jaxdrn.loss_and_grad(member, recs)
+        assert np.isclose(float(f[i]), _free_run_sse(member, recs), rtol=1e-10)
+        np.testing.assert_allclose(
+            ravel_pytree(jax.tree_util.tree_map(lambda a, i=i: a[i], g))[0],
+            ravel_pytree(want_g)[0], rtol=1e-9, atol=1e-12,
+        )  # fmt: skip
+        assert np.isclose(float(one_f[i]), float(jaxdrn.loss_and_grad(member, recs[0])[0]))
+
+
+def test_jacobian_on_records_against_finite_differences():
+    model, recs = _model(), [_record(seed=0), _record(q=28, seed=1)]
+    jacs = jaxdrn.jacobian(model, recs)
+    assert isinstance(jacs, list) and [j.shape[0] for j in jacs] == [
+        r.n_samples - window_length(model) for r in recs
+    ]
+    ui, yi, u, _ = initial_window(model, recs[1])
+    np.testing.assert_array_equal(jacs[1], jaxdrn.jacobian(model, u, u_init=ui, y_init=yi))
+    one = jaxdrn.jacobian(model, recs[0])
+    np.testing.assert_array_equal(one, jacs[0])
+    # the free run from the record's window, differenced along a random direction (float64)
+    x, unravel = ravel_pytree(model)
+    v = jax.random.normal(jax.random.PRNGKey(5), x.shape, x.dtype)
+    eps = 1e-6
+    run = lambda xx: np.asarray(jaxdrn.predict(unravel(xx), recs[0]).y)
+    fd = (run(x + eps * v) - run(x - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(one) @ np.asarray(v), fd, rtol=1e-6, atol=1e-8)
+
+
 def test_evaluate_records_reports_free_run_and_k_step():
     model, recs = _model(), [_record(seed=0), _record(seed=1)]
     out = jaxdrn.evaluate(model, recs)
@@ -130,12 +189,35 @@ def test_evaluate_records_reports_free_run_and_k_step():
                 jaxdrn.init_ensemble(
                     jax.random.split(jax.random.PRNGKey(0), 2), 3, n_in=2, n_out=2
                 ),
-                [r, r],
+                r,
                 variants=True,
                 epochs=1,
             ),
             TypeError,
             "`variants=True`",
+        ),
+        (
+            lambda m, r: jaxdrn.fit_ensemble(
+                jaxdrn.init_ensemble(
+                    jax.random.split(jax.random.PRNGKey(0), 2), 3, n_in=2, n_out=2
+                ),
+                [r, (r.u, r.y)],
+                variants=True,
+                epochs=1,
+            ),
+            TypeError,
+            "not both",
+        ),
+        (lambda m, r: jaxdrn.jacobian(m, r, y_init=r.y[:2]), TypeError, "`u_init`"),
+        (
+            lambda m, r: jaxdrn.ensemble_loss_and_grad(
+                jaxdrn.init_ensemble(
+                    jax.random.split(jax.random.PRNGKey(0), 2), 3, n_in=2, n_out=2
+                ),
+                r.u,
+            ),
+            TypeError,
+            "`y`",
         ),
     ],
 )
