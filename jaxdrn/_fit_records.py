@@ -7,16 +7,17 @@ Built on the training engine (`jaxdrn.train_ensemble` over an `AbstractProblem`)
 - `training="open-closed"` first trains series-parallel (one-step-ahead, `OneStepProblem`), a
   cheap and robust warm start, then closed loop (free-run error, `DRNProblem`);
 - `regularisation` adds lam x . x to the training loss (never to the hold-out criterion): a fixed
-  lam (weight decay), or `"bayes"`, MATLAB's trainbr: alpha and beta re-estimated by MacKay's
-  rule (`mackay_update`) from the Gauss-Newton Hessian every `bayes_every` epochs, per member.
-  Each member's lam rides as one extra entry of its parameter vector that no optimiser moves
-  (zero gradient, zero Jacobian column), so one vmapped engine call serves members with
-  different lam.
+  lam (weight decay; lam rides as one extra entry of the parameter vector that no optimiser
+  moves, zero gradient and zero Jacobian column, see `Penalised`), or `"bayes"`, MATLAB's
+  trainbr: alpha and beta re-estimated by MacKay's rule from the Gauss-Newton Hessian after
+  every accepted Levenberg-Marquardt step, per member, with mu carried over
+  (`jaxdrn._regularise.train_bayes`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -32,8 +33,9 @@ from ._members import train_ensemble
 from ._options import LevenbergMarquardt, Stopping
 from ._predict import initial_window
 from ._problem import AbstractProblem
-from ._regularise import initial_hyper, mackay_update
+from ._regularise import initial_hyper, train_bayes
 from ._series import OneStepProblem, one_step_data
+from ._stop import stop_reason
 from ._train import DRNProblem
 
 TRAINING = ("closed", "open-closed")
@@ -139,7 +141,7 @@ def fit_records(
     epochs: int = 100,
     warm_start_epochs: int = 30,
     max_fail: int = 8,
-    bayes_every: int = 10,
+    bayes_every: int | None = None,
     progress=False,
 ) -> RecordsFit:
     """Train an ensemble of DRNs on measured records with Levenberg-Marquardt.
@@ -157,13 +159,21 @@ def fit_records(
     - `epochs`: most closed-loop epochs.
     - `warm_start_epochs`: most open-loop epochs.
     - `max_fail`: epochs without a better hold-out error before a phase stops.
-    - `bayes_every`: epochs between re-estimations of alpha and beta.
+    - `bayes_every`: ignored (deprecated): alpha and beta are now re-estimated after every
+      accepted step, as in trainbr.
     - `progress`: passed to the engine.
 
     **Returns:** a `RecordsFit`.
     """
     if training not in TRAINING:
         raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
+    if bayes_every is not None:
+        warnings.warn(
+            "`bayes_every` is ignored: Bayesian regularisation re-estimates alpha and beta "
+            "every epoch (as MATLAB's trainbr).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
     bayes = isinstance(regularisation, str)
     if bayes and regularisation != "bayes":
         raise ValueError(
@@ -194,51 +204,35 @@ def fit_records(
     base = DRNProblem(template)
     decay = np.zeros(k)
     gamma = None
-    if regularisation is None:
-        out = train_ensemble(
-            base, xs, seq, optimiser=lm, stopping=Stopping(epochs=epochs, max_fail=max_fail),
-            validation=val, progress=progress,
-        )  # fmt: skip
-        x_best = out.x_best
-    else:
-        problem = Penalised(base)
-        tr, va = (seq, jnp.ones((), xs.dtype)), (val, jnp.zeros((), xs.dtype))
+    stopping = Stopping(epochs=epochs, max_fail=max_fail)
+    if bayes:
         n_res = _residual_count(train, template)
-        p = xs.shape[1]
-        gauss = lambda x, d: _members_gauss_newton(base, x, d)
-        if bayes:
-            f, _, _ = gauss(xs, seq)
-            alpha, beta = jax.vmap(initial_hyper, in_axes=(0, 0, None, None))(
-                f, jnp.sum(xs * xs, axis=1), n_res, p
-            )
-            lam = alpha / beta
+        f, _, _ = _members_gauss_newton(base, xs, seq)
+        alpha, beta = jax.vmap(initial_hyper, in_axes=(0, 0, None, None))(
+            f, jnp.sum(xs * xs, axis=1), n_res, xs.shape[1]
+        )
+        out = train_bayes(base, xs, seq, val, n_res, alpha=alpha, beta=beta, optimiser=lm,
+                          stopping=stopping, progress=progress)  # fmt: skip
+        x_best, gamma = out.best_x, np.asarray(out.opt_state.gamma)
+        decay = np.asarray(out.opt_state.alpha / out.opt_state.beta)
+        stops, best_epoch = [stop_reason(c) for c in np.asarray(out.stop)], out.best_epoch
+    else:
+        if regularisation is None:
+            problem, tr, va = base, seq, val
         else:
-            lam = jnp.full((k,), float(regularisation), xs.dtype)
-        rounds = -(-epochs // bayes_every) if bayes else 1
-        per_round = bayes_every if bayes else epochs
-        x_best = xs
-        for _ in range(rounds):
-            x_ext = jnp.concatenate([xs, lam[:, None]], axis=1)
-            out = train_ensemble(
-                problem, x_ext, tr, optimiser=lm,
-                stopping=Stopping(epochs=per_round, max_fail=max_fail), validation=va,
-                progress=progress,
-            )  # fmt: skip
-            xs, x_best = out.x_final[:, :-1], out.x_best[:, :-1]
-            if not bayes:
-                break
-            f, jtj, _ = gauss(xs, seq)
-            alpha, beta, gamma = jax.vmap(mackay_update, in_axes=(0, 0, 0, None, 0, 0))(
-                jtj, f, jnp.sum(xs * xs, axis=1), n_res, alpha, beta
-            )
-            lam = alpha / beta
-        decay = np.asarray(lam)
-        gamma = None if gamma is None else np.asarray(gamma)
+            problem = Penalised(base)
+            tr, va = (seq, jnp.ones((), xs.dtype)), (val, jnp.zeros((), xs.dtype))
+            xs = jnp.concatenate([xs, jnp.full((k, 1), float(regularisation), xs.dtype)], axis=1)
+            decay = np.full(k, float(regularisation))
+        out = train_ensemble(problem, xs, tr, optimiser=lm, stopping=stopping, validation=va,
+                             progress=progress)  # fmt: skip
+        x_best = out.x_best if regularisation is None else out.x_best[:, :-1]
+        stops, best_epoch = out.stop_reasons, out.best_epoch
     unravel = jax.vmap(ravel_pytree(template)[1])
     return RecordsFit(
         models=unravel(x_best),
-        stop_reasons=[str(s) for s in out.stop_reasons],
-        best_epoch=np.asarray(out.best_epoch),
+        stop_reasons=[str(s) for s in stops],
+        best_epoch=np.asarray(best_epoch),
         warm_start_epochs=warm,
         decay=decay,
         gamma=gamma,

@@ -76,7 +76,7 @@ CASES = [
 def test_fit_records_trains_from_initial_windows(training, reg):
     train, hold = _plant(300, 0, -2.0), _plant(100, 1, 2.5)
     res = fit_records(_models(), train, hold, training=training, regularisation=reg, epochs=20,
-                      warm_start_epochs=10, bayes_every=5)  # fmt: skip
+                      warm_start_epochs=10)  # fmt: skip
     pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], res.models)
     fits = [jaxdrn.prediction_metrics(pick(i), hold, math.inf)["fit"][0] for i in range(2)]
     assert max(fits) > 80.0, fits
@@ -99,3 +99,6 @@ def test_fit_records_bad_options():
         fit_records(_models(), r, r, regularisation="ridge")
     with pytest.raises(ValueError, match="decay"):
         fit_records(_models(), r, r, regularisation=-1.0)
+    with pytest.warns(DeprecationWarning, match="bayes_every"):
+        with pytest.raises(ValueError, match="decay"):
+            fit_records(_models(), r, r, regularisation=-1.0, bayes_every=5)

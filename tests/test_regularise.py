@@ -118,3 +118,63 @@ def test_mackay_update_vmaps_over_members():
     assert all(
         math.isfinite(float(v)) for v in mackay_update(jnp.asarray(jtj[0]), 0.0, 0.0, 10, 1.0, 1.0)
     )
+
+
+class _Linear(jaxdrn.AbstractProblem):
+    """r = A x - y: E_D = |r|^2 (a tiny problem whose trainbr epoch is easy to write by hand)."""
+
+    def loss(self, x, data):
+        a, y = data
+        r = a @ x - y
+        return r @ r
+
+    def gauss_newton(self, x, data):
+        a, y = data
+        r = a @ x - y
+        return r @ r, a.T @ a, a.T @ r
+
+
+def _trainbr_by_hand(a, y, x, alpha, beta, mu, epochs):
+    """MATLAB trainbr's epochs written out in NumPy (mu_dec 0.1, mu_inc 10)."""
+    n, p = a.shape
+    for _ in range(epochs):
+        r = a @ x - y
+        jj, je = a.T @ a, a.T @ r
+        perf = beta * (r @ r) + alpha * (x @ x)
+        while True:
+            dx = -np.linalg.solve(beta * jj + (mu + alpha) * np.eye(p), beta * je + alpha * x)
+            x2 = x + dx
+            sse2, ssx2 = np.sum((a @ x2 - y) ** 2), x2 @ x2
+            if beta * sse2 + alpha * ssx2 < perf:
+                mu = max(mu * 0.1, 1e-20)
+                break
+            mu *= 10.0
+        gamma = p - alpha * np.trace(np.linalg.inv(beta * jj + alpha * np.eye(p)))
+        x, alpha, beta = x2, gamma / (2 * ssx2), (n - gamma) / (2 * sse2)
+    return x, alpha, beta, gamma, mu
+
+
+def test_trainbr_epochs_match_a_hand_computed_update():
+    from jaxdrn._regularise import train_bayes
+    from jaxdrn._stop import stop_reason
+
+    rng = np.random.default_rng(3)
+    n, p = 30, 4
+    a = rng.normal(size=(n, p))
+    y = a @ np.array([1.0, -0.5, 0.02, 0.0]) + 0.2 * rng.normal(size=n)
+    xs = rng.normal(size=(2, p))
+    alpha, beta = np.array([0.01, 0.5]), np.array([2.0, 1.0])
+    data = (jnp.asarray(a), jnp.asarray(y))
+    out = train_bayes(
+        _Linear(), jnp.asarray(xs), data, data, n, alpha=jnp.asarray(alpha),
+        beta=jnp.asarray(beta), optimiser=jaxdrn.LevenbergMarquardt(mu=1.0),
+        stopping=jaxdrn.Stopping(epochs=3, max_fail=100, min_grad=0.0),
+    )  # fmt: skip
+    for i in range(2):
+        want = _trainbr_by_hand(a, y, xs[i], alpha[i], beta[i], 1.0, 3)
+        hyper = out.opt_state
+        got = (out.x[i], hyper.alpha[i], hyper.beta[i], hyper.gamma[i], out.mu[i])
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(np.asarray(g), w, rtol=1e-10)
+        assert 0 < float(hyper.gamma[i]) < p
+        assert int(out.epoch[i]) == 3 and stop_reason(out.stop[i]) == "epochs"
