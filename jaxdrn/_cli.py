@@ -171,7 +171,8 @@ def _report(result, train, test, resid) -> str:
         f"- hidden neurons {m.hidden}, input delays {list(m.input_delays)}, feedback delays "
         f"{list(m.feedback_delays)}, {m.n_params} parameters",
         f"- training: {s['training']}; selection: {s['selection']}",
-        f"- ensemble of {s['ensemble']} per candidate, at most {s['epochs']} epochs, "
+        f"- ensemble of {s['ensemble']} per candidate, at most {s['search_epochs']} closed-loop "
+        f"epochs each, the chosen candidate's ensemble then at most {s['epochs']}, "
         f"max_fail {s['max_fail']}, seed {s['seed']}, regularisation "
         f"{s['regularisation'] or 'none'}"
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip

@@ -9,12 +9,13 @@ The procedure is meant for data nobody tuned it on:
    part) is stored in the network, so a saved model is self-contained.
 3. Each candidate (hidden size x delay orders) is an ensemble of K initialisations trained at
    once with Levenberg-Marquardt (`fit_records`): a series-parallel warm start, then closed loop
-   (simulation error), every record rolled out from its own initial window, each phase stopped
-   early on the hold-out part; optionally with weight decay or Bayesian regularisation. Long
-   records are subsampled for this search (a window of `search_samples` per record) to bound
-   its cost.
-4. The candidate and member with the smallest hold-out free-run NRMSE (each hold-out record
-   started from its own initial window) wins; the winner is refined on the whole training part.
+   (simulation error) for `search_epochs`, every record rolled out from its own initial window,
+   each phase stopped early on the hold-out part; optionally with weight decay or Bayesian
+   regularisation. Long records are cut for this search (a window of `search_samples` per
+   record) to bound its cost.
+4. The candidate with the smallest hold-out free-run NRMSE of any member (each hold-out record
+   started from its own initial window) wins; only its ensemble trains on, to `epochs`, and its
+   best member is refined on the whole training part (when the search used a window of it).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._data import IOData, as_records
@@ -182,6 +184,24 @@ def _member_scores(models, k: int, hold) -> list[float]:
     return [_score(pick(i), hold) for i in range(k)]
 
 
+def _row(cand: Candidate, res, scores, seconds: float) -> dict:
+    """One row of the candidate table from its `fit_records` outcome and member scores."""
+    j = int(np.argmin(scores))
+    return {
+        "hidden": cand.hidden,
+        "input_delays": list(cand.input_delays),
+        "feedback_delays": list(cand.feedback_delays),
+        "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
+        "holdout_nrmse": scores[j],
+        "holdout_nrmse_median": float(np.median(scores)),
+        "diverged": int(np.sum(~np.isfinite(scores))),
+        "epochs": int(np.max(res.best_epoch)),
+        "gamma": None if res.gamma is None else float(res.gamma[j]),
+        "decay": float(res.decay[j]),
+        "seconds": seconds,
+    }
+
+
 def _all_metrics(model, parts: dict) -> dict:
     out = {}
     for name, records in parts.items():
@@ -243,8 +263,9 @@ def identify(
     orders=((2, 2), (3, 3)),
     ensemble: int = 6,
     epochs: int = 100,
+    search_epochs: int = 30,
     max_fail: int = 8,
-    refine_epochs: int = 50,
+    refine_epochs: int = 20,
     search_samples: int = 5_000,
     training: str = "open-closed",
     warm_start_epochs: int = 30,
@@ -265,7 +286,9 @@ def identify(
     - `orders`: (input taps, fed-back outputs) pairs to search: (2, 2) is the paper's
       input delays (0, 1) and feedback delays (1, 2).
     - `ensemble`: initialisations per candidate, trained at once.
-    - `epochs`: most Levenberg-Marquardt epochs per candidate.
+    - `epochs`: most closed-loop Levenberg-Marquardt epochs of the chosen candidate.
+    - `search_epochs`: most closed-loop epochs of every candidate before the choice; only the
+      chosen candidate's ensemble then trains on, to `epochs`.
     - `max_fail`: epochs without a better hold-out error before a member stops.
     - `refine_epochs`: epochs of the winner on the whole training part when the search used a
       window of it (0: no refinement).
@@ -294,6 +317,7 @@ def identify(
         raise ValueError(f"`holdout` must be in (0, 1); got {holdout!r}.")
     k = check_positive_int("ensemble", ensemble)
     check_positive_int("epochs", epochs)
+    check_positive_int("search_epochs", search_epochs)
     check_positive_int("max_fail", max_fail)
     check_positive_int("refine_epochs", refine_epochs, minimum=0)
     check_positive_int("search_samples", search_samples, minimum=10)
@@ -323,7 +347,8 @@ def identify(
         f"{k} members" + (f" on a {n_search}-sample window" if n_search < n_fit else ""),
     )
     key = jax.random.PRNGKey(seed)
-    table, best = [], None
+    first = min(search_epochs, epochs)
+    table, trained = [], []
     for i, cand in enumerate(grid):
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.fold_in(key, i), k)
@@ -332,36 +357,47 @@ def identify(
             input_delays=cand.input_delays, feedback_delays=cand.feedback_delays,
             input_scaling=in_scale, output_scaling=out_scale, dtype=dtype,
         )  # fmt: skip
-        res = fit_records(models, search, hold_parts, training=training, epochs=epochs,
+        res = fit_records(models, search, hold_parts, training=training, epochs=first,
                           warm_start_epochs=warm_start_epochs, **train_kw)  # fmt: skip
         scores = _member_scores(res.models, k, hold_parts)
-        j = int(np.argmin(scores))
-        row = {
-            "hidden": cand.hidden,
-            "input_delays": list(cand.input_delays),
-            "feedback_delays": list(cand.feedback_delays),
-            "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
-            "holdout_nrmse": scores[j],
-            "holdout_nrmse_median": float(np.median(scores)),
-            "diverged": int(np.sum(~np.isfinite(scores))),
-            "epochs": int(np.max(res.best_epoch)),
-            "gamma": None if res.gamma is None else float(res.gamma[j]),
-            "decay": float(res.decay[j]),
-            "seconds": time.perf_counter() - t0,
-        }
+        row = _row(cand, res, scores, time.perf_counter() - t0)
         table.append(row)
+        trained.append((res, scores))
         _say(
             progress,
             f"  candidate {i + 1}/{len(grid)}: hidden {cand.hidden}, input delays "
             f"{list(cand.input_delays)}, feedback delays {list(cand.feedback_delays)}: hold-out "
-            f"NRMSE best {scores[j]:.4g}, median {row['holdout_nrmse_median']:.4g} "
+            f"NRMSE best {row['holdout_nrmse']:.4g}, median {row['holdout_nrmse_median']:.4g} "
             f"({row['seconds']:.1f} s)",
         )
-        if best is None or scores[j] < best[0]:
-            best = (scores[j], i, jax.tree_util.tree_map(lambda a, j=j: a[j], res.models))
-    if best is None or not math.isfinite(best[0]):
+    chosen = int(np.argmin([row["holdout_nrmse"] for row in table]))
+    if not math.isfinite(table[chosen]["holdout_nrmse"]):
         raise RuntimeError("every member of every candidate diverged; check the data scaling.")
-    score, chosen, model = best
+    res, scores = trained[chosen]
+    continued = None
+    if epochs > first:
+        # only the chosen candidate's ensemble trains on to `epochs`: the ranking needs far
+        # fewer epochs than the final fit, so the other candidates stop at `search_epochs`
+        t0 = time.perf_counter()
+        _say(progress, f"  candidate {chosen + 1}: training its {k} members on to {epochs} epochs")
+        more = fit_records(res.models, search, hold_parts, training="closed",
+                           epochs=epochs - first, **train_kw)  # fmt: skip
+        new_scores = _member_scores(more.models, k, hold_parts)
+        # a member keeps its searched iterate where training on did not lower its hold-out error
+        better = np.asarray(new_scores) <= np.asarray(scores)
+        pick = lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        res = dataclasses.replace(
+            more,
+            models=jax.tree_util.tree_map(pick, more.models, res.models),
+            gamma=None if more.gamma is None else np.where(better, more.gamma, res.gamma),
+            decay=np.where(better, more.decay, res.decay),
+        )
+        scores = [min(a, b) for a, b in zip(new_scores, scores, strict=True)]
+        continued = _row(grid[chosen], res, scores, time.perf_counter() - t0)
+        _say(progress, f"    hold-out NRMSE best {continued['holdout_nrmse']:.4g} "
+                       f"({continued['seconds']:.1f} s)")  # fmt: skip
+    j = int(np.argmin(scores))
+    score, model = scores[j], jax.tree_util.tree_map(lambda a: a[j], res.models)
     refined = False
     if n_search < n_fit and refine_epochs > 0:
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
@@ -381,6 +417,8 @@ def identify(
         "orders": [list(map(int, o)) for o in orders],
         "ensemble": k,
         "epochs": epochs,
+        "search_epochs": first,
+        "continued": continued,
         "max_fail": max_fail,
         "search_samples": search_samples,
         "refine_epochs": refine_epochs,

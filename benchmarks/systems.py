@@ -1,0 +1,197 @@
+"""`jaxdrn.identify` with its defaults on synthetic stand-ins of three public nonlinear benchmarks,
+against the best ARX model.
+
+These are NOT the benchmark data sets: they are systems written here, of the same kind, so that the
+defaults are tried on electronics, fluids and a block-oriented system the library was never tuned
+on. Each has a training record and a separate test record (another seed of the same input class,
+scored in free run from its own initial window; it decides nothing).
+
+- ``silverbox``: an electronic Duffing oscillator, x'' + 2 zeta w0 x' + w0^2 (x + a x^3) = w0^2 u,
+  w0 = 2 pi 60 Hz, zeta = 0.05, sampled at 610.35 Hz (RK4, 8 substeps); input band-limited noise
+  (to 200 Hz); output x with 1 % sensor noise. 10,000 training samples.
+- ``tanks``: cascaded water tanks with overflow, x1' = -k1 sqrt(x1) + k4 u, x2' = k2 sqrt(x1)
+  - k3 sqrt(x2), both levels saturating at 10 (the upper tank's overflow partly falls into the
+  lower one), sampled every 4 s; input a low-frequency multisine in [0, 10]; output x2 with noise.
+  1,024 training samples, as the real benchmark.
+- ``wiener_hammerstein``: a 3rd-order Chebyshev low-pass, a saturating diode-like static
+  nonlinearity, a 3rd-order inverse-Chebyshev filter; input filtered Gaussian noise; output noise.
+  20,000 training samples.
+
+For each: ``identify(train, validation=test)`` with default settings (float64), its wall and CPU
+time, the chosen candidate, the DRN's free-run FIT % and RMSE on the test record, and the best ARX
+model's (orders chosen on the same hold-out part, ``metrics["linear_baseline"]``).
+
+Run: ``python benchmarks/systems.py [--quick] [--only silverbox,tanks,wiener_hammerstein]``;
+writes ``results/systems.json``. ``--quick``: short records and a one-candidate grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import _common as C
+import jax
+import numpy as np
+from scipy import signal
+
+jax.config.update("jax_enable_x64", True)
+
+import jaxdrn  # noqa: E402
+
+
+def _band_noise(rng, n, cutoff, order=4):
+    """Gaussian noise low-passed at `cutoff` (a fraction of Nyquist), unit RMS."""
+    b, a = signal.butter(order, cutoff)
+    e = signal.lfilter(b, a, rng.normal(size=n + 200))[200:]
+    return e / np.std(e)
+
+
+def silverbox(n, seed, *, noise=0.01):
+    """The Duffing oscillator (see the module doc): an `IOData` of n samples."""
+    rng = np.random.default_rng(seed)
+    fs, sub = 610.35, 8
+    w0, zeta, a3 = 2 * np.pi * 60.0, 0.05, 1.0
+    u = 0.5 * _band_noise(rng, n, 200.0 / (fs / 2))
+    h = 1.0 / fs / sub
+
+    def f(s, ut):
+        x, v = s
+        return np.array([v, w0**2 * (ut - x - a3 * x**3) - 2 * zeta * w0 * v])
+
+    s, y = np.zeros(2), np.empty(n)
+    for t in range(n):
+        for _ in range(sub):  # zero-order hold on the input
+            k1 = f(s, u[t])
+            k2 = f(s + 0.5 * h * k1, u[t])
+            k3 = f(s + 0.5 * h * k2, u[t])
+            k4 = f(s + h * k3, u[t])
+            s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y[t] = s[0]
+    y = y + noise * np.std(y) * rng.normal(size=n)
+    return jaxdrn.IOData(u, y, 1.0 / fs, input_names=["V1"], output_names=["V2"])
+
+
+def tanks(n, seed, *, noise=0.05):
+    """The cascaded tanks with overflow (see the module doc): an `IOData` of n samples."""
+    rng = np.random.default_rng(seed)
+    dt, sub = 4.0, 40
+    k1, k2, k3, k4, top, spill = 0.05, 0.05, 0.05, 0.022, 10.0, 0.5
+    t = np.arange(n) * dt
+    freqs = np.arange(1, 30) / (n * dt)  # a multisine to ~0.0072 Hz (the real one ~0.0144)
+    phases = rng.uniform(0, 2 * np.pi, freqs.size)
+    ms = np.sin(2 * np.pi * freqs[:, None] * t[None, :] + phases[:, None]).sum(0)
+    u = np.clip(5.0 + 4.0 * ms / np.max(np.abs(ms)), 0.0, 10.0)
+    h = dt / sub
+    x1, x2, y = 2.0, 2.0, np.empty(n)
+    for i in range(n):
+        for _ in range(sub):  # explicit Euler with a fine step; levels stay in [0, top]
+            q1 = k1 * np.sqrt(max(x1, 0.0))
+            x1_new = x1 + h * (k4 * u[i] - q1)
+            over = max(x1_new - top, 0.0)
+            x1 = min(max(x1_new, 0.0), top)
+            x2 = x2 + h * (q1 - k3 * np.sqrt(max(x2, 0.0))) + spill * over
+            x2 = min(max(x2, 0.0), top)
+        y[i] = x2
+    y = y + noise * rng.normal(size=n)
+    return jaxdrn.IOData(u, y, dt, input_names=["u"], output_names=["x2"])
+
+
+def wiener_hammerstein(n, seed, *, noise=0.01):
+    """Filter - saturating nonlinearity - filter (see the module doc): an `IOData` of n samples."""
+    rng = np.random.default_rng(seed)
+    u = 0.8 * _band_noise(rng, n, 0.4, order=6)
+    b1, a1 = signal.cheby1(3, 0.5, 0.3)
+    b2, a2 = signal.cheby2(3, 40, 0.5)
+    x = signal.lfilter(b1, a1, u)
+    z = np.where(x > 0, np.tanh(2.0 * x) / 2.0, 0.1 * x)  # a diode-like saturating branch
+    y = signal.lfilter(b2, a2, z)
+    y = y + noise * np.std(y) * rng.normal(size=n)
+    return jaxdrn.IOData(u, y, 1.0 / 51200.0, input_names=["u"], output_names=["y"])
+
+
+SYSTEMS = {
+    "silverbox": (silverbox, 10_000, 5_000),
+    "tanks": (tanks, 1_024, 1_024),
+    "wiener_hammerstein": (wiener_hammerstein, 20_000, 5_000),
+}
+
+
+def run_one(name: str, quick: bool) -> dict:
+    """Identify one system with the defaults and score it on its test record."""
+    make, n_train, n_test = SYSTEMS[name]
+    if quick:
+        n_train, n_test = min(n_train, 600), min(n_test, 300)
+    train, test = make(n_train, seed=1), make(n_test, seed=2)
+    options = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=10) if quick else {}
+    load0 = os.getloadavg()
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = jaxdrn.identify(train, validation=test, progress=True, **options)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    val = res.metrics["validation"]["free_run"]
+    out = {
+        "system": name,
+        "train_samples": n_train,
+        "test_samples": n_test,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "loadavg_start": load0,
+        "loadavg_end": os.getloadavg(),
+        "chosen": res.candidates[res.chosen],
+        "drn_test_fit": val["fit"],
+        "drn_test_rmse": val["rmse"],
+        "settings": {k: v for k, v in res.settings.items() if "scaling" not in k},
+    }
+    base = res.metrics.get("linear_baseline")
+    if base is not None:
+        out["arx_orders"] = base["orders"]
+        out["arx_test_fit"] = base["free_run"]["fit"]
+        out["arx_test_rmse"] = base["free_run"]["rmse"]
+    return out
+
+
+def markdown(result: dict) -> str:
+    """The RESULTS.md section."""
+    lines = [
+        "Synthetic stand-ins written in `benchmarks/systems.py`, not the public data sets; "
+        "free run on a separate test record.",
+        "",
+        "| system | train samples | wall s | CPU s | load avg | chosen (hidden, delays) "
+        "| DRN FIT % | DRN RMSE | ARX (na, nb, nk) | ARX FIT % | ARX RMSE |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["runs"]:
+        c = r["chosen"]
+        fmt = lambda vals, f: ", ".join(format(v, f) for v in vals) or "n/a"
+        lines.append(
+            f"| {r['system']} | {r['train_samples']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} | "
+            f"{r['loadavg_start'][0]:.1f} | {c['hidden']}, {c['input_delays']}/"
+            f"{c['feedback_delays']} | {fmt(r['drn_test_fit'], '.1f')} | "
+            f"{fmt(r['drn_test_rmse'], '.4g')} | {r.get('arx_orders', 'n/a')} | "
+            f"{fmt(r.get('arx_test_fit', []), '.1f')} | {fmt(r.get('arx_test_rmse', []), '.4g')} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    """Run the benchmark."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argparse.ArgumentParser(add_help=False)
+    extra.add_argument("--only", default=None)
+    known, rest = extra.parse_known_args(argv)
+    args = C.parse_args(__doc__.splitlines()[0], rest)
+    names = known.only.split(",") if known.only else list(SYSTEMS)
+    for n in names:
+        if n not in SYSTEMS:
+            raise SystemExit(f"systems.py: unknown system {n!r}; choose from {list(SYSTEMS)}")
+    runs = []
+    for name in names:
+        runs.append(run_one(name, args.quick))
+        print(markdown({"runs": runs[-1:]}), flush=True)
+    C.write_json("systems", {"quick": args.quick, "runs": runs}, args.out)
+
+
+if __name__ == "__main__":
+    main()
