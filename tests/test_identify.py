@@ -60,9 +60,13 @@ def test_identify_result(result):
     assert res.candidates[0]["input_delays"] == [0]
     assert res.candidates[1]["feedback_delays"] == [1, 2]
     # the reported hold-out score is the chosen model's free-run NRMSE on the hold-out part
+    # (after the chosen candidate trained on from search_epochs to epochs)
     hold = train.split(0.8)[1]
     nrmse = jaxdrn.prediction_metrics(res.model, hold, math.inf)["nrmse"][0]
-    assert res.candidates[res.chosen]["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
+    final = res.settings["continued"]
+    assert final is not None and res.settings["search_epochs"] == 30
+    assert final["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
+    assert final["holdout_nrmse"] <= res.candidates[res.chosen]["holdout_nrmse"]
     assert set(res.metrics) == {"train", "holdout", "validation"}
     val = res.metrics["validation"]["free_run"]
     assert set(val) == {"rmse", "nrmse", "fit"} and len(val["fit"]) == 1
@@ -70,6 +74,20 @@ def test_identify_result(result):
     assert val["fit"][0] > 75.0, val
     assert res.settings["initial_window"] == jaxdrn._predict.window_length(res.model)
     assert "chosen" in res.table()
+
+
+def test_only_the_chosen_candidate_trains_on():
+    # SMALL's shapes (compiled programs shared with the CLI test), 5 search epochs then 15
+    train = _plant(400, 0)
+    res = jaxdrn.identify(train, **{**SMALL, "search_epochs": 5})
+    row, final = res.candidates[res.chosen], res.settings["continued"]
+    assert res.settings["search_epochs"] == 5 and row["epochs"] <= 5
+    assert final is not None and final["holdout_nrmse"] <= row["holdout_nrmse"]
+    # the delivered model is the best member after training on, by the hold-out error
+    hold = train.split(0.8)[1]
+    nrmse = jaxdrn.prediction_metrics(res.model, hold, math.inf)["nrmse"][0]
+    assert final["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
+    assert res.metrics["holdout"]["free_run"]["nrmse"][0] == pytest.approx(float(nrmse))
 
 
 def test_normalisation_constant_channel():
@@ -95,6 +113,8 @@ def test_identify_bad_input():
         jaxdrn.identify(np.zeros(10))
     with pytest.raises(ValueError, match="ensemble"):
         jaxdrn.identify(r, ensemble=0)
+    with pytest.raises(ValueError, match="search_epochs"):
+        jaxdrn.identify(r, search_epochs=0)
     with pytest.raises(ValueError, match="holdout"):
         jaxdrn.identify(r, holdout=0.0)
     with pytest.raises(TypeError, match="holdout"):
