@@ -381,7 +381,7 @@ def identify(
         t0 = time.perf_counter()
         _say(progress, f"  candidate {chosen + 1}: training its {k} members on to {epochs} epochs")
         more = fit_records(res.models, search, hold_parts, training="closed",
-                           epochs=epochs - first, **train_kw)  # fmt: skip
+                           epochs=epochs - first, **train_kw, progress=progress)  # fmt: skip
         new_scores = _member_scores(more.models, k, hold_parts)
         # a member keeps its searched iterate where training on did not lower its hold-out error
         better = np.asarray(new_scores) <= np.asarray(scores)
