@@ -134,7 +134,7 @@ def _baseline_text(result) -> str | None:
     drn = result.metrics[part]["free_run"]["fit"]
     na, nb, nk = base["orders"]
     lines = [
-        f"ARX na={na}, nb={nb}, nk={nk} (orders chosen on the hold-out part), free run on the "
+        f"ARX na={na}, nb={nb}, nk={nk} with a constant term (orders chosen on the hold-out part), free run on the "
         f"{part} data:",
         "",
         "| output | ARX FIT % | DRN FIT % |",

@@ -225,7 +225,8 @@ def _arx_free_run(arx, record: IOData) -> tuple[np.ndarray, np.ndarray]:
 
 
 def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
-    """The best ARX model (orders chosen on the hold-out part) scored in free run on `scored`.
+    """The best ARX model with a constant term (orders chosen on the hold-out part) scored in
+    free run on `scored`.
 
     Uses `jaxdrn.choose_arx` where this installation has it; otherwise returns None.
 
@@ -243,8 +244,13 @@ def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
         return None
     from ._metrics import metrics
 
+    # with a constant term: measured levels have offsets (the DRN's normalisation removes them)
     arx, _ = choose_arx(
-        [r.u for r in fit_parts], [r.y for r in fit_parts], hold_parts[0].u, hold_parts[0].y
+        [r.u for r in fit_parts],
+        [r.y for r in fit_parts],
+        hold_parts[0].u,
+        hold_parts[0].y,
+        intercept=True,
     )
     pairs = [_arx_free_run(arx, r) for r in scored]
     m = metrics(np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]))
