@@ -134,8 +134,8 @@ def _baseline_text(result) -> str | None:
     drn = result.metrics[part]["free_run"]["fit"]
     na, nb, nk = base["orders"]
     lines = [
-        f"ARX na={na}, nb={nb}, nk={nk} with a constant term (orders chosen on the hold-out part), free run on the "
-        f"{part} data:",
+        f"ARX na={na}, nb={nb}, nk={nk} with a constant term (orders chosen on the hold-out "
+        f"part), free run on the {part} data:",
         "",
         "| output | ARX FIT % | DRN FIT % |",
         "|---|---|---|",
@@ -172,7 +172,7 @@ def _report(result, train, test, resid) -> str:
         f"{list(m.feedback_delays)}, {m.n_params} parameters",
         f"- training: {s['training']}; selection: {s['selection']}",
         f"- ensemble of {s['ensemble']} per candidate, at most {s['search_epochs']} closed-loop "
-        f"epochs each, the chosen candidate's ensemble then at most {s['epochs']}, "
+        f"epochs each, the better half of the chosen one's then at most {s['epochs']}, "
         f"max_fail {s['max_fail']}, seed {s['seed']}, regularisation "
         f"{s['regularisation'] or 'none'}"
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip

@@ -14,8 +14,9 @@ The procedure is meant for data nobody tuned it on:
    regularisation. Long records are cut for this search (a window of `search_samples` per
    record) to bound its cost.
 4. The candidate with the smallest hold-out free-run NRMSE of any member (each hold-out record
-   started from its own initial window) wins; only its ensemble trains on, to `epochs`, and its
-   best member is refined on the whole training part (when the search used a window of it).
+   started from its own initial window) wins; only the better half of its ensemble trains on, to
+   `epochs`, and its best member is refined on the whole training part (when the search used a
+   window of it).
 """
 
 from __future__ import annotations
@@ -294,7 +295,7 @@ def identify(
     - `ensemble`: initialisations per candidate, trained at once.
     - `epochs`: most closed-loop Levenberg-Marquardt epochs of the chosen candidate.
     - `search_epochs`: most closed-loop epochs of every candidate before the choice; only the
-      chosen candidate's ensemble then trains on, to `epochs`.
+      better half of the chosen candidate's ensemble then trains on, to `epochs`.
     - `max_fail`: epochs without a better hold-out error before a member stops.
     - `refine_epochs`: epochs of the winner on the whole training part when the search used a
       window of it (0: no refinement).
@@ -382,23 +383,28 @@ def identify(
     res, scores = trained[chosen]
     continued = None
     if epochs > first:
-        # only the chosen candidate's ensemble trains on to `epochs`: the ranking needs far
-        # fewer epochs than the final fit, so the other candidates stop at `search_epochs`
+        # only the chosen candidate trains on to `epochs`, and only the better half of its
+        # members: the ranking needs far fewer epochs than the final fit, and a member far
+        # behind at the choice seldom becomes the best
         t0 = time.perf_counter()
-        _say(progress, f"  candidate {chosen + 1}: training its {k} members on to {epochs} epochs")
-        more = fit_records(res.models, search, hold_parts, training="closed",
-                           epochs=epochs - first, **train_kw, progress=progress)  # fmt: skip
-        new_scores = _member_scores(more.models, k, hold_parts)
+        keep = np.argsort(scores)[: max(1, -(-k // 2))]
+        _say(progress, f"  candidate {chosen + 1}: training its best {keep.size} members on to "
+                       f"{epochs} epochs")  # fmt: skip
+        sub = jax.tree_util.tree_map(lambda a: a[keep], res.models)
+        more = fit_records(sub, search, hold_parts, training="closed", epochs=epochs - first,
+                           **train_kw, progress=progress)  # fmt: skip
+        new_scores = _member_scores(more.models, keep.size, hold_parts)
         # a member keeps its searched iterate where training on did not lower its hold-out error
-        better = np.asarray(new_scores) <= np.asarray(scores)
+        old_scores = [scores[i] for i in keep]
+        better = np.asarray(new_scores) <= np.asarray(old_scores)
         pick = lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
         res = dataclasses.replace(
             more,
-            models=jax.tree_util.tree_map(pick, more.models, res.models),
-            gamma=None if more.gamma is None else np.where(better, more.gamma, res.gamma),
-            decay=np.where(better, more.decay, res.decay),
+            models=jax.tree_util.tree_map(pick, more.models, sub),
+            gamma=None if more.gamma is None else np.where(better, more.gamma, res.gamma[keep]),
+            decay=np.where(better, more.decay, res.decay[keep]),
         )
-        scores = [min(a, b) for a, b in zip(new_scores, scores, strict=True)]
+        scores = [min(a, b) for a, b in zip(new_scores, old_scores, strict=True)]
         continued = _row(grid[chosen], res, scores, time.perf_counter() - t0)
         _say(progress, f"    hold-out NRMSE best {continued['holdout_nrmse']:.4g} "
                        f"({continued['seconds']:.1f} s)")  # fmt: skip
