@@ -268,7 +268,7 @@ def identify(
     holdout: float = 0.2,
     hidden=(4, 10),
     orders=((2, 2), (3, 3)),
-    ensemble: int = 6,
+    ensemble: int = 12,
     epochs: int = 100,
     search_epochs: int = 30,
     max_fail: int = 8,
