@@ -63,6 +63,7 @@ def run_one(q: int, n_test: int, options: dict) -> dict:
         "cpu_s": cpu,
         "loadavg_start": load0,
         "loadavg_end": os.getloadavg(),
+        "stages": res.stages,
         "chosen": res.candidates[res.chosen],
         "candidates": res.candidates,
         "drn_test_fit": res.metrics["validation"]["free_run"]["fit"],

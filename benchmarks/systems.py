@@ -9,10 +9,11 @@ scored in free run from its own initial window; it decides nothing).
 - ``silverbox``: an electronic Duffing oscillator, x'' + 2 zeta w0 x' + w0^2 (x + a x^3) = w0^2 u,
   w0 = 2 pi 60 Hz, zeta = 0.05, sampled at 610.35 Hz (RK4, 8 substeps); input band-limited noise
   (to 200 Hz); output x with 1 % sensor noise. 10,000 training samples.
-- ``tanks``: cascaded water tanks with overflow, x1' = -k1 sqrt(x1) + k4 u, x2' = k2 sqrt(x1)
-  - k3 sqrt(x2), both levels saturating at 10 (the upper tank's overflow partly falls into the
-  lower one), sampled every 4 s; input a low-frequency multisine in [0, 10]; output x2 with noise.
-  1,024 training samples, as the real benchmark.
+- ``tanks``: cascaded water tanks with overflow, x1' = -k1 sqrt(x1) + k4 u, x2' = k1 sqrt(x1)
+  - k3 sqrt(x2) (what leaves the upper tank enters the lower one), both levels saturating at 10
+  (the upper tank's overflow partly falls into the lower one), sampled every 4 s; input a
+  low-frequency multisine in [0, 10]; output x2 with noise. 1,024 training samples, as the real
+  benchmark.
 - ``wiener_hammerstein``: a 3rd-order Chebyshev low-pass, a saturating diode-like static
   nonlinearity, a 3rd-order inverse-Chebyshev filter; input filtered Gaussian noise; output noise.
   20,000 training samples.
@@ -78,7 +79,7 @@ def tanks(n, seed, *, noise=0.05):
     """The cascaded tanks with overflow (see the module doc): an `IOData` of n samples."""
     rng = np.random.default_rng(seed)
     dt, sub = 4.0, 40
-    k1, k2, k3, k4, top, spill = 0.05, 0.05, 0.05, 0.022, 10.0, 0.5
+    k1, k3, k4, top, spill = 0.05, 0.05, 0.022, 10.0, 0.5
     t = np.arange(n) * dt
     freqs = np.arange(1, 30) / (n * dt)  # a multisine to ~0.0072 Hz (the real one ~0.0144)
     phases = rng.uniform(0, 2 * np.pi, freqs.size)
@@ -139,6 +140,7 @@ def run_one(name: str, quick: bool) -> dict:
         "cpu_s": cpu,
         "loadavg_start": load0,
         "loadavg_end": os.getloadavg(),
+        "stages": res.stages,
         "chosen": res.candidates[res.chosen],
         "drn_test_fit": val["fit"],
         "drn_test_rmse": val["rmse"],

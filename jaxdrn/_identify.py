@@ -132,6 +132,8 @@ class Identification:
       records (else the hold-out ones).
     - `settings`: everything that decided the result (JSON-able).
     - `seconds`: wall time of the whole run.
+    - `stages`: {"search", "continued", "refined", "scoring"} -> {"wall", "cpu"} seconds of
+      each stage (process CPU time too, since wall time says little on a shared machine).
     """
 
     model: DRN
@@ -140,6 +142,7 @@ class Identification:
     metrics: dict
     settings: dict
     seconds: float
+    stages: dict = dataclasses.field(default_factory=dict)
 
     def table(self) -> str:
         """The candidate table as Markdown."""
@@ -158,6 +161,19 @@ class Identification:
                 f"{c['diverged']} | {c['seconds']:.1f} |"
             )
         return head + "\n".join(rows)
+
+
+class _Stages:
+    """Wall and process CPU seconds between marks."""
+
+    def __init__(self):
+        self.times, self.last = {}, (time.perf_counter(), time.process_time())
+
+    def mark(self, name: str) -> dict:
+        now = (time.perf_counter(), time.process_time())
+        self.times[name] = {"wall": now[0] - self.last[0], "cpu": now[1] - self.last[1]}
+        self.last = now
+        return self.times
 
 
 def _say(progress, text):
@@ -313,6 +329,7 @@ def identify(
     **Returns:** an `Identification`.
     """
     t_start = time.perf_counter()
+    clock = _Stages()
     records = as_records(train, "train")
     tests = as_records(validation, "validation") if validation is not None else None
     if tests is not None and (tests[0].n_in, tests[0].n_out) != (records[0].n_in, records[0].n_out):
@@ -377,6 +394,7 @@ def identify(
             f"NRMSE best {row['holdout_nrmse']:.4g}, median {row['holdout_nrmse_median']:.4g} "
             f"({row['seconds']:.1f} s)",
         )
+    clock.mark("search")
     chosen = int(np.argmin([row["holdout_nrmse"] for row in table]))
     if not math.isfinite(table[chosen]["holdout_nrmse"]):
         raise RuntimeError("every member of every candidate diverged; check the data scaling.")
@@ -408,6 +426,7 @@ def identify(
         continued = _row(grid[chosen], res, scores, time.perf_counter() - t0)
         _say(progress, f"    hold-out NRMSE best {continued['holdout_nrmse']:.4g} "
                        f"({continued['seconds']:.1f} s)")  # fmt: skip
+    clock.mark("continued")
     j = int(np.argmin(scores))
     score, model = scores[j], jax.tree_util.tree_map(lambda a: a[j], res.models)
     refined = False
@@ -420,6 +439,7 @@ def identify(
         new = _score(cand_model, hold_parts)
         if new <= score:  # keep the refinement only where the hold-out error says so
             model, score, refined = cand_model, new, True
+    clock.mark("refined")
     parts = {"train": fit_parts, "holdout": hold_parts}
     if tests is not None:
         parts["validation"] = tests
@@ -463,4 +483,5 @@ def identify(
         metrics=metrics,
         settings=settings,
         seconds=time.perf_counter() - t_start,
+        stages=clock.mark("scoring"),
     )

@@ -88,6 +88,8 @@ def test_only_the_chosen_candidate_trains_on():
     nrmse = jaxdrn.prediction_metrics(res.model, hold, math.inf)["nrmse"][0]
     assert final["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
     assert res.metrics["holdout"]["free_run"]["nrmse"][0] == pytest.approx(float(nrmse))
+    assert set(res.stages) == {"search", "continued", "refined", "scoring"}
+    assert all(v["wall"] >= 0 and v["cpu"] >= 0 for v in res.stages.values())
 
 
 def test_normalisation_constant_channel():
