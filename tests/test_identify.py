@@ -76,6 +76,7 @@ def test_identify_result(result):
     assert "chosen" in res.table()
 
 
+@pytest.mark.slow  # ~11 s: the continuation compiles a one-member program
 def test_only_the_chosen_candidate_trains_on():
     # SMALL's shapes (compiled programs shared with the CLI test), 5 search epochs then 15
     train = _plant(400, 0)
