@@ -67,7 +67,7 @@ def test_identify_result(result):
     assert final is not None and res.settings["search_epochs"] == 30
     assert final["holdout_nrmse"] == pytest.approx(float(nrmse), rel=1e-6)
     assert final["holdout_nrmse"] <= res.candidates[res.chosen]["holdout_nrmse"]
-    assert set(res.metrics) == {"train", "holdout", "validation"}
+    assert set(res.metrics) - {"linear_baseline"} == {"train", "holdout", "validation"}
     val = res.metrics["validation"]["free_run"]
     assert set(val) == {"rmse", "nrmse", "fit"} and len(val["fit"]) == 1
     # the test record starts far from rest (y0 = 2.5, the input keeps |y| < 2.7) and still fits
