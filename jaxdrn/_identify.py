@@ -9,12 +9,14 @@ The procedure is meant for data nobody tuned it on:
    part) is stored in the network, so a saved model is self-contained.
 3. Each candidate (hidden size x delay orders) is an ensemble of K initialisations trained at
    once with Levenberg-Marquardt (`fit_records`): a series-parallel warm start, then closed loop
-   (simulation error), every record rolled out from its own initial window, each phase stopped
-   early on the hold-out part; optionally with weight decay or Bayesian regularisation. Long
-   records are subsampled for this search (a window of `search_samples` per record) to bound
-   its cost.
-4. The candidate and member with the smallest hold-out free-run NRMSE (each hold-out record
-   started from its own initial window) wins; the winner is refined on the whole training part.
+   (simulation error) for `search_epochs`, every record rolled out from its own initial window,
+   each phase stopped early on the hold-out part; optionally with weight decay or Bayesian
+   regularisation. Long records are cut for this search (a window of `search_samples` per
+   record) to bound its cost.
+4. The candidate with the smallest hold-out free-run NRMSE of any member (each hold-out record
+   started from its own initial window) wins; only the better half of its ensemble trains on, to
+   `epochs`, and its best member is refined on the whole training part (when the search used a
+   window of it).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._data import IOData, as_records
@@ -129,6 +132,8 @@ class Identification:
       records (else the hold-out ones).
     - `settings`: everything that decided the result (JSON-able).
     - `seconds`: wall time of the whole run.
+    - `stages`: {"search", "continued", "refined", "scoring"} -> {"wall", "cpu"} seconds of
+      each stage (process CPU time too, since wall time says little on a shared machine).
     """
 
     model: DRN
@@ -137,6 +142,7 @@ class Identification:
     metrics: dict
     settings: dict
     seconds: float
+    stages: dict = dataclasses.field(default_factory=dict)
 
     def table(self) -> str:
         """The candidate table as Markdown."""
@@ -155,6 +161,19 @@ class Identification:
                 f"{c['diverged']} | {c['seconds']:.1f} |"
             )
         return head + "\n".join(rows)
+
+
+class _Stages:
+    """Wall and process CPU seconds between marks."""
+
+    def __init__(self):
+        self.times, self.last = {}, (time.perf_counter(), time.process_time())
+
+    def mark(self, name: str) -> dict:
+        now = (time.perf_counter(), time.process_time())
+        self.times[name] = {"wall": now[0] - self.last[0], "cpu": now[1] - self.last[1]}
+        self.last = now
+        return self.times
 
 
 def _say(progress, text):
@@ -182,6 +201,24 @@ def _member_scores(models, k: int, hold) -> list[float]:
     return [_score(pick(i), hold) for i in range(k)]
 
 
+def _row(cand: Candidate, res, scores, seconds: float) -> dict:
+    """One row of the candidate table from its `fit_records` outcome and member scores."""
+    j = int(np.argmin(scores))
+    return {
+        "hidden": cand.hidden,
+        "input_delays": list(cand.input_delays),
+        "feedback_delays": list(cand.feedback_delays),
+        "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
+        "holdout_nrmse": scores[j],
+        "holdout_nrmse_median": float(np.median(scores)),
+        "diverged": int(np.sum(~np.isfinite(scores))),
+        "epochs": int(np.max(res.best_epoch)),
+        "gamma": None if res.gamma is None else float(res.gamma[j]),
+        "decay": float(res.decay[j]),
+        "seconds": seconds,
+    }
+
+
 def _all_metrics(model, parts: dict) -> dict:
     out = {}
     for name, records in parts.items():
@@ -205,7 +242,8 @@ def _arx_free_run(arx, record: IOData) -> tuple[np.ndarray, np.ndarray]:
 
 
 def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
-    """The best ARX model (orders chosen on the hold-out part) scored in free run on `scored`.
+    """The best ARX model with a constant term (orders chosen on the hold-out part) scored in
+    free run on `scored`.
 
     Uses `jaxdrn.choose_arx` where this installation has it; otherwise returns None.
 
@@ -223,8 +261,13 @@ def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
         return None
     from ._metrics import metrics
 
+    # with a constant term: measured levels have offsets (the DRN's normalisation removes them)
     arx, _ = choose_arx(
-        [r.u for r in fit_parts], [r.y for r in fit_parts], hold_parts[0].u, hold_parts[0].y
+        [r.u for r in fit_parts],
+        [r.y for r in fit_parts],
+        hold_parts[0].u,
+        hold_parts[0].y,
+        intercept=True,
     )
     pairs = [_arx_free_run(arx, r) for r in scored]
     m = metrics(np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]))
@@ -241,10 +284,11 @@ def identify(
     holdout: float = 0.2,
     hidden=(4, 10),
     orders=((2, 2), (3, 3)),
-    ensemble: int = 6,
+    ensemble: int = 12,
     epochs: int = 100,
+    search_epochs: int = 30,
     max_fail: int = 8,
-    refine_epochs: int = 50,
+    refine_epochs: int = 20,
     search_samples: int = 5_000,
     training: str = "open-closed",
     warm_start_epochs: int = 30,
@@ -265,7 +309,9 @@ def identify(
     - `orders`: (input taps, fed-back outputs) pairs to search: (2, 2) is the paper's
       input delays (0, 1) and feedback delays (1, 2).
     - `ensemble`: initialisations per candidate, trained at once.
-    - `epochs`: most Levenberg-Marquardt epochs per candidate.
+    - `epochs`: most closed-loop Levenberg-Marquardt epochs of the chosen candidate.
+    - `search_epochs`: most closed-loop epochs of every candidate before the choice; only the
+      better half of the chosen candidate's ensemble then trains on, to `epochs`.
     - `max_fail`: epochs without a better hold-out error before a member stops.
     - `refine_epochs`: epochs of the winner on the whole training part when the search used a
       window of it (0: no refinement).
@@ -283,6 +329,7 @@ def identify(
     **Returns:** an `Identification`.
     """
     t_start = time.perf_counter()
+    clock = _Stages()
     records = as_records(train, "train")
     tests = as_records(validation, "validation") if validation is not None else None
     if tests is not None and (tests[0].n_in, tests[0].n_out) != (records[0].n_in, records[0].n_out):
@@ -294,6 +341,7 @@ def identify(
         raise ValueError(f"`holdout` must be in (0, 1); got {holdout!r}.")
     k = check_positive_int("ensemble", ensemble)
     check_positive_int("epochs", epochs)
+    check_positive_int("search_epochs", search_epochs)
     check_positive_int("max_fail", max_fail)
     check_positive_int("refine_epochs", refine_epochs, minimum=0)
     check_positive_int("search_samples", search_samples, minimum=10)
@@ -323,7 +371,8 @@ def identify(
         f"{k} members" + (f" on a {n_search}-sample window" if n_search < n_fit else ""),
     )
     key = jax.random.PRNGKey(seed)
-    table, best = [], None
+    first = min(search_epochs, epochs)
+    table, trained = [], []
     for i, cand in enumerate(grid):
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.fold_in(key, i), k)
@@ -332,36 +381,54 @@ def identify(
             input_delays=cand.input_delays, feedback_delays=cand.feedback_delays,
             input_scaling=in_scale, output_scaling=out_scale, dtype=dtype,
         )  # fmt: skip
-        res = fit_records(models, search, hold_parts, training=training, epochs=epochs,
+        res = fit_records(models, search, hold_parts, training=training, epochs=first,
                           warm_start_epochs=warm_start_epochs, **train_kw)  # fmt: skip
         scores = _member_scores(res.models, k, hold_parts)
-        j = int(np.argmin(scores))
-        row = {
-            "hidden": cand.hidden,
-            "input_delays": list(cand.input_delays),
-            "feedback_delays": list(cand.feedback_delays),
-            "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
-            "holdout_nrmse": scores[j],
-            "holdout_nrmse_median": float(np.median(scores)),
-            "diverged": int(np.sum(~np.isfinite(scores))),
-            "epochs": int(np.max(res.best_epoch)),
-            "gamma": None if res.gamma is None else float(res.gamma[j]),
-            "decay": float(res.decay[j]),
-            "seconds": time.perf_counter() - t0,
-        }
+        row = _row(cand, res, scores, time.perf_counter() - t0)
         table.append(row)
+        trained.append((res, scores))
         _say(
             progress,
             f"  candidate {i + 1}/{len(grid)}: hidden {cand.hidden}, input delays "
             f"{list(cand.input_delays)}, feedback delays {list(cand.feedback_delays)}: hold-out "
-            f"NRMSE best {scores[j]:.4g}, median {row['holdout_nrmse_median']:.4g} "
+            f"NRMSE best {row['holdout_nrmse']:.4g}, median {row['holdout_nrmse_median']:.4g} "
             f"({row['seconds']:.1f} s)",
         )
-        if best is None or scores[j] < best[0]:
-            best = (scores[j], i, jax.tree_util.tree_map(lambda a, j=j: a[j], res.models))
-    if best is None or not math.isfinite(best[0]):
+    clock.mark("search")
+    chosen = int(np.argmin([row["holdout_nrmse"] for row in table]))
+    if not math.isfinite(table[chosen]["holdout_nrmse"]):
         raise RuntimeError("every member of every candidate diverged; check the data scaling.")
-    score, chosen, model = best
+    res, scores = trained[chosen]
+    continued = None
+    if epochs > first:
+        # only the chosen candidate trains on to `epochs`, and only the better half of its
+        # members: the ranking needs far fewer epochs than the final fit, and a member far
+        # behind at the choice seldom becomes the best
+        t0 = time.perf_counter()
+        keep = np.argsort(scores)[: max(1, -(-k // 2))]
+        _say(progress, f"  candidate {chosen + 1}: training its best {keep.size} members on to "
+                       f"{epochs} epochs")  # fmt: skip
+        sub = jax.tree_util.tree_map(lambda a: a[keep], res.models)
+        more = fit_records(sub, search, hold_parts, training="closed", epochs=epochs - first,
+                           **train_kw, progress=progress)  # fmt: skip
+        new_scores = _member_scores(more.models, keep.size, hold_parts)
+        # a member keeps its searched iterate where training on did not lower its hold-out error
+        old_scores = [scores[i] for i in keep]
+        better = np.asarray(new_scores) <= np.asarray(old_scores)
+        pick = lambda a, b: jnp.where(better.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        res = dataclasses.replace(
+            more,
+            models=jax.tree_util.tree_map(pick, more.models, sub),
+            gamma=None if more.gamma is None else np.where(better, more.gamma, res.gamma[keep]),
+            decay=np.where(better, more.decay, res.decay[keep]),
+        )
+        scores = [min(a, b) for a, b in zip(new_scores, old_scores, strict=True)]
+        continued = _row(grid[chosen], res, scores, time.perf_counter() - t0)
+        _say(progress, f"    hold-out NRMSE best {continued['holdout_nrmse']:.4g} "
+                       f"({continued['seconds']:.1f} s)")  # fmt: skip
+    clock.mark("continued")
+    j = int(np.argmin(scores))
+    score, model = scores[j], jax.tree_util.tree_map(lambda a: a[j], res.models)
     refined = False
     if n_search < n_fit and refine_epochs > 0:
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
@@ -372,6 +439,7 @@ def identify(
         new = _score(cand_model, hold_parts)
         if new <= score:  # keep the refinement only where the hold-out error says so
             model, score, refined = cand_model, new, True
+    clock.mark("refined")
     parts = {"train": fit_parts, "holdout": hold_parts}
     if tests is not None:
         parts["validation"] = tests
@@ -381,6 +449,8 @@ def identify(
         "orders": [list(map(int, o)) for o in orders],
         "ensemble": k,
         "epochs": epochs,
+        "search_epochs": first,
+        "continued": continued,
         "max_fail": max_fail,
         "search_samples": search_samples,
         "refine_epochs": refine_epochs,
@@ -413,4 +483,5 @@ def identify(
         metrics=metrics,
         settings=settings,
         seconds=time.perf_counter() - t_start,
+        stages=clock.mark("scoring"),
     )
