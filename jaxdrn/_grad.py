@@ -15,7 +15,7 @@ from ._loss import as_dataset, check_data, check_drn, raw_sequences
 from ._predict import initial_window
 from ._records_in import model_records
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
-from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
+from ._rtrl_lanes import default_workers, in_workers, lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
@@ -161,6 +161,7 @@ def ensemble_loss_and_grad(
     lanes: bool = True,
     chunk: int = LANE_CHUNK,
     unroll: int = LANE_UNROLL,
+    workers: int | None = None,
 ):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
@@ -178,6 +179,9 @@ def ensemble_loss_and_grad(
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
+    - `workers`: parts of the members computed at once, each dispatched from its own host
+        thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off). Inside `jit`
+        the members run as one call.
 
     **Returns:**
 
@@ -190,8 +194,11 @@ def ensemble_loss_and_grad(
     check_drn(models, batched=True, name="models")
     u, y = _convert_data(models, u, y)
     check_data(u, y)
+    workers = default_workers() if workers is None else check_positive_int("workers", workers)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
-    return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
+    run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll)
+    # a part of fewer members than a lane chunk would only add a dispatch
+    return in_workers(run, models, workers, min_part=min(chunk, block))
 
 
 def _convert_data(model, u, y):

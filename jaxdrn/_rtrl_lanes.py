@@ -13,16 +13,21 @@ J^T W J and J^T W r of Levenberg-Marquardt, or F alone (LM's trial points). For 
 sensitivity rows of one loop iteration are stacked and multiplied in one matrix product per
 iteration, instead of one (P, P) outer product per step; the (Q, P) Jacobian never exists.
 
-Where the time goes (measured at m = 10 on the 2-core benchmark machine, see
-benchmarks/limits.py): each step reads and writes a few (P, chunk) arrays (the sensitivity ring
-and the gradient), so the gradient is bound by cache bandwidth, not by arithmetic, and float32
-is about twice as fast as float64. The chunks are split into `groups` that are independent loops
-in one compiled program, so that XLA:CPU can run them on different cores at the same time.
+Where the time goes (m = 10 on the 2-core benchmark machine, see benchmarks/limits.py): per
+network-step the forward pass (ten tanh in float64 take about a fifth of it) and the update of
+the sensitivity ring and the gradient, a few passes over (P, chunk) arrays that stay in cache; so
+the kernel is bound by the per-element cost of XLA's loop fusions, far from the FLOP peak, and
+float32 is about twice as fast as float64. One compiled call runs on one core: to use several,
+`in_workers` splits the members into parts dispatched from host threads, one per core.
+`groups` > 1 (independent loops in one program) is kept for experiments; XLA:CPU ran them one
+after another (jax 0.10.2).
 """
 
 from __future__ import annotations
 
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -40,15 +45,72 @@ def supported(models: DRN) -> bool:
 
 
 def default_groups() -> int:
-    """Independent member groups per call: one per CPU core the process may use (1 elsewhere).
-
-    On a GPU one group (all chunks in one loop, or one wide chunk) is the right layout; on a CPU
-    each group is a loop that XLA can run on a core of its own.
-    """
+    """CPU cores the process may use on a CPU backend (1 elsewhere)."""
     if jax.default_backend() != "cpu":
         return 1
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return max(1, int(cores or 1))
+
+
+def default_workers() -> int:
+    """Host threads that dispatch parts of an ensemble at once: one per CPU core on a CPU, else 1.
+
+    XLA:CPU runs one compiled call's loop on one thread, and it did not run independent loops of
+    one program on different cores (measured with jax 0.10.2: `groups` > 1 kept to one thread),
+    but calls dispatched from different host threads run on different cores. On a GPU one call
+    with all members in its lanes is the right layout.
+    """
+    return default_groups()
+
+
+_POOL: dict = {}
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(n: int) -> ThreadPoolExecutor:
+    with _POOL_LOCK:
+        if n not in _POOL:
+            _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix="jaxdrn-worker")
+        return _POOL[n]
+
+
+def in_workers(fn, tree, workers: int, *, min_part: int = 1):
+    """`fn(tree)` computed as `fn` of `workers` equal parts of the leading (member) axis.
+
+    Each part is dispatched and waited for in its own host thread (JAX releases the GIL while a
+    compiled call runs), and the results are concatenated on the leading axis. The members are
+    padded with copies of the last one to a multiple of `workers`, so all parts have one shape
+    (one compilation); the copies are cut off again. Inside a trace (traced leaves), with one
+    worker, or with fewer than `min_part` members per part, `fn(tree)` runs as one call.
+
+    **Arguments:**
+
+    - `fn`: a function of a PyTree whose leaves share a leading member axis, returning such a
+        PyTree; members must not interact (each result row depends on its own member only).
+    - `tree`: the members.
+    - `workers`: the number of parts (host threads).
+    - `min_part`: the fewest members worth a part of their own.
+
+    **Returns:**
+
+    What `fn(tree)` returns.
+    """
+    leaves = jax.tree_util.tree_leaves(tree)
+    k = int(leaves[0].shape[0])
+    w = min(int(workers), k // max(int(min_part), 1))
+    if w <= 1 or any(isinstance(a, jax.core.Tracer) for a in leaves):
+        return fn(tree)
+    size = -(-k // w)
+    if size * w > k:
+        extra = size * w - k
+        pad = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)])
+        tree = jax.tree_util.tree_map(pad, tree)
+    cut = lambda i: jax.tree_util.tree_map(lambda a: a[i * size : (i + 1) * size], tree)
+    parts = [cut(i) for i in range(w)]
+    futures = [_pool(w).submit(lambda p: jax.block_until_ready(fn(p)), p) for p in parts]
+    outs = [f.result() for f in futures]
+    cat = lambda *a: jnp.concatenate(a)[:k]
+    return jax.tree_util.tree_map(cat, *outs)
 
 
 def _reader(template: DRN, seq: RawSeq | SeqData, dtype):
@@ -190,8 +252,9 @@ def lanes_pass(
       multiple: the last chunk is padded with copies of the last member and cut off again.
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (also the block
       of rows per J^T W J product).
-    - `groups`: independent loops the chunks are split into (XLA:CPU may run them on different
-      cores at once); `None` for one per CPU core (`default_groups`).
+    - `groups`: independent loops the chunks are split into, in one program; `None` for one
+      per CPU core (`default_groups`). XLA:CPU ran such loops one after another (measured), so
+      1 is the default; `in_workers` is what uses several cores.
 
     **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
     """
@@ -219,7 +282,7 @@ def lanes_pass(
 
 
 def lanes_loss_and_flat_grad(
-    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=None
+    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1
 ):
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
@@ -227,7 +290,7 @@ def lanes_loss_and_flat_grad(
 
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`, `unroll`, `groups`: as for `lanes_pass` (default: one group per CPU core).
+    - `chunk`, `unroll`, `groups`: as for `lanes_pass`.
 
     **Returns:**
 
@@ -243,7 +306,7 @@ def _experiments(data: SeqData) -> list[SeqData]:
     return [jax.tree_util.tree_map(lambda a, i=i: a[i], data) for i in range(data.z_in.shape[0])]
 
 
-def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=None, single=None):
+def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None):
     """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
 
     For a training loop written for one network and vmapped over an ensemble: unbatched it is

@@ -94,3 +94,28 @@ def test_bad_arguments_are_named():
         lanes_pass(template, xs, raw_sequences(template, u, y), want="jac", chunk=2)
     with pytest.raises(ValueError, match="n_out"):
         member_fn(DRN(2, key=jax.random.PRNGKey(0), n_out=2), "grad", chunk=2)
+
+
+def test_workers_equal_one_call_and_per_member():
+    # K = 5 over 2 host threads: parts of 3 (one padded copy, cut off again); equal to one call
+    # and to the one-network RTRL member by member
+    from jaxdrn import ensemble_loss_and_grad, loss_and_grad
+
+    _, models, _, u, y = _case(CONFIGS[1], k=5, q=17, seed=2)
+    f2, g2 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=2)
+    f1, g1 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=1)
+    fr, gr = jax.vmap(lambda mm: loss_and_grad(mm, u, y))(models)
+    flat = jax.vmap(lambda mm: ravel_pytree(mm)[0])
+    for f, g in ((f2, g2), (f1, g1)):
+        _close(f, fr)
+        _close(flat(g), flat(gr))
+    with pytest.raises(ValueError, match="workers"):
+        ensemble_loss_and_grad(models, u, y, workers=0)
+
+
+def test_in_workers_falls_back_inside_jit():
+    from jaxdrn._rtrl_lanes import in_workers
+
+    x = jnp.arange(10.0)
+    np.testing.assert_array_equal(in_workers(lambda a: 2 * a, x, 3), 2 * x)
+    np.testing.assert_array_equal(jax.jit(lambda a: in_workers(lambda b: 2 * b, a, 3))(x), 2 * x)
