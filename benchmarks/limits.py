@@ -4,13 +4,16 @@ Measured in one run, m = 10 (the paper's SISO DRN, P = 61), float64 unless state
 - the machine's peaks: a matmul (FLOP/s, float64 and float32, all cores) and an in-loop
   streaming update `y += a x` on cache-sized arrays (the bandwidth the lane kernel's per-step
   loops can get), both compiled by XLA in this process;
-- `ensemble_loss_and_grad` at K = 4096, Q = 1000 (float64 and float32): the lane kernel with all
-  members in one loop (`groups=1`, the baseline) and split into one loop per core (the default);
-  network-steps/s by wall time and per CPU-second, the CPU/wall ratio (how many cores it used);
+- `ensemble_loss_and_grad` at K = 4096, Q = 1000 (float64 and float32): the members in one
+  compiled call (`workers=1`, the baseline) and split into one part per core, each dispatched
+  from its own host thread (the default); network-steps/s by wall time and per CPU-second, the
+  CPU/wall ratio, and the CPU seconds of each OS thread that worked (two threads with equal
+  shares: the parts ran on two cores; on a loaded machine the wall speed-up is not shown);
 - the training engine's per-epoch work under `vmap` for K = 4096: the per-member RTRL (what
   `fit_ensemble` vmaps today) against the lane hook `jaxdrn._rtrl_lanes.member_fn`, for the
   gradient (first-order) and the Gauss-Newton terms (LM);
-- `fit_ensemble` time per epoch from K = 1 to 4096 (LM and Adam);
+- `fit_ensemble` time per epoch from K = 1 to 4096 (LM and Adam), and at K = 4096 with one
+  worker against the default (one per core);
 - one LM iteration of `fit` against pyrenn's `train_LM`, side by side; the first `fit` call in a
   fresh process (compilation included);
 - LM on long records: time per epoch and the compiled temporaries of the Gauss-Newton pass for
@@ -37,7 +40,7 @@ from jax.flatten_util import ravel_pytree
 import jaxdrn
 from jaxdrn._loss import as_dataset, raw_sequences
 from jaxdrn._rtrl import gauss_newton, rtrl_loss_and_flat_grad
-from jaxdrn._rtrl_lanes import default_groups, lanes_pass, member_fn
+from jaxdrn._rtrl_lanes import default_workers, lanes_pass, member_fn
 
 NAME = "limits"
 M = 10
@@ -50,24 +53,53 @@ def _signals(q: int, dtype):
     return jnp.asarray(u[:, None], dtype), jnp.asarray(y[:, None], dtype)
 
 
+def thread_cpu() -> dict:
+    """CPU seconds so far of each OS thread of this process (Linux /proc; empty elsewhere)."""
+    out = {}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for t in tasks:
+        try:
+            with open(f"/proc/self/task/{t}/stat") as fh:
+                stat = fh.read()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out[t] = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+    return out
+
+
+def _busy_threads(before: dict, after: dict) -> list:
+    """CPU seconds per thread between two `thread_cpu` samples (threads above 10 ms)."""
+    used = [after[t] - before.get(t, 0.0) for t in after]
+    return sorted((round(u, 3) for u in used if u > 0.01), reverse=True)
+
+
 def timed(fns: dict, repeats: int) -> dict:
-    """Wall and CPU seconds per call of each fn, interleaved (so load changes hit all alike)."""
-    rec = {k: ([], []) for k in fns}
+    """Wall and CPU seconds per call of each fn, interleaved (so load changes hit all alike),
+    and the CPU seconds of each busy OS thread in the last call."""
+    rec = {k: ([], [], []) for k in fns}
     for f in fns.values():
         C.block(f())
     for _ in range(repeats):
         for k, f in fns.items():
+            th = thread_cpu()
             t0, c0 = time.perf_counter(), time.process_time()
             C.block(f())
             rec[k][0].append(time.perf_counter() - t0)
             rec[k][1].append(time.process_time() - c0)
+            rec[k][2].append(_busy_threads(th, thread_cpu()))
     out = {}
-    for k, (w, c) in rec.items():
+    for k, (w, c, th) in rec.items():
         out[k] = {
             "wall_s": statistics.median(w),
             "wall_min_s": min(w),
             "cpu_s": statistics.median(c),
             "cpu_over_wall": statistics.median(c) / statistics.median(w),
+            "thread_cpu_s": th[-1],
         }
     return out
 
@@ -131,12 +163,10 @@ def per_step(m: int = M, di: int = 2, df: int = 2) -> dict:
 def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
     models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(0), k), M, dtype=dt)
     u, y = _signals(q, dt)
-    template = jax.tree_util.tree_map(lambda a: a[0], models)
-    xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
-    seqs = raw_sequences(template, u, y)
-    one = jax.jit(lambda x: lanes_pass(template, x, seqs, want="grad", chunk=128, groups=1))
-    api = jax.jit(lambda mm: jaxdrn.ensemble_loss_and_grad(mm, u, y))
-    t = timed({"groups=1": lambda: one(xs), "default": lambda: api(models)}, repeats)
+    # called eagerly, as a user calls it: inside jit the members run as one call
+    api = jaxdrn.ensemble_loss_and_grad
+    one = lambda: api(models, u, y, workers=1)
+    t = timed({"workers=1": one, "default": lambda: api(models, u, y)}, repeats)
     for v in t.values():
         v["msteps_per_s"] = k * q / v["wall_s"] / 1e6
         v["msteps_per_s_best"] = k * q / v["wall_min_s"] / 1e6
@@ -145,8 +175,8 @@ def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
 
 
 def ensemble_gradient(k: int, q: int, repeats: int) -> dict:
-    """ensemble_loss_and_grad at K, Q: one loop (groups=1) against one loop per core."""
-    out = {"K": k, "Q": q, "groups_default": default_groups()}
+    """ensemble_loss_and_grad at K, Q: one call (workers=1) against one part per core."""
+    out = {"K": k, "Q": q, "workers_default": default_workers()}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         out[name] = _gradient_case(k, q, dt, repeats)
     return out
@@ -180,14 +210,16 @@ def engine_epoch(k: int, q: int, repeats: int) -> dict:
     return {"K": k, "Q": q, **t}
 
 
-def fit_ensemble_scaling(ks, q: int, epochs: int, methods=("lm", "adam")) -> list[dict]:
+def fit_ensemble_scaling(
+    ks, q: int, epochs: int, methods=("lm", "adam"), workers=(None,)
+) -> list[dict]:
     """fit_ensemble time per epoch against K (LM and Adam), compile excluded."""
     u, y = _signals(q, jnp.float64)
     rows = []
     for k in ks:
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M)
-        for method in methods:
-            kw = dict(method=method, epochs=epochs, learning_rate=1e-2)
+        for method, w in ((mt, w) for mt in methods for w in workers):
+            kw = dict(method=method, epochs=epochs, learning_rate=1e-2, workers=w)
             C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)  # compile
             t0, c0 = time.perf_counter(), time.process_time()
             res = jaxdrn.fit_ensemble(models, u, y, **kw)
@@ -200,6 +232,7 @@ def fit_ensemble_scaling(ks, q: int, epochs: int, methods=("lm", "adam")) -> lis
                 {
                     "K": k,
                     "method": method,
+                    "workers": w or default_workers(),
                     "epochs": done,
                     "s_per_epoch": per,
                     "msteps_per_s": k * q / per / 1e6,
@@ -285,6 +318,8 @@ def run(quick: bool = False) -> dict:
     print(res["engine_epoch"], flush=True)
     ks = (1, 16, 256) if quick else (1, 16, 256, 1024, 4096)
     res["fit_ensemble_scaling"] = fit_ensemble_scaling(ks, q, 2 if quick else 3)
+    # the largest K once more with one worker (the baseline of the default's host threads)
+    res["fit_ensemble_scaling"] += fit_ensemble_scaling(ks[-1:], q, 2 if quick else 3, workers=(1,))
     res["lm_vs_pyrenn"] = lm_vs_pyrenn(quick)
     print({kk: v for kk, v in res["lm_vs_pyrenn"].items()}, flush=True)
     qs = (1000, 10_000) if quick else (1000, 10_000, 100_000)
@@ -300,7 +335,10 @@ def summary(res: dict) -> dict:
     eg = res["ensemble_gradient"]
     for name in ("float64", "float32"):
         s[f"grad_{name}_msteps_per_s"] = eg[name]["default"]["msteps_per_s"]
-        s[f"grad_{name}_msteps_per_s_groups1"] = eg[name]["groups=1"]["msteps_per_s"]
+        s[f"grad_{name}_msteps_per_s_workers1"] = eg[name]["workers=1"]["msteps_per_s"]
+        s[f"grad_{name}_workers_speedup"] = (
+            eg[name]["workers=1"]["wall_s"] / eg[name]["default"]["wall_s"]
+        )
         s[f"grad_{name}_msteps_per_cpu_s"] = eg[name]["default"]["msteps_per_cpu_s"]
     lm = res["lm_vs_pyrenn"]
     if "pyrenn_over_jaxdrn" in lm:
@@ -376,8 +414,8 @@ def markdown(res: dict) -> str:
         "ratios within the run are the figures to trust).",
         "",
         "Per CPU-second (one core's work, robust to the other processes; the default gradient "
-        "runs one loop per core, so on a quiet machine its wall throughput is up to "
-        f"{res['ensemble_gradient']['groups_default']}x this):",
+        "runs one part of the members per core, so on a quiet machine its wall throughput is up "
+        f"to {res['ensemble_gradient'].get('workers_default', 1)}x this):",
         "",
         "| kernel | M network-steps | GFLOP | % of matmul | GB | % of stream | bound |",
         "|---|---|---|---|---|---|---|",
@@ -389,33 +427,41 @@ def markdown(res: dict) -> str:
     eg = res["ensemble_gradient"]
     out += [
         "",
-        f"Ensemble gradient (K = {eg['K']}, Q = {eg['Q']}): one loop against one loop per core",
+        f"Ensemble gradient (K = {eg['K']}, Q = {eg['Q']}): one compiled call (`workers=1`) "
+        "against the default, one part per core dispatched from host threads (the busy OS "
+        "threads' CPU seconds in the last call show whether the parts ran on two cores)",
         "",
     ]
     out += [
-        "| dtype | groups | M steps/s (wall) | M steps/CPU-s | CPU/wall |",
-        "|---|---|---|---|---|",
+        "| dtype | variant | M steps/s (wall) | M steps/CPU-s | CPU/wall | CPU s per busy thread |",
+        "|---|---|---|---|---|---|",
     ]
     for name in ("float64", "float32"):
         for g, v in eg[name].items():
+            th = ", ".join(f"{c:.2f}" for c in v.get("thread_cpu_s", [])) or "—"
             out.append(
                 f"| {name} | {g} | {f(v['msteps_per_s'])} | {f(v['msteps_per_cpu_s'])} | "
-                f"{f(v['cpu_over_wall'], 2)} |"
+                f"{f(v['cpu_over_wall'], 2)} | {th} |"
             )
     out += ["", f"fit_ensemble time per epoch against K (Q = {eg['Q']})", ""]
-    out += ["| K | method | s/epoch | M steps/s | M steps/CPU-s |", "|---|---|---|---|---|"]
+    out += [
+        "| K | method | workers | s/epoch | M steps/s | M steps/CPU-s |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in res["fit_ensemble_scaling"]:
         out.append(
-            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} "
-            f"| {f(r.get('msteps_per_cpu_s'), 2)} |"
+            f"| {r['K']} | {r['method']} | {r.get('workers', 1)} | {f(r['s_per_epoch'], 3)} "
+            f"| {f(r['msteps_per_s'], 2)} | {f(r.get('msteps_per_cpu_s'), 2)} |"
         )
     out += [
         "",
         "Where it saturates: first-order training runs the members in lanes (the vmap hook of "
         "`jaxdrn._rtrl_lanes.member_fn`), so its throughput per CPU-second climbs with K while "
         "each step's fixed cost (a few fused loops) is spread over more lanes, and levels off "
-        "once the lane chunks are full (K of a few hundred), at the lane kernel's rate above. LM "
-        "levels off already at small K: its per-member J^T J (2 P^2 FLOP a step) dominates.",
+        "once the lane chunks are full (the engine vmaps blocks of 256 members, two chunks of "
+        "128), at the lane kernel's rate above. LM levels off already at small K: its "
+        "per-member J^T J (2 P^2 FLOP a step) dominates. From K = 128 on, the default splits "
+        "the members over one host thread per core (`workers`).",
     ]
     lm = res["lm_vs_pyrenn"]
     out += ["", f"Single network (Q = {lm['Q']}): one LM iteration and the first fit call", ""]

@@ -28,6 +28,8 @@ LANE_CHUNK = 128
 # Rings of h time steps per loop iteration (see jaxdrn._rtrl_lanes): one ring already removes the
 # per-step copies of the sensitivity history; more made no step faster.
 LANE_UNROLL = 1
+# Network-steps (members x samples) a host thread's part of an ensemble gets at least.
+MIN_PART_STEPS = 1_000_000
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -197,8 +199,12 @@ def ensemble_loss_and_grad(
     workers = default_workers() if workers is None else check_positive_int("workers", workers)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll)
-    # a part of fewer members than a lane chunk would only add a dispatch
-    return in_workers(run, models, workers, min_part=min(chunk, block))
+    # a part worth a thread: a full lane chunk and ~1e6 network-steps (tens of ms), against
+    # the split's own cost (a few dispatches, ~1 ms)
+    steps = sum(a.shape[0] for a in (u if isinstance(u, (list, tuple)) else [u]))
+    return in_workers(
+        run, models, workers, min_part=max(min(chunk, block), -(-MIN_PART_STEPS // steps))
+    )
 
 
 def _convert_data(model, u, y):

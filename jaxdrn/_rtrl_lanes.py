@@ -29,6 +29,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
@@ -101,16 +102,27 @@ def in_workers(fn, tree, workers: int, *, min_part: int = 1):
     if w <= 1 or any(isinstance(a, jax.core.Tracer) for a in leaves):
         return fn(tree)
     size = -(-k // w)
-    if size * w > k:
-        extra = size * w - k
-        pad = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)])
-        tree = jax.tree_util.tree_map(pad, tree)
-    cut = lambda i: jax.tree_util.tree_map(lambda a: a[i * size : (i + 1) * size], tree)
-    parts = [cut(i) for i in range(w)]
-    futures = [_pool(w).submit(lambda p: jax.block_until_ready(fn(p)), p) for p in parts]
-    outs = [f.result() for f in futures]
-    cat = lambda *a: jnp.concatenate(a)[:k]
-    return jax.tree_util.tree_map(cat, *outs)
+    futures = [
+        _pool(w).submit(lambda p: jax.block_until_ready(fn(p)), p) for p in _parts(tree, w, size)
+    ]
+    return _joined([f.result() for f in futures], k)
+
+
+@eqx.filter_jit
+def _parts(tree, w: int, size: int):
+    """`tree` padded with copies of its last member to w * size members, in w parts (one call)."""
+    k = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    pad = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], w * size - k, axis=0)])
+    tree = jax.tree_util.tree_map(pad, tree) if w * size > k else tree
+    return [
+        jax.tree_util.tree_map(lambda a, i=i: a[i * size : (i + 1) * size], tree) for i in range(w)
+    ]
+
+
+@eqx.filter_jit
+def _joined(outs, k: int):
+    """The parts' results concatenated on the leading axis, cut to the first k (one call)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:k], *outs)
 
 
 def _reader(template: DRN, seq: RawSeq | SeqData, dtype):

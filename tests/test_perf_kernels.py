@@ -96,13 +96,19 @@ def test_bad_arguments_are_named():
         member_fn(DRN(2, key=jax.random.PRNGKey(0), n_out=2), "grad", chunk=2)
 
 
-def test_workers_equal_one_call_and_per_member():
+def test_workers_equal_one_call_and_per_member(monkeypatch):
     # K = 5 over 2 host threads: parts of 3 (one padded copy, cut off again); equal to one call
     # and to the one-network RTRL member by member
-    from jaxdrn import ensemble_loss_and_grad, loss_and_grad
+    from jaxdrn import _rtrl_lanes, ensemble_loss_and_grad, loss_and_grad
+
+    monkeypatch.setattr("jaxdrn._grad.MIN_PART_STEPS", 1)  # split even this small a problem
+    parts = []
+    split = _rtrl_lanes._parts
+    monkeypatch.setattr(_rtrl_lanes, "_parts", lambda *a: parts.append(a[1:]) or split(*a))
 
     _, models, _, u, y = _case(CONFIGS[1], k=5, q=17, seed=2)
     f2, g2 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=2)
+    assert parts == [(2, 3)]
     f1, g1 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=1)
     fr, gr = jax.vmap(lambda mm: loss_and_grad(mm, u, y))(models)
     flat = jax.vmap(lambda mm: ravel_pytree(mm)[0])
