@@ -12,8 +12,7 @@ Measured in one run, m = 10 (the paper's SISO DRN, P = 61), float64 unless state
 - the training engine's per-epoch work under `vmap` for K = 4096: the per-member RTRL (what
   `fit_ensemble` vmaps today) against the lane hook `jaxdrn._rtrl_lanes.member_fn`, for the
   gradient (first-order) and the Gauss-Newton terms (LM);
-- `fit_ensemble` time per epoch from K = 1 to 4096 (LM and Adam), and at K = 4096 with one
-  worker against the default (one per core);
+- `fit_ensemble` time per epoch from K = 1 to 4096 (LM and Adam);
 - one LM iteration of `fit` against pyrenn's `train_LM`, side by side; the first `fit` call in a
   fresh process (compilation included);
 - LM on long records: time per epoch and the compiled temporaries of the Gauss-Newton pass for
@@ -210,16 +209,14 @@ def engine_epoch(k: int, q: int, repeats: int) -> dict:
     return {"K": k, "Q": q, **t}
 
 
-def fit_ensemble_scaling(
-    ks, q: int, epochs: int, methods=("lm", "adam"), workers=(None,)
-) -> list[dict]:
+def fit_ensemble_scaling(ks, q: int, epochs: int, methods=("lm", "adam")) -> list[dict]:
     """fit_ensemble time per epoch against K (LM and Adam), compile excluded."""
     u, y = _signals(q, jnp.float64)
     rows = []
     for k in ks:
         models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M)
-        for method, w in ((mt, w) for mt in methods for w in workers):
-            kw = dict(method=method, epochs=epochs, learning_rate=1e-2, workers=w)
+        for method in methods:
+            kw = dict(method=method, epochs=epochs, learning_rate=1e-2)
             C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)  # compile
             t0, c0 = time.perf_counter(), time.process_time()
             res = jaxdrn.fit_ensemble(models, u, y, **kw)
@@ -232,7 +229,6 @@ def fit_ensemble_scaling(
                 {
                     "K": k,
                     "method": method,
-                    "workers": w or default_workers(),
                     "epochs": done,
                     "s_per_epoch": per,
                     "msteps_per_s": k * q / per / 1e6,
@@ -318,8 +314,6 @@ def run(quick: bool = False) -> dict:
     print(res["engine_epoch"], flush=True)
     ks = (1, 16, 256) if quick else (1, 16, 256, 1024, 4096)
     res["fit_ensemble_scaling"] = fit_ensemble_scaling(ks, q, 2 if quick else 3)
-    # the largest K once more with one worker (the baseline of the default's host threads)
-    res["fit_ensemble_scaling"] += fit_ensemble_scaling(ks[-1:], q, 2 if quick else 3, workers=(1,))
     res["lm_vs_pyrenn"] = lm_vs_pyrenn(quick)
     print({kk: v for kk, v in res["lm_vs_pyrenn"].items()}, flush=True)
     qs = (1000, 10_000) if quick else (1000, 10_000, 100_000)
@@ -373,7 +367,8 @@ def _roof_rows(res: dict) -> list[tuple]:
                 100 * fl / _peak(pk, "matmul_gflops", name),
                 by,
                 100 * by / _peak(pk, "stream_gbs", name),
-                "per-step loop passes over (P, chunk) arrays: dispatch and cache traffic",
+                "per-element cost of XLA:CPU's loop fusions (float64 tanh alone ~1 ns a neuron, "
+                "a fifth of a step): below both the FLOP and the stream peak; one core per part",
             )
         )
     ee = res["engine_epoch"]
@@ -444,14 +439,11 @@ def markdown(res: dict) -> str:
                 f"{f(v['cpu_over_wall'], 2)} | {th} |"
             )
     out += ["", f"fit_ensemble time per epoch against K (Q = {eg['Q']})", ""]
-    out += [
-        "| K | method | workers | s/epoch | M steps/s | M steps/CPU-s |",
-        "|---|---|---|---|---|---|",
-    ]
+    out += ["| K | method | s/epoch | M steps/s | M steps/CPU-s |", "|---|---|---|---|---|"]
     for r in res["fit_ensemble_scaling"]:
         out.append(
-            f"| {r['K']} | {r['method']} | {r.get('workers', 1)} | {f(r['s_per_epoch'], 3)} "
-            f"| {f(r['msteps_per_s'], 2)} | {f(r.get('msteps_per_cpu_s'), 2)} |"
+            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} "
+            f"| {f(r.get('msteps_per_cpu_s'), 2)} |"
         )
     out += [
         "",
@@ -460,8 +452,9 @@ def markdown(res: dict) -> str:
         "each step's fixed cost (a few fused loops) is spread over more lanes, and levels off "
         "once the lane chunks are full (the engine vmaps blocks of 256 members, two chunks of "
         "128), at the lane kernel's rate above. LM levels off already at small K: its "
-        "per-member J^T J (2 P^2 FLOP a step) dominates. From K = 128 on, the default splits "
-        "the members over one host thread per core (`workers`).",
+        "per-member J^T J (2 P^2 FLOP a step) dominates. `fit_ensemble` runs on one core: "
+        "splitting its members over host threads (as `ensemble_loss_and_grad` does) hung for "
+        "LM (see `jaxdrn._rtrl_lanes.in_workers`), so it is not done.",
     ]
     lm = res["lm_vs_pyrenn"]
     out += ["", f"Single network (Q = {lm['Q']}): one LM iteration and the first fit call", ""]

@@ -171,7 +171,6 @@ def fit_ensemble(
     chunk: int | None = None,
     block: int = 256,
     mesh=None,
-    workers: int | None = None,
     method: str | None = None,
     epochs: int | None = None,
     learning_rate: float | None = None,
@@ -209,10 +208,6 @@ def fit_ensemble(
         results. The returned arrays are gathered (replicated); `sharded_state` holds the final
         state as it lay on the mesh. A mesh's axis types do not matter (jaxdrn uses only its
         devices).
-    - `workers`: without a mesh and without variants, the members are split into this many
-        parts, each trained by calls dispatched from its own host thread, so that a CPU's cores
-        work at once (one compiled call runs on one core); default one per CPU core on a CPU,
-        1 on a GPU; 1 turns it off. Parts of fewer than 64 members are not split off.
     - `optimiser`, `gradient`, `stopping`, `checkpoint`, `progress`, `chunk` and the shorthands
         `method`, `epochs`, ..., `resume`: as for `fit` (a progress callable receives "epoch",
         "epochs", "best", "running", "members", "time" and "text").
@@ -236,7 +231,7 @@ def fit_ensemble(
     out = train_ensemble(
         DRNProblem(template, gradient), _ravel_members(models), data, optimiser=optimiser,
         stopping=stopping, validation=val, checkpoint=checkpoint, progress=progress, chunk=chunk,
-        variants=bool(variants), block=block, mesh=mesh, workers=workers,
+        variants=bool(variants), block=block, mesh=mesh,
     )  # fmt: skip
     best_models, final_models = _unravel_members(template, out.x_best, out.x_final)
     return EnsembleResult(

@@ -181,9 +181,10 @@ def ensemble_loss_and_grad(
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
-    - `workers`: parts of the members computed at once, each dispatched from its own host
-        thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off). Inside `jit`
-        the members run as one call.
+    - `workers`: lane layout only: parts of the members computed at once, each dispatched from
+        its own host thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off).
+        Inside `jit`, or with parts of fewer than about 1e6 network-steps, the members run as
+        one call.
 
     **Returns:**
 
@@ -199,6 +200,8 @@ def ensemble_loss_and_grad(
     workers = default_workers() if workers is None else check_positive_int("workers", workers)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll)
+    if not fast:  # only the lane pass is split: see in_workers on programs with parallel ops
+        return run(models)
     # a part worth a thread: a full lane chunk and ~1e6 network-steps (tens of ms), against
     # the split's own cost (a few dispatches, ~1 ms)
     steps = sum(a.shape[0] for a in (u if isinstance(u, (list, tuple)) else [u]))

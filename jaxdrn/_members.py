@@ -32,7 +32,6 @@ from ._loop import (
 from ._options import Checkpoint, Stopping
 from ._plan import Plan, make_plan, settings
 from ._problem import AbstractProblem, check_problem
-from ._rtrl_lanes import default_workers, in_workers
 from ._sharding import (
     constrain_members,
     gather_members,
@@ -196,7 +195,6 @@ def train_ensemble(
     variants: bool = False,
     block: int = 256,
     mesh=None,
-    workers: int | None = None,
 ) -> EnsembleOutcome:
     """Train K initial points (x V data variants) at once; each member as `train` would.
 
@@ -210,7 +208,6 @@ def train_ensemble(
     - `variants`: whether `data` and `validation` hold V variants on their leading axis.
     - `block`: members vmapped together; larger ensembles run block after block.
     - `mesh`: None, `"auto"` or a `jax.sharding.Mesh` (see `jaxdrn.fit_ensemble`).
-    - `workers`: see `jaxdrn.fit_ensemble`.
     - the other options: as for `train`.
 
     **Returns:**
@@ -222,7 +219,6 @@ def train_ensemble(
     check_progress(progress)
     path, every, resume, chunk = prepare_checkpoint(checkpoint, chunk)
     block = check_positive_int("block", block)
-    workers = default_workers() if workers is None else check_positive_int("workers", workers)
     n_var = _n_variants(data, variants, "data")
     if not variants:  # one shared variant: the same code path as V variants
         data = jax.tree_util.tree_map(lambda a: a[None], data)
@@ -244,9 +240,6 @@ def train_ensemble(
         run = lambda s, n: _run_ensemble_chunk(s, problem, data, validation, plan, hp, n, n_var,
                                                block)  # fmt: skip
         full = lambda s: s
-        if n_var == 1:  # independent members on shared data: parts from host threads, one a core
-            one_call = run
-            run = lambda s, n: in_workers(lambda p: one_call(p, n), s, workers, min_part=64)
     else:
         if plan.kind == "lm" and any(d.platform == "cpu" for d in mesh.devices.flat):
             # Measured here (jax 0.10.2, forced host devices): a sharded LM chunk whose

@@ -84,6 +84,12 @@ def in_workers(fn, tree, workers: int, *, min_part: int = 1):
     (one compilation); the copies are cut off again. Inside a trace (traced leaves), with one
     worker, or with fewer than `min_part` members per part, `fn(tree)` runs as one call.
 
+    Only for programs of fused elementwise loops and reductions, like the lane gradient pass:
+    a Levenberg-Marquardt chunk of `fit_ensemble` split in two this way hung with every thread
+    asleep (measured, jax 0.10.2), most likely because the parts' calls run on XLA:CPU's
+    intra-op pool and an operation that waits for that pool (a large dot, batched Cholesky
+    solves) then waits for a thread that never frees.
+
     **Arguments:**
 
     - `fn`: a function of a PyTree whose leaves share a leading member axis, returning such a

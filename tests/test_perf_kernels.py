@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from jaxdrn import DRN, LevenbergMarquardt, Stopping, train_ensemble
+from jaxdrn import DRN
 from jaxdrn._bptt import total_sse
 from jaxdrn._loss import as_dataset, raw_sequences
 from jaxdrn._rtrl import gauss_newton
@@ -125,36 +125,3 @@ def test_in_workers_falls_back_inside_jit():
     x = jnp.arange(10.0)
     np.testing.assert_array_equal(in_workers(lambda a: 2 * a, x, 3), 2 * x)
     np.testing.assert_array_equal(jax.jit(lambda a: in_workers(lambda b: 2 * b, a, 3))(x), 2 * x)
-
-
-@pytest.mark.slow
-def test_train_ensemble_workers_equal_one_call():
-    # K = 129 starts over 2 host threads (parts of 65 and a padded copy); one start diverges
-    from test_engine import _Linear  # F = |A x - b|^2: compiles fast
-
-    a = jax.random.normal(jax.random.PRNGKey(0), (20, 3))
-    b = jax.random.normal(jax.random.PRNGKey(1), (20,))
-    x0s = jax.random.normal(jax.random.PRNGKey(2), (129, 3)).at[100].set(jnp.nan)
-    kw = dict(optimiser=LevenbergMarquardt(), stopping=Stopping(8))
-    two = train_ensemble(_Linear(a), x0s, b, workers=2, **kw)
-    one = train_ensemble(_Linear(a), x0s, b, workers=1, **kw)
-    np.testing.assert_allclose(two.x_best, one.x_best, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(np.isnan(two.history["loss"]), np.isnan(one.history["loss"]))
-    assert two.stop_reasons == one.stop_reasons and two.diverged[100] and two.best == one.best
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("method", ["lm", "adam"])
-def test_fit_ensemble_workers_equal_one_call(method):
-    # K = 129 over 2 host threads (parts of 65, one padded copy): the same members as one call
-    from jaxdrn import fit_ensemble, init_ensemble
-
-    rng = np.random.default_rng(3)
-    u, y = rng.normal(size=(15, 1)), rng.normal(size=(15, 1))
-    models = init_ensemble(jax.random.split(jax.random.PRNGKey(4), 129), 2)
-    kw = dict(method=method, epochs=3, learning_rate=1e-2)
-    two = fit_ensemble(models, u, y, workers=2, **kw)
-    one = fit_ensemble(models, u, y, workers=1, **kw)
-    flat = jax.vmap(lambda mm: ravel_pytree(mm)[0])
-    _close(flat(two.final_models), flat(one.final_models))
-    np.testing.assert_allclose(two.history["loss"], one.history["loss"], rtol=1e-10)
