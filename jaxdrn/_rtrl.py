@@ -41,9 +41,10 @@ def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
     """
     w1, w3, b1, w2, b2 = model.w1, model.w3, model.b1, model.output_weights(), model.output_biases()
     n_out = w2.shape[0]
-    n = w1 @ z_in_t + w3 @ z_fb + b1  # eq. (11)
+    # matrix-vector products as broadcasts and sums: fused loops, not one dot call each per step
+    n = jnp.sum(w1 * z_in_t, axis=1) + jnp.sum(w3 * z_fb, axis=1) + b1  # eq. (11)
     y = jnp.tanh(n)  # eq. (10)
-    c = w2 @ y + b2  # eq. (9)
+    c = jnp.sum(w2 * y, axis=1) + b2  # eq. (9)
     delta = w2 * (1.0 - y * y)  # (n_out, m)
     eye = jnp.eye(n_out, dtype=c.dtype)
     if n_out == 1:
@@ -62,7 +63,7 @@ def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
             ],
             axis=1,
         )  # same order as ravel_pytree(model): w1, w3, b1, w2, b2
-    efb = delta @ w3  # (n_out, df)
+    efb = jnp.sum(delta[:, :, None] * w3[None], axis=1)  # delta @ w3, (n_out, df)
     s = ex
     for k, s_k in enumerate(s_fb):  # eq. (14)
         d_k = efb[:, k * n_out : (k + 1) * n_out]
