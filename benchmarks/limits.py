@@ -367,8 +367,8 @@ def _roof_rows(res: dict) -> list[tuple]:
                 100 * fl / _peak(pk, "matmul_gflops", name),
                 by,
                 100 * by / _peak(pk, "stream_gbs", name),
-                "per-element cost of XLA:CPU's loop fusions (float64 tanh alone ~1 ns a neuron, "
-                "a fifth of a step): below both the FLOP and the stream peak; one core per part",
+                "per-element cost of XLA:CPU's loop fusions (tanh included): below both the "
+                "FLOP and the stream peak; one core per part of the members",
             )
         )
     ee = res["engine_epoch"]

@@ -107,6 +107,11 @@ def _stream(model: DRN, data: SeqData | RawSeq):
     (initial extra carry, xs, step function (extra, x_t) -> (extra, z, y_n, w)).
     """
     if isinstance(data, SeqData):
+        if model.n_out == 1:
+            # the (Q, 1) columns scanned as (Q,) vectors: with their size-1 axis XLA copied them
+            # whole before the loop (a layout change), O(Q) temporary memory
+            read = lambda extra, xs: (extra, xs[0], xs[1][None], xs[2][None])
+            return (), (data.z_in, data.yn[:, 0], data.w[:, 0]), read
         return (), (data.z_in, data.yn, data.w), lambda extra, xs: (extra,) + tuple(xs)
     dtype = model.w1.dtype
     out_sc = model.output_scaling
@@ -213,8 +218,9 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
 
     (F, JtJ (P, P), Jtr (P,)); the gradient of F is 2 * Jtr.
     """
-    out = jax.vmap(lambda d: rtrl_scan(model, d, want="gn", sensitivity=sensitivity))(data)
-    return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)
+    return _over_experiments(
+        lambda d: rtrl_scan(model, d, want="gn", sensitivity=sensitivity), data
+    )
 
 
 def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
@@ -230,5 +236,18 @@ def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "st
 
     (F, flat gradient (P,)).
     """
-    out = jax.vmap(lambda d: rtrl_scan(model, d, want="grad", sensitivity=sensitivity))(data)
+    return _over_experiments(
+        lambda d: rtrl_scan(model, d, want="grad", sensitivity=sensitivity), data
+    )
+
+
+def _over_experiments(fn, data):
+    """`fn` of each experiment of `data` (leading experiment axis), summed.
+
+    One experiment is passed on as it is: `vmap` over the experiment axis would move the time
+    axis of every array to the front for the scan, a copy of the whole record (O(Q) memory).
+    """
+    if jax.tree_util.tree_leaves(data)[0].shape[0] == 1:
+        return fn(jax.tree_util.tree_map(lambda a: a[0], data))
+    out = jax.vmap(fn)(data)
     return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)

@@ -125,3 +125,16 @@ def test_in_workers_falls_back_inside_jit():
     x = jnp.arange(10.0)
     np.testing.assert_array_equal(in_workers(lambda a: 2 * a, x, 3), 2 * x)
     np.testing.assert_array_equal(jax.jit(lambda a: in_workers(lambda b: 2 * b, a, 3))(x), 2 * x)
+
+
+def test_gauss_newton_temporaries_flat_in_q():
+    # fit's path (prepared data, one experiment): nothing of length Q is copied, the (Q, P)
+    # Jacobian never exists
+    template = DRN(3, key=jax.random.PRNGKey(0))
+
+    def temp(q):
+        data = as_dataset(template, jnp.zeros((q, 1)), jnp.zeros((q, 1)))
+        compiled = jax.jit(gauss_newton).lower(template, data).compile()
+        return compiled.memory_analysis().temp_size_in_bytes
+
+    assert temp(20_000) == temp(200)
