@@ -15,7 +15,7 @@ from ._drn import DRN
 from ._loss import as_dataset, check_data, check_drn, prepare, raw_sequences, stack
 from ._records_in import model_records, record_windows
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
-from ._rtrl_lanes import lanes_loss_and_flat_grad, supported
+from ._rtrl_lanes import default_workers, in_workers, lanes_loss_and_flat_grad, supported
 from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
@@ -28,6 +28,8 @@ LANE_CHUNK = 128
 # Rings of h time steps per loop iteration (see jaxdrn._rtrl_lanes): one ring already removes the
 # per-step copies of the sensitivity history; more made no step faster.
 LANE_UNROLL = 1
+# Network-steps (members x samples) a host thread's part of an ensemble gets at least.
+MIN_PART_STEPS = 1_000_000
 
 
 def flat_loss_and_grad(model: DRN, data, method: str):
@@ -170,6 +172,7 @@ def ensemble_loss_and_grad(
     lanes: bool = True,
     chunk: int = LANE_CHUNK,
     unroll: int = LANE_UNROLL,
+    workers: int | None = None,
 ):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
@@ -188,6 +191,10 @@ def ensemble_loss_and_grad(
     - `lanes`: use the lane layout where it applies (`False`: always the blocked vmap).
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
+    - `workers`: lane layout only: parts of the members computed at once, each dispatched from
+        its own host thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off).
+        Inside `jit`, or with parts of fewer than about 1e6 network-steps, the members run as
+        one call.
 
     **Returns:**
 
@@ -198,19 +205,29 @@ def ensemble_loss_and_grad(
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
     check_drn(models, batched=True, name="models")
+    workers = default_workers() if workers is None else check_positive_int("workers", workers)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     records = model_records(template, u, y)
+    inits = None
     if records is not None:
         win = record_windows(template, records)
         inits = [(w[0], w[1]) for w in win]
         u, y = [w[2] for w in win], [w[3] for w in win]
-        return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll, inits)
-    if y is None:
-        raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
-    u, y = _convert_data(models, u, y)
-    check_data(u, y)
-    return _ensemble_loss_and_grad(models, u, y, method, block, fast, unroll)
+    else:
+        if y is None:
+            raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
+        u, y = _convert_data(models, u, y)
+        check_data(u, y)
+    run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll, inits)
+    if not fast:  # only the lane pass is split: see in_workers on programs with parallel ops
+        return run(models)
+    # a part worth a thread: a full lane chunk and ~1e6 network-steps (tens of ms), against
+    # the split's own cost (a few dispatches, ~1 ms)
+    steps = sum(a.shape[0] for a in (u if isinstance(u, (list, tuple)) else [u]))
+    return in_workers(
+        run, models, workers, min_part=max(min(chunk, block), -(-MIN_PART_STEPS // steps))
+    )
 
 
 def _convert_data(model, u, y):

@@ -41,9 +41,10 @@ def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
     """
     w1, w3, b1, w2, b2 = model.w1, model.w3, model.b1, model.output_weights(), model.output_biases()
     n_out = w2.shape[0]
-    n = w1 @ z_in_t + w3 @ z_fb + b1  # eq. (11)
+    # matrix-vector products as broadcasts and sums: fused loops, not one dot call each per step
+    n = jnp.sum(w1 * z_in_t, axis=1) + jnp.sum(w3 * z_fb, axis=1) + b1  # eq. (11)
     y = jnp.tanh(n)  # eq. (10)
-    c = w2 @ y + b2  # eq. (9)
+    c = jnp.sum(w2 * y, axis=1) + b2  # eq. (9)
     delta = w2 * (1.0 - y * y)  # (n_out, m)
     eye = jnp.eye(n_out, dtype=c.dtype)
     if n_out == 1:
@@ -62,7 +63,7 @@ def _structured_step(model: DRN, z_in_t, z_fb, s_fb):
             ],
             axis=1,
         )  # same order as ravel_pytree(model): w1, w3, b1, w2, b2
-    efb = delta @ w3  # (n_out, df)
+    efb = jnp.sum(delta[:, :, None] * w3[None], axis=1)  # delta @ w3, (n_out, df)
     s = ex
     for k, s_k in enumerate(s_fb):  # eq. (14)
         d_k = efb[:, k * n_out : (k + 1) * n_out]
@@ -106,6 +107,11 @@ def _stream(model: DRN, data: SeqData | RawSeq):
     (initial extra carry, xs, step function (extra, x_t) -> (extra, z, y_n, w)).
     """
     if isinstance(data, SeqData):
+        if model.n_out == 1:
+            # the (Q, 1) columns scanned as (Q,) vectors: with their size-1 axis XLA copied them
+            # whole before the loop (a layout change), O(Q) temporary memory
+            read = lambda extra, xs: (extra, xs[0], xs[1][None], xs[2][None])
+            return (), (data.z_in, data.yn[:, 0], data.w[:, 0]), read
         return (), (data.z_in, data.yn, data.w), lambda extra, xs: (extra,) + tuple(xs)
     dtype = model.w1.dtype
     out_sc = model.output_scaling
@@ -212,8 +218,9 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
 
     (F, JtJ (P, P), Jtr (P,)); the gradient of F is 2 * Jtr.
     """
-    out = jax.vmap(lambda d: rtrl_scan(model, d, want="gn", sensitivity=sensitivity))(data)
-    return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)
+    return _over_experiments(
+        lambda d: rtrl_scan(model, d, want="gn", sensitivity=sensitivity), data
+    )
 
 
 def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
@@ -229,5 +236,18 @@ def rtrl_loss_and_flat_grad(model: DRN, data: SeqData, *, sensitivity: str = "st
 
     (F, flat gradient (P,)).
     """
-    out = jax.vmap(lambda d: rtrl_scan(model, d, want="grad", sensitivity=sensitivity))(data)
+    return _over_experiments(
+        lambda d: rtrl_scan(model, d, want="grad", sensitivity=sensitivity), data
+    )
+
+
+def _over_experiments(fn, data):
+    """`fn` of each experiment of `data` (leading experiment axis), summed.
+
+    One experiment is passed on as it is: `vmap` over the experiment axis would move the time
+    axis of every array to the front for the scan, a copy of the whole record (O(Q) memory).
+    """
+    if jax.tree_util.tree_leaves(data)[0].shape[0] == 1:
+        return fn(jax.tree_util.tree_map(lambda a: a[0], data))
+    out = jax.vmap(fn)(data)
     return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)

@@ -94,3 +94,47 @@ def test_bad_arguments_are_named():
         lanes_pass(template, xs, raw_sequences(template, u, y), want="jac", chunk=2)
     with pytest.raises(ValueError, match="n_out"):
         member_fn(DRN(2, key=jax.random.PRNGKey(0), n_out=2), "grad", chunk=2)
+
+
+def test_workers_equal_one_call_and_per_member(monkeypatch):
+    # K = 5 over 2 host threads: parts of 3 (one padded copy, cut off again); equal to one call
+    # and to the one-network RTRL member by member
+    from jaxdrn import _rtrl_lanes, ensemble_loss_and_grad, loss_and_grad
+
+    monkeypatch.setattr("jaxdrn._grad.MIN_PART_STEPS", 1)  # split even this small a problem
+    parts = []
+    split = _rtrl_lanes._parts
+    monkeypatch.setattr(_rtrl_lanes, "_parts", lambda *a: parts.append(a[1:]) or split(*a))
+
+    _, models, _, u, y = _case(CONFIGS[1], k=5, q=17, seed=2)
+    f2, g2 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=2)
+    assert parts == [(2, 3)]
+    f1, g1 = ensemble_loss_and_grad(models, u, y, chunk=2, workers=1)
+    fr, gr = jax.vmap(lambda mm: loss_and_grad(mm, u, y))(models)
+    flat = jax.vmap(lambda mm: ravel_pytree(mm)[0])
+    for f, g in ((f2, g2), (f1, g1)):
+        _close(f, fr)
+        _close(flat(g), flat(gr))
+    with pytest.raises(ValueError, match="workers"):
+        ensemble_loss_and_grad(models, u, y, workers=0)
+
+
+def test_in_workers_falls_back_inside_jit():
+    from jaxdrn._rtrl_lanes import in_workers
+
+    x = jnp.arange(10.0)
+    np.testing.assert_array_equal(in_workers(lambda a: 2 * a, x, 3), 2 * x)
+    np.testing.assert_array_equal(jax.jit(lambda a: in_workers(lambda b: 2 * b, a, 3))(x), 2 * x)
+
+
+def test_gauss_newton_temporaries_flat_in_q():
+    # fit's path (prepared data, one experiment): nothing of length Q is copied, the (Q, P)
+    # Jacobian never exists
+    template = DRN(3, key=jax.random.PRNGKey(0))
+
+    def temp(q):
+        data = as_dataset(template, jnp.zeros((q, 1)), jnp.zeros((q, 1)))
+        compiled = jax.jit(gauss_newton).lower(template, data).compile()
+        return compiled.memory_analysis().temp_size_in_bytes
+
+    assert temp(20_000) == temp(200)
