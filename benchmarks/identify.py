@@ -77,6 +77,24 @@ def run_one(q: int, n_test: int, options: dict) -> dict:
     return out
 
 
+def headline(result: dict) -> list[dict]:
+    """Headline row: `identify` on the largest record measured, against 10 minutes."""
+    runs = [r for r in result["runs"] if r["samples"] >= 100_000]
+    if not runs:
+        return []
+    r = max(runs, key=lambda r: r["samples"])
+    fit = ", ".join(f"{v:.1f}" for v in r["drn_test_fit"])
+    arx = ", ".join(f"{v:.1f}" for v in r["arx_test_fit"])
+    return [
+        {
+            "target": f"`identify` on {r['samples']:,} samples (defaults): ≤ 10 min on 2 cores",
+            "measured": f"{r['wall_s']:.0f} s wall, {r['cpu_s']:.0f} s CPU (load "
+            f"{r['loadavg_start'][0]:.1f}); test FIT {fit} % (ARX {arx} %)",
+            "verdict": r["wall_s"] <= 600,
+        }
+    ]
+
+
 def markdown(result: dict) -> str:
     """The RESULTS.md section."""
     lines = [

@@ -391,6 +391,35 @@ def _roof_rows(res: dict) -> list[tuple]:
     return rows
 
 
+def headline(res: dict) -> list[dict]:
+    """Headline rows: the ensemble gradient on both cores, LM against pyrenn, the first fit."""
+    s = res["summary"]
+    f64, f32 = s["grad_float64_msteps_per_s"], s["grad_float32_msteps_per_s"]
+    ratio = s["lm_iteration_pyrenn_over_jaxdrn"]
+    lm = res["lm_vs_pyrenn"]
+    return [
+        {
+            "target": "K = 4096 ensemble gradient, one ordinary process, both cores: "
+            "≥ 50 M network-steps/s float64, ≥ 100 M/s float32",
+            "measured": f"{f64:.1f} / {f32:.1f} M/s "
+            f"({s['grad_float64_workers_speedup']:.2f}× / "
+            f"{s['grad_float32_workers_speedup']:.2f}× over one thread)",
+            "verdict": f64 >= 50 and f32 >= 100,
+        },
+        {
+            "target": "one LM iteration vs pyrenn, side by side in one run: ≥ 100× faster",
+            "measured": f"{ratio:.1f}× ({lm['jaxdrn']['per_iteration_s'] * 1e3:.2f} ms vs "
+            f"{lm['pyrenn']['per_iteration_s'] * 1e3:.1f} ms)",
+            "verdict": ratio >= 100,
+        },
+        {
+            "target": "first `fit` call (LM, m = 10, Q = 1000, fresh process): ≤ 2 s",
+            "measured": f"{s['first_fit_s']:.2f} s",
+            "verdict": s["first_fit_s"] <= 2.0,
+        },
+    ]
+
+
 def markdown(res: dict) -> str:
     """The "limits" section of RESULTS.md."""
     pk, ps = res["peaks"], res["per_step"]
@@ -405,8 +434,12 @@ def markdown(res: dict) -> str:
         "2.6 GHz: 166 GFLOP/s float64, 333 float32. Per "
         f"network-step: gradient {ps['flops_grad']} FLOP and {ps['bytes_grad_float64']} B of "
         f"cache traffic (float64), Gauss-Newton {ps['flops_gn']} FLOP. Load average at start "
-        f"{f(res['load_average_start'][0], 2)} on {os.cpu_count()} cores (the machine was shared: "
-        "ratios within the run are the figures to trust).",
+        f"{f(res['load_average_start'][0], 2)} on {os.cpu_count()} cores"
+        + (
+            " (the machine was shared: ratios within the run are the figures to trust)."
+            if max(res["load_average_start"][0], res["load_average_end"][0]) > 1.5
+            else f", {f(res['load_average_end'][0], 2)} at the end (a quiet machine)."
+        ),
         "",
         "Per CPU-second (one core's work, robust to the other processes; the default gradient "
         "runs one part of the members per core, so on a quiet machine its wall throughput is up "

@@ -775,7 +775,7 @@ def blocks(res: dict) -> dict[str, str]:
         dates = sorted(
             {
                 res[n]["environment"]["date_utc"][:10]
-                for n in ("peers", "rtrl_vs_bptt", "training")
+                for n in ("peers", "rtrl_vs_bptt", "training", "online", "limits", "identify")
                 if n in res
             }
         )
