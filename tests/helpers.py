@@ -37,3 +37,17 @@ def load_example(name: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def first_order_plant(q, seed, y0=-2.0, noise=0.01, **names):
+    """A nonlinear first-order plant started away from rest (at `y0`), with sensor noise, as an
+    IOData record (dt = 0.1); `names` go to IOData (`input_names`, `output_names`)."""
+    import jaxdrn
+
+    rng = np.random.default_rng(seed)
+    u = np.repeat(rng.uniform(-2, 2, size=q // 10 + 1), 10)[:q]
+    y = np.zeros(q)
+    y[0] = y0
+    for t in range(q - 1):
+        y[t + 1] = 0.85 * y[t] + 0.4 * np.tanh(1.5 * u[t])
+    return jaxdrn.IOData(u, y + noise * rng.normal(size=q), 0.1, **names)

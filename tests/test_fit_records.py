@@ -11,20 +11,14 @@ from jax.flatten_util import ravel_pytree
 import jaxdrn
 
 pytest.importorskip("jaxdrn._members")  # the training engine
-from helpers import central_difference  # noqa: E402
+from helpers import central_difference, first_order_plant  # noqa: E402
 
 from jaxdrn._fit_records import Penalised, fit_records, window_data  # noqa: E402
 from jaxdrn._predict import initial_window  # noqa: E402
 
 
 def _plant(q, seed, y0):
-    rng = np.random.default_rng(seed)
-    u = np.repeat(rng.uniform(-2, 2, size=q // 10 + 1), 10)[:q]
-    y = np.zeros(q)
-    y[0] = y0
-    for t in range(q - 1):
-        y[t + 1] = 0.85 * y[t] + 0.4 * np.tanh(1.5 * u[t])
-    return jaxdrn.IOData(u, y + 0.01 * rng.normal(size=q), 0.1)
+    return first_order_plant(q, seed, y0)
 
 
 def _models(k=2, hidden=3):

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import first_order_plant
 
 import jaxdrn
 from jaxdrn._identify import candidate_grid
@@ -11,14 +12,7 @@ from jaxdrn._identify import candidate_grid
 
 def _plant(q, seed, y0=-2.0, noise=0.01):
     """A nonlinear first-order plant started away from rest, with sensor noise."""
-    rng = np.random.default_rng(seed)
-    u = np.repeat(rng.uniform(-2, 2, size=q // 10 + 1), 10)[:q]
-    y = np.zeros(q)
-    y[0] = y0
-    for t in range(q - 1):
-        y[t + 1] = 0.85 * y[t] + 0.4 * np.tanh(1.5 * u[t])
-    return jaxdrn.IOData(u, y + noise * rng.normal(size=q), 0.1, input_names="v",
-                         output_names="x")  # fmt: skip
+    return first_order_plant(q, seed, y0, noise, input_names="v", output_names="x")
 
 
 # The same shapes as tests/test_cli.py's run (400 samples, hidden 3, orders (2, 2), 2 members), so
