@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import first_order_plant
+from helpers import first_order_plant, load_example
 
 import jaxdrn
 from jaxdrn._identify import candidate_grid
@@ -121,13 +121,7 @@ def test_identify_bad_input():
 def test_example_identify_measured(tmp_path):
     # examples/identify_measured.py --quick: synthetic robot logs with sensor noise, starting in
     # mid-motion, through read_csv, identify, prediction metrics, residual tests and plots
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "examples" / "identify_measured.py"
-    spec = importlib.util.spec_from_file_location("identify_measured", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("identify_measured")
     res = example.main(["--quick", "--out", str(tmp_path)])
     for name in ("train.csv", "test.csv", "model.jaxdrn", "compare.png", "residuals.png"):
         assert (tmp_path / name).stat().st_size > 0, name

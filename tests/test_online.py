@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference, tree_allclose
+from helpers import central_difference, load_example, tree_allclose
 from jax.flatten_util import ravel_pytree
 
 import jaxdrn as jd
@@ -270,14 +270,9 @@ def test_bad_input_is_named():
 
 @pytest.mark.slow
 def test_payload_example_runs(tmp_path):
-    import importlib.util
     import json
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "examples" / "online_payload.py"
-    spec = importlib.util.spec_from_file_location("online_payload", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_example("online_payload")
     result = module.main(["--quick", "--out", str(tmp_path)])
     assert (tmp_path / "online_payload.png").stat().st_size > 0
     assert json.loads((tmp_path / "online_payload.json").read_text()) == json.loads(
