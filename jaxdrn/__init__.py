@@ -50,6 +50,7 @@ from ._grad import jacobian as jacobian
 from ._grad import loss_and_grad as loss_and_grad
 
 # --- training, ensembles, metrics, persistence ---
+from ._committee import committee_predict as committee_predict
 from ._ensemble import EnsembleResult as EnsembleResult
 from ._ensemble import fit_ensemble as fit_ensemble
 from ._ensemble import init_ensemble as init_ensemble
