@@ -16,24 +16,14 @@ from jaxtyping import Array, Float
 
 from ._drn import DRN
 from ._loss import check_drn
-from ._validate import check_choice
 
 
 @eqx.filter_jit
-def _members_run(models: DRN, u, u_init, y_init, y, mode: str):
-    run = lambda m: m(u, u_init=u_init, y_init=y_init, y=y, mode=mode)
-    return eqx.filter_vmap(run)(models)
+def _members_run(models: DRN, u, options: dict):
+    return eqx.filter_vmap(lambda m: m(u, **options))(models)
 
 
-def committee_predict(
-    models: DRN,
-    u: Float[Array, "Q ..."],
-    *,
-    u_init=None,
-    y_init=None,
-    y: Float[Array, "Q ..."] | None = None,
-    mode: str = "parallel",
-) -> Float[Array, "Q ..."]:
+def committee_predict(models: DRN, u: Float[Array, "Q ..."], **options) -> Float[Array, "Q ..."]:
     """The output of a committee of DRNs: the mean over members of each member's own run.
 
     **Arguments:**
@@ -42,20 +32,20 @@ def committee_predict(
         `EnsembleResult.models`, `RecordsFit.models`, or `load_model` of a saved stack); one
         member (K = 1) gives that network's output.
     - `u`: inputs, as for `DRN.__call__`.
-    - `u_init`, `y_init`: the inputs and outputs before t = 0, as for `DRN.__call__`, the same
-        for every member (default zeros).
-    - `y`: measured outputs; required for `mode="series-parallel"`.
-    - `mode`: `"parallel"` (free run: every member feeds back its own outputs, and only the
-        outputs are averaged) or `"series-parallel"` (the mean of the members' one-step-ahead
-        predictions from the measured outputs `y`).
+    - `options`: `u_init`, `y_init`, `y` and `mode`, as for `DRN.__call__`, the same for every
+        member. With the default `mode="parallel"` (free run) every member feeds back its own
+        outputs and only the outputs are averaged; `mode="series-parallel"` averages the
+        members' one-step-ahead predictions from the measured outputs `y`.
 
     **Returns:**
 
     The mean output, shaped as one member's output: (Q,) for one output, (Q, n_out) otherwise.
     """
     check_drn(models, batched=True, name="models")
-    check_choice("mode", mode, ("parallel", "series-parallel"))
-    if mode == "series-parallel" and y is None:
-        raise ValueError("`y` (the measured outputs) is required for mode='series-parallel'.")
-    runs = _members_run(models, jnp.asarray(u), u_init, y_init, y, mode)
-    return jnp.mean(runs, axis=0)
+    unknown = sorted(set(options) - {"u_init", "y_init", "y", "mode"})
+    if unknown:
+        raise TypeError(
+            f"committee_predict got unknown options {unknown}; it takes u_init, y_init, y and "
+            "mode (see DRN.__call__)."
+        )
+    return jnp.mean(_members_run(models, jnp.asarray(u), options), axis=0)

@@ -50,3 +50,5 @@ def test_committee_bad_input():
         jd.committee_predict(models, u, mode="open")
     with pytest.raises(ValueError, match="`y`"):
         jd.committee_predict(models, u, mode="series-parallel")
+    with pytest.raises(TypeError, match="u_init"):
+        jd.committee_predict(models, u, u_inits=None)
