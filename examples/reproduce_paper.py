@@ -5,7 +5,8 @@
                                        [--members K] [--epochs N] [--no-paper-config] [--docs]
                                        [--hidden M] [--design D] [--training closed|open-closed]
                                        [--regularisation none|bayes|LAM] [--committee C]
-                                       [--selection CLASSES|none] [--rank stopping|worst-gap]
+                                       [--selection CLASSES|none] [--warm-epochs N]
+                                       [--rank stopping|worst-gap|mean-gap]
                                        [--early-stop stopping|all] ...
 
 What it does (docs/reproducing.md explains every step and docs/reading-the-paper.md every reading):
@@ -19,8 +20,9 @@ What it does (docs/reproducing.md explains every step and docs/reading-the-paper
 3. jaxdrn's configuration (the default, its best) and the paper's (m = 10, the delays of eq. 11,
    one SISO network per joint, APRBS training block), each an ensemble of random initialisations
    trained by Levenberg-Marquardt on exact RTRL Jacobians (the default after an open-loop,
-   series-parallel warm start), one member chosen: the default's by its worst gap to the
-   reference over the stopping and selection records, the paper's by the stopping record;
+   series-parallel warm start), one member per joint chosen: the default's by its mean gap to
+   the reference over the stopping and selection records, the paper's by the stopping record
+   (`--committee C` makes the default's model the mean run of its C best, `jd.committee_predict`);
 4. baselines on the same records: a linear ARX model (orders chosen on the stopping record, least
    squares on the training block), and the reference FIT: the robot's deterministic part
    (`deterministic_part`: payload at its time average, no disturbance, friction kept) run with the
@@ -66,9 +68,13 @@ OUTPUT_SCALING = (0.0, 1.57)
 CLASSES = {"aprbs": "aprbs", "steps": "random_steps", "multisine": "multisine", "chirp": "chirp"}
 # A training-block class only: APRBS with stratified levels (see `stratified_aprbs`).
 DESIGN_CLASSES = (*CLASSES, "saprbs", "swing")
+# Selection records may also be `swing` blocks (full-range jumps; never a validation class).
+SELECTION_CLASSES = (*CLASSES, "swing")
 # Which record holds each class: "validation" is the APRBS record (the paper's kind of input).
 RECORD_OF = {"aprbs": "validation", "steps": "steps", "multisine": "multisine", "chirp": "chirp"}
 VALIDATION_RECORDS = tuple(RECORD_OF.values())
+# How the members are ranked (`rank_members`).
+RANKS = ("stopping", "worst-gap", "mean-gap")
 DT = 0.05  # the default sample time (not changed here: the plant is the default plant)
 SETTLE = 100  # samples holding the home command before every record (dropped)
 AMPLITUDE, HOLD_MIN, HOLD_MAX = 9.0, 5, 20  # make_dataset's defaults for every signal
@@ -91,15 +97,18 @@ class Config:
     stopping_design: tuple[tuple[str, float], ...] | None = None  # None: the same as `design`
     # how it is trained: "closed" (free-run error from the first epoch, `fit_ensemble`) or
     # "open-closed" (series-parallel warm start, then free run, `fit_records`); regularisation
-    # None, a weight decay lam or "bayes" (trainbr, `fit_records`); the model is the mean of
-    # the `committee` members best on the stopping record (1: the single best member)
+    # None, a weight decay lam or "bayes" (trainbr, `fit_records`); the model is a committee of
+    # the `committee` members ranked best by `rank` (`jd.committee_predict`: the mean of their
+    # own free runs; 1: the single best member, one DRN per joint as in the paper)
     training: str = "closed"
+    warm_epochs: int = 30  # most epochs of the open-loop warm start ("open-closed")
     regularisation: float | str | None = None
     committee: int = 1
     # model selection: `selection` lists the classes of extra selection records (each its own
     # record and time window, never a validation record); `rank` orders the members by
-    # "stopping" (free-run error on the stopping record) or "worst-gap" (the worst FIT minus
-    # that record's reference FIT over the stopping and selection records); `early_stop`
+    # "stopping" (free-run error on the stopping record), "worst-gap" (the worst FIT minus
+    # that record's reference FIT over the stopping and selection records) or "mean-gap" (the
+    # mean of those gaps); `early_stop`
     # "stopping" stops every phase on the stopping record, "all" on the stopping and selection
     # records together
     selection: tuple[str, ...] = ()
@@ -113,14 +122,19 @@ class Config:
     def describe(self) -> str:
         text = lambda d: " + ".join(f"{c} {share:.0%}" for c, share in d)
         extra = "" if self.training == "closed" else f", {self.training} training"
+        if self.training == "open-closed":
+            extra += f" (at most {self.warm_epochs} open-loop epochs)"
         if self.regularisation is not None:
             extra += f", regularisation {self.regularisation}"
         if self.committee > 1:
-            extra += f", committee of the {self.committee} best members"
+            extra += (
+                f", a committee of the {self.committee} DRNs ranked best per joint (the mean of "
+                "their free runs)"
+            )
         if self.selection:
             extra += f", selection records {' + '.join(self.selection)}"
         if self.rank != "stopping":
-            extra += ", members ranked by their worst gap to the reference"
+            extra += f", members ranked by their {self.rank[:-4]} gap to the reference"
         if self.early_stop != "stopping":
             extra += ", early stopping on the stopping and selection records"
         return (
@@ -133,11 +147,14 @@ class Config:
 PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # jaxdrn's best found (docs/reproducing.md lists the variants tried): the open-loop warm start
 # brings every member near the plant's one-step map before the free-run phase, where LM from a
-# random start often settles in a poorer minimum of the free-run error; stratified APRBS levels
-# cover the command range evenly in every block, and the swing part adds the full-range jumps
-# (saturated slews) that an APRBS block rarely holds; selection records of all four classes stop
-# the training and rank the members by the record each does worst on, against that record's
-# reference FIT, so that no member is chosen for one kind of input at the cost of another
+# random start often settles in a poorer minimum of the free-run error (with 30 warm-start epochs
+# most members were still improving when the phase ended; the closed-loop phase rarely improves
+# the hold-out error of the best members, so the warm start is most of their training);
+# stratified APRBS levels cover the command range evenly in every block, and the swing part adds
+# the full-range jumps (saturated slews) that an APRBS block rarely holds; selection records of
+# all four classes stop the training and rank the members by their mean gap to each record's
+# reference FIT; the model per joint is the single best member (one DRN per joint, as in the
+# paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
 BEST = Config(
     8,
     (0, 1),
@@ -145,8 +162,9 @@ BEST = Config(
     "siso",
     (("saprbs", 0.5), ("swing", 0.25), ("chirp", 0.25)),
     training="open-closed",
+    warm_epochs=100,
     selection=tuple(CLASSES),
-    rank="worst-gap",
+    rank="mean-gap",
     early_stop="all",
     members=32,
 )
@@ -183,9 +201,11 @@ def parse_selection(text: str) -> tuple[str, ...]:
     if text == "none":
         return ()
     classes = tuple(text.split(","))
-    bad = [c for c in classes if c not in CLASSES]
+    bad = [c for c in classes if c not in SELECTION_CLASSES]
     if bad or len(set(classes)) != len(classes):
-        raise ValueError(f"expected distinct classes from {list(CLASSES)} or none; got {text!r}")
+        raise ValueError(
+            f"expected distinct classes from {list(SELECTION_CLASSES)} or none; got {text!r}"
+        )
     return classes
 
 
@@ -227,12 +247,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--input-delays", default=None, help="of the default, e.g. 0,1")
     p.add_argument("--feedback-delays", default=None, help="of the default, e.g. 1,2")
     p.add_argument("--training", choices=("closed", "open-closed"), default=None)
+    p.add_argument(
+        "--warm-epochs", type=int, default=None, help="most open-loop epochs (open-closed)"
+    )
     p.add_argument("--regularisation", default=None, help="of the default: none, bayes or lam")
     p.add_argument("--committee", type=int, default=None, help="members averaged (default's)")
     p.add_argument(
         "--selection", default=None, help="selection records of the default: classes or none"
     )
-    p.add_argument("--rank", choices=("stopping", "worst-gap"), default=None, help="of the default")
+    p.add_argument("--rank", choices=RANKS, default=None, help="of the default")
     p.add_argument("--early-stop", choices=("stopping", "all"), default=None, help="of the default")
     p.add_argument("--n-train", type=int, default=1000, help="observations per record (paper 1000)")
     p.add_argument("--learning-rate", type=float, default=None, help="step size for adam/gd")
@@ -254,6 +277,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.hidden is not None and args.hidden < 1:
         p.error("--hidden must be >= 1")
+    if args.warm_epochs is not None and args.warm_epochs < 0:
+        p.error("--warm-epochs must be >= 0")
     if args.committee is not None and not 1 <= args.committee <= args.members:
         p.error(f"--committee must be between 1 and --members ({args.members})")
     extra = {}
@@ -271,6 +296,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--feedback-delays: a fed-back output needs a delay >= 1")
     if args.training is not None:
         extra["training"] = args.training
+    if args.warm_epochs is not None:
+        extra["warm_epochs"] = args.warm_epochs
     if args.selection is not None:
         try:
             extra["selection"] = parse_selection(args.selection)
@@ -296,6 +323,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         design=design,
         stopping_design=stop,
         members=args.members,
+        # a smaller --members (e.g. --quick's 2) caps the default committee
+        committee=extra.pop("committee", min(BEST.committee, args.members)),
         **extra,
     )
     # the paper's configuration keeps its ensemble of 16 (fewer with a smaller --members)
@@ -422,7 +451,10 @@ def make_records(robot, servo, configs, seed: int, n: int, coupling: bool = Fals
     for w, name in enumerate(names):
         k = jax.random.fold_in(key, w)
         cls = classes.get(name)
-        u = _signal(cls, k, n) if cls else design_signal(designs[name], k, n)
+        if cls in CLASSES:
+            u = _signal(cls, k, n)
+        else:  # a training-block class as a selection record, or a training/stopping design
+            u = design_signal(((cls, 1.0),) if cls else designs[name], k, n)
         t0 = SETTLE * DT + (seed * len(names) + w) * (n + SETTLE) * DT
         tr = jd.simulate(
             robot,
@@ -526,7 +558,7 @@ def train_config(args, cfg: Config, recs, tag: str, key):
                 training=cfg.training,
                 regularisation=cfg.regularisation,
                 epochs=args.epochs,
-                warm_start_epochs=min(30, args.epochs),
+                warm_start_epochs=min(cfg.warm_epochs, args.epochs),
                 max_fail=6,  # trainlm's rule, as above
             )
             members, extra = res.models, {"decay": np.asarray(res.decay).tolist()}
@@ -548,6 +580,10 @@ def train_config(args, cfg: Config, recs, tag: str, key):
             "member_gaps": {
                 r: [float(g) for g in member_gaps(cfg, members, recs[r], j)] for r in gap_records
             },
+            # the chosen model's (a committee's mean run) FIT - reference FIT on the same records
+            "committee_gaps": {
+                r: float(committee_gap(cfg, nets[name], recs[r], j)) for r in gap_records
+            },
             "stop_reasons": [str(r) for r in stop_reasons],
             **extra,
         }
@@ -565,12 +601,14 @@ def rank_members(cfg: Config, members, ranking, j: int) -> np.ndarray:
     "stopping": the free-run mean squared error on the stopping record (`ranking[0]`).
     "worst-gap": minus the worst (FIT - reference FIT) over the ranking records, so that a member
     is judged by the record it does worst on relative to what that record allows.
+    "mean-gap": minus the mean of those gaps over the ranking records.
     """
     if cfg.rank == "stopping":
         runs, y = _member_runs(cfg, members, ranking[0], j), ranking[0]["y"][:, j]
         crit = np.mean((runs - y[None]) ** 2, axis=1)
     else:
-        crit = -np.min([member_gaps(cfg, members, r, j) for r in ranking], axis=0)
+        gaps = np.array([member_gaps(cfg, members, r, j) for r in ranking])
+        crit = -(np.min(gaps, axis=0) if cfg.rank == "worst-gap" else np.mean(gaps, axis=0))
     return np.where(np.isfinite(crit), crit, np.inf)
 
 
@@ -585,17 +623,24 @@ def member_gaps(cfg: Config, members, rec, j: int) -> np.ndarray:
     return _fit_pct(y, _member_runs(cfg, members, rec, j)) - _fit_pct(y, rec["reference"][:, j])
 
 
+def committee_gap(cfg: Config, net, rec, j: int) -> float:
+    """The FIT of a committee's mean free run minus the record's reference FIT, joint j."""
+    y, u = rec["y"][:, j], jnp.asarray(_inputs(cfg, rec["u"], j))
+    c = np.asarray(jd.committee_predict(net, u)).reshape(-1)
+    return float(_fit_pct(y, c) - _fit_pct(y, rec["reference"][:, j]))
+
+
 def best_member(net):
     """The first (best) member of a committee: a single DRN."""
     return jax.tree_util.tree_map(lambda a: a[0], net)
 
 
 def predict_config(cfg: Config, nets, u) -> np.ndarray:
-    """Free-run outputs of DRN 1 and DRN 2 (each its committee's mean), stacked as (Q, 2)."""
-    cols = []
-    for j, n in enumerate(NETS):
-        runs = np.asarray(_run_members(nets[n], jnp.asarray(_inputs(cfg, u, j))))
-        cols.append(np.mean(runs.reshape(runs.shape[0], -1), axis=0))
+    """Free-run outputs of DRN 1 and DRN 2, each its committee's mean run, stacked as (Q, 2)."""
+    cols = [
+        np.asarray(jd.committee_predict(nets[n], jnp.asarray(_inputs(cfg, u, j)))).reshape(-1)
+        for j, n in enumerate(NETS)
+    ]
     return np.stack(cols, 1)
 
 
@@ -731,7 +776,8 @@ def selection_check(results: dict) -> dict:
     """Selection or training? Per joint and class, over seeds, three mean gaps to the reference.
 
     "chosen": the default model's; "best_member": each ensemble's best member on that validation
-    record (a bound that no selection on other records can pass: it looks at the record itself);
+    record (a bound that no choice of one member on other records can pass: it looks at the
+    record itself; a committee, the mean of several members' runs, can pass it);
     "median_member": the ensemble's median member. A cell where the bound is also short of the
     targets needs better training or excitation; one where only "chosen" is, better selection.
     """
@@ -818,7 +864,8 @@ def results_markdown(results: dict) -> str:
             "",
             "Selection or training (the default; mean gap to the reference over seeds): the chosen"
             " model, each ensemble's best member on the validation record itself (a bound no "
-            "selection can pass; its worst seed in brackets) and its median member:",
+            "choice of one member can pass, a committee can; its worst seed in brackets) and its "
+            "median member:",
             "",
             "| joint | " + " | ".join(CLASSES) + " |",
             "|---|" + "---:|" * 4,
@@ -1084,13 +1131,15 @@ def main(argv=None) -> dict:
     tables = ["# Learned parameters (layout of the paper's Tables 1-2)", ""]
     for tag, nets in artefacts["nets"].items():
         for j, n in enumerate(NETS):
-            # a committee is saved as its stack of members (load_model returns the stack)
+            # a committee is saved as its stack of members (load_model returns the stack,
+            # jd.committee_predict runs it)
             size = jax.tree_util.tree_leaves(nets[n])[0].shape[0]
             model = nets[n] if size > 1 else best_member(nets[n])
             jd.save_model(out / f"{n}{'' if tag == 'default' else '_' + tag}.eqx", model)
+            which = f", the first of its committee of {size}" if size > 1 else ""
             tables.append(
                 table_markdown(
-                    best_member(nets[n]), f"{n.upper()} ({JOINTS[j]}), {tag} configuration"
+                    best_member(nets[n]), f"{n.upper()} ({JOINTS[j]}), {tag} configuration{which}"
                 )
             )
     (out / "tables.md").write_text("\n".join(tables))

@@ -130,7 +130,7 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
     cfg = args.config
     assert cfg.input_delays == (0, 1, 2) and cfg.feedback_delays == (1, 2, 3)
     assert (cfg.regularisation, cfg.training, cfg.committee) == ("bayes", "open-closed", 3)
-    assert "committee of the 3 best" in cfg.describe()
+    assert "a committee of the 3 DRNs ranked best" in cfg.describe()
     assert mod.parse_args(["--regularisation", "1e-3"]).config.regularisation == 1e-3
     # the default's warm start is LM: another method trains the default closed loop only
     assert mod.parse_args([]).config.training == "open-closed"
@@ -144,6 +144,11 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
         "stopping",
         "stopping",
     )
+    # the default: at most 100 warm-start epochs, one DRN per joint ranked by the mean gap
+    default = mod.parse_args([]).config
+    assert (default.warm_epochs, default.committee, default.rank) == (100, 1, "mean-gap")
+    picked = mod.parse_args(["--warm-epochs", "20", "--selection", "steps,swing"]).config
+    assert (picked.warm_epochs, picked.selection) == (20, ("steps", "swing"))
     # the paper's configuration keeps 16 members whatever the default's ensemble size
     assert mod.parse_args([]).paper_config.members == 16
     assert mod.parse_args(["--members", "4"]).paper_config.members == 4
@@ -158,6 +163,8 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
         (["--regularisation", "bayes", "--method", "adam"], "--regularisation"),
         (["--training", "open-closed", "--gradient", "bptt"], "--training"),
         (["--first-seed", "5"], "--first-seed"),  # without --seeds
+        (["--warm-epochs", "-1"], "--warm-epochs"),
+        (["--selection", "saprbs"], "--selection"),  # only swing of the training classes
     ):
         with pytest.raises(SystemExit):
             mod.parse_args(bad)
@@ -224,6 +231,11 @@ def test_worst_gap_ranks_by_the_record_a_member_does_worst_on():
     ]
     cfg = mod.dataclasses.replace(mod.BEST, rank="worst-gap")
     np.testing.assert_allclose(mod.rank_members(cfg, members, recs, 0), expected, rtol=1e-9)
+    # "mean-gap": the mean over the records instead of the worst
+    mean = [np.mean([fit(r["y"][:, 0], r["reference"][:, 0]) - fit(r["y"][:, 0], runs[i])
+                     for r in recs]) for i in range(3)]  # fmt: skip
+    mean_cfg = mod.dataclasses.replace(cfg, rank="mean-gap")
+    np.testing.assert_allclose(mod.rank_members(mean_cfg, members, recs, 0), mean, rtol=1e-9)
     # "stopping": the free-run mean squared error on the first record only
     stopping = mod.rank_members(mod.dataclasses.replace(cfg, rank="stopping"), members, recs, 0)
     np.testing.assert_allclose(stopping, np.mean((runs - recs[0]["y"][:, 0]) ** 2, axis=1))
@@ -239,10 +251,16 @@ def test_member_gaps_contain_the_chosen_model(quick):
                 info = seed["ensemble_default"][net]
                 gaps = info["member_gaps"][rec]
                 assert len(gaps) == info["members"]
-                # a committee of one: the chosen model is the member ranked first
+                # the chosen model is the committee of the members ranked first
                 chosen = e["fit"][i] - e["reference"][i]
-                assert gaps[info["best"]] == pytest.approx(chosen, abs=1e-9)
-                assert info["best"] == int(np.argmin(info["rank_values"]))
+                assert info["committee_gaps"][rec] == pytest.approx(chosen, abs=1e-9)
+                order = np.argsort(info["rank_values"], kind="stable")
+                assert info["committee"] == order[: len(info["committee"])].tolist()
+                assert info["best"] == info["committee"][0]
+                if len(info["committee"]) == 1:
+                    assert gaps[info["best"]] == pytest.approx(chosen, abs=1e-9)
             check = results["selection_check"][net][cls]
-            assert check["best_member"] >= e["mean_minus_reference"] - 1e-9
+            if all(len(s["ensemble_default"][net]["committee"]) == 1 for s in results["ensembles"]):
+                # no single member can pass the best member (a committee can)
+                assert check["best_member"] >= e["mean_minus_reference"] - 1e-9
             assert check["best_member_worst_seed"] <= check["best_member"]
