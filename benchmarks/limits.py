@@ -9,6 +9,8 @@ Measured in one run, m = 10 (the paper's SISO DRN, P = 61), float64 unless state
   from its own host thread (the default); network-steps/s by wall time and per CPU-second, the
   CPU/wall ratio, and the CPU seconds of each OS thread that worked (two threads with equal
   shares: the parts ran on two cores; on a loaded machine the wall speed-up is not shown);
+- where the lane gradient's time goes (`kernel_parts`): the rollout alone, eq. (14)'s update
+  (the difference), the tanh alone, the loop's kernels per iteration and their fixed cost;
 - the ensemble gradient by reverse mode over the lanes (written out: a forward scan storing the
   states, the adjoint's backward scan) against lane RTRL, K = 1024, with its error against RTRL;
 - the training engine's per-epoch work under `vmap` for K = 4096: the per-member RTRL (what
@@ -136,7 +138,33 @@ def peaks(quick: bool) -> dict:
         out[f"stream_gbs_{name}"] = moved / t["wall_min_s"] / 1e9
         out[f"stream_gbs_per_cpu_s_{name}"] = moved / t["cpu_s"] / 1e9
     out["matrix_n"] = n
+    out["cpu_simd"] = cpu_simd()
     return out
+
+
+def cpu_simd() -> str:
+    """The widest x86 vector extension the CPU reports ("avx512f", "avx2", ...; "" elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
+    except OSError:
+        return ""
+    return next((x for x in ("avx512f", "avx2", "avx", "sse2") if x in flags), "")
+
+
+def _simd_text(pk: dict) -> str:
+    """A sentence on what one core can do per cycle (older results carry no SIMD field)."""
+    simd = pk.get("cpu_simd")
+    if not simd:
+        return ""
+    lanes = {"avx512f": 8, "avx2": 4, "avx": 4, "sse2": 2}.get(simd, 1)
+    fma = 2 * 2 * lanes  # two FMA pipes, two FLOP each, float64 lanes
+    return (
+        f" The CPU reports {simd} (widest vector extension): at most {fma} float64 FLOP a cycle "
+        f"per core ({2 * fma} float32) with two FMA units, so the matmul per CPU-second "
+        f"corresponds to {_peak(pk, 'matmul_gflops', 'float64') / fma:.2f} G such cycles a "
+        "second."
+    )
 
 
 def per_step(m: int = M, di: int = 2, df: int = 2) -> dict:
@@ -222,12 +250,17 @@ def _adjoint_chunk(xc, u, y, m: int):
     return jnp.sum(r * r, axis=0), jnp.concatenate([gw1, gw3, acc[4], acc[5], acc[6][None]])
 
 
-def _reverse_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
-    models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(0), k), M, dtype=dt)
+def _lane_case(k: int, q: int, dt, seed: int):
+    """K members (seed), the test signals, and what the lane pass takes: template, xs, seqs."""
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(seed), k), M, dtype=dt)
     u, y = _signals(q, dt)
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
-    seqs = raw_sequences(template, u, y)
+    return u, y, template, xs, raw_sequences(template, u, y)
+
+
+def _reverse_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
+    u, y, template, xs, seqs = _lane_case(k, q, dt, 0)
     rtrl = jax.jit(lambda x: lanes_pass(template, x, seqs, want="grad", chunk=chunk))
 
     def adjoint(x):
@@ -259,6 +292,73 @@ def reverse_mode_lanes(k: int, q: int, repeats: int, chunk: int = 64) -> dict:
     out = {"K": k, "Q": q, "chunk": chunk}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         out[name] = _reverse_case(k, q, dt, repeats, chunk)
+    return out
+
+
+def _loop_body_thunks(compiled_text: str) -> int:
+    """Kernels (fusions and copies) in the largest while-loop body of a compiled HLO text."""
+    best = 0
+    for comp in compiled_text.split("\n\n"):
+        head = comp.split("\n", 1)[0]
+        if "->" not in head or head.startswith("ENTRY"):
+            continue
+        lines = comp.split("\n")[1:]
+        kernels = sum(1 for ln in lines if " fusion(" in ln or " copy(" in ln)
+        if kernels > best and any("get-tuple-element" in ln for ln in lines):
+            best = kernels
+    return best
+
+
+def _per_element_ns(fn, shape, dt, steps: int, repeats: int) -> float:
+    """CPU ns per element of `fn` applied in an XLA loop to a (shape) array, `steps` times."""
+    x0 = jnp.asarray(np.random.default_rng(0).normal(size=shape), dt)
+    g = jax.jit(lambda x: jax.lax.fori_loop(0, steps, lambda i, v: fn(v) * 0.999 + 0.01, x))
+    # x0 an argument, not a closed-over constant (XLA folded the whole loop at compile time)
+    t = timed({"f": lambda: g(x0)}, repeats)["f"]
+    return t["cpu_s"] / steps / int(np.prod(shape)) * 1e9
+
+
+def _parts_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
+    _, _, template, xs, seqs = _lane_case(k, q, dt, 3)
+    fns = {
+        w: jax.jit(lambda x, w=w: lanes_pass(template, x, seqs, want=w, chunk=chunk))
+        for w in ("grad", "loss")
+    }
+    t = timed({w: (lambda f=f: f(xs)) for w, f in fns.items()}, repeats)
+    ns = {w: v["cpu_s"] / (k * q) * 1e9 for w, v in t.items()}
+    kernels = _loop_body_thunks(fns["grad"].lower(xs).compile().as_text())
+    steps_per_iter = template.max_feedback_delay  # the ring of jaxdrn._rtrl_lanes: h steps
+    shape = (M, chunk)
+    tanh_ns = _per_element_ns(jnp.tanh, shape, dt, 4000, repeats) * M
+    # one small kernel per loop iteration: with nearly no work, its time is the fixed cost
+    kernel_us = _per_element_ns(lambda v: v * 1.0001 + 0.5, shape, dt, 4000, repeats)
+    kernel_us *= M * chunk / 1e3
+    return {
+        "grad_ns_per_step": ns["grad"],
+        "loss_ns_per_step": ns["loss"],
+        "sensitivity_ns_per_step": ns["grad"] - ns["loss"],
+        "tanh_ns_per_step": tanh_ns,
+        "kernel_fixed_us": kernel_us,
+        "loop_kernels_per_iteration": kernels,
+        "steps_per_iteration": steps_per_iter,
+        "dispatch_ns_per_step": kernel_us * 1e3 * kernels / steps_per_iter / chunk,
+        "grad_msteps_per_cpu_s": 1e3 / ns["grad"],
+    }
+
+
+def kernel_parts(k: int, q: int, repeats: int, chunk: int = 128) -> dict:
+    """Where the lane gradient's time goes, per network-step, one core (one compiled call).
+
+    The gradient pass against the same pass without sensitivities (`want="loss"`: the rollout
+    of eqs. 9-11 and F alone), so their difference is eq. (14)'s update and eq. (13); the tanh
+    alone (the forward's ten per network-step, in an XLA loop over (m, chunk) arrays); and
+    the fixed cost of one loop iteration of a single small fused kernel (a multiply-add on
+    (m, chunk), its work included: an upper bound), times the kernels the gradient loop runs
+    per iteration (counted in its compiled HLO), spread over the chunk's lanes.
+    """
+    out = {"K": k, "Q": q, "chunk": chunk}
+    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+        out[name] = _parts_case(k, q, dt, repeats, chunk)
     return out
 
 
@@ -401,6 +501,8 @@ def run(quick: bool = False) -> dict:
     res["per_step"] = per_step()
     res["ensemble_gradient"] = ensemble_gradient(k, q, reps)
     print(res["ensemble_gradient"], flush=True)
+    res["kernel_parts"] = kernel_parts(k // 4, q, reps)
+    print(res["kernel_parts"], flush=True)
     res["reverse_mode"] = reverse_mode_lanes(k // 4, q, reps)
     print(res["reverse_mode"], flush=True)
     res["engine_epoch"] = engine_epoch(k, q, 3)
@@ -457,6 +559,27 @@ _GN_BOUND = (
 _SCAN_BOUND = "per-step op dispatch: ~10 small fused loops a step, the (P, P) update among them"
 
 
+def lane_bounds(res: dict, name: str) -> dict | None:
+    """The lane gradient's parts as shares, and the bound that tanh and streaming set."""
+    kp = res.get("kernel_parts", {}).get(name)
+    if kp is None:
+        return None
+    by = res["per_step"][f"bytes_grad_{name}"]
+    stream = _peak(res["peaks"], "stream_gbs", name)
+    sens_gbs = by / kp["sensitivity_ns_per_step"]
+    # one core can do no better than the tanh of the rollout plus streaming eq. (14)'s arrays
+    floor_ns = kp["tanh_ns_per_step"] + by / stream
+    return {
+        "loss_share": kp["loss_ns_per_step"] / kp["grad_ns_per_step"],
+        "tanh_share": kp["tanh_ns_per_step"] / kp["grad_ns_per_step"],
+        "dispatch_share": kp["dispatch_ns_per_step"] / kp["grad_ns_per_step"],
+        "sens_gbs": sens_gbs,
+        "sens_of_stream": sens_gbs / stream,
+        "floor_ns": floor_ns,
+        "bound_msteps_per_core": 1e3 / floor_ns,
+    }
+
+
 def _roof_rows(res: dict) -> list[tuple]:
     """Per CPU-second: kernel, M steps, GFLOP, % of matmul, GB, % of stream, bound."""
     pk, ps = res["peaks"], res["per_step"]
@@ -466,6 +589,17 @@ def _roof_rows(res: dict) -> list[tuple]:
         sps = r["msteps_per_cpu_s"] * 1e6
         fl = sps * ps["flops_grad"] / 1e9
         by = sps * ps[f"bytes_grad_{name}"] / 1e9
+        parts = lane_bounds(res, name)
+        bound = (
+            "per-element cost of XLA:CPU's loop fusions (tanh included): below both the "
+            "FLOP and the stream peak; one core per part of the members"
+            if parts is None
+            else f"two halves: the rollout ({parts['loss_share']:.0%} of the time; its tanh "
+            f"alone {parts['tanh_share']:.0%}) and eq. (14)'s update, which streams its "
+            f"(P, 128) arrays at {parts['sens_gbs']:.0f} GB/s, {parts['sens_of_stream']:.0%} of "
+            "the in-loop stream peak; tanh + stream bound "
+            f"{parts['bound_msteps_per_core']:.1f} M steps/CPU-s"
+        )
         rows.append(
             (
                 f"ensemble gradient, {name}, K = {res['ensemble_gradient']['K']}",
@@ -474,8 +608,7 @@ def _roof_rows(res: dict) -> list[tuple]:
                 100 * fl / _peak(pk, "matmul_gflops", name),
                 by,
                 100 * by / _peak(pk, "stream_gbs", name),
-                "per-element cost of XLA:CPU's loop fusions (tanh included): below both the "
-                "FLOP and the stream peak; one core per part of the members",
+                bound,
             )
         )
     br = res["lm_vs_pyrenn"].get("breakdown")
@@ -590,6 +723,51 @@ def _breakdown_table(lm: dict) -> list[str]:
     return out
 
 
+def _lm_bound_text(res: dict) -> str:
+    """What 50 M network-steps/s of Levenberg-Marquardt would take in FLOP/s (J^T J alone)."""
+    p, pk = res["per_step"]["P"], res["peaks"]
+    need = 2 * p * p * 50e6 / 1e9
+    return (
+        f"J^T J alone is {2 * p * p} FLOP a network-step, so 50 M steps/s of LM would need "
+        f"{need:.0f} GFLOP/s, above this machine's matmul peak "
+        f"({pk['matmul_gflops_float64']:.0f} GFLOP/s float64, both cores; {need / 2:.0f} with "
+        "only its symmetric half): no LM that forms J^T J each epoch (as trainlm does) reaches "
+        "that target here, and the batched small matrix products run far below the peak."
+    )
+
+
+def _parts_table(res: dict) -> list[str]:
+    """Where the lane gradient's time goes (`kernel_parts`), per network-step on one core."""
+    kp = res.get("kernel_parts")
+    if not kp:
+        return []
+    f = lambda v, d=1: "—" if v is None else f"{v:.{d}f}"
+    out = [
+        "",
+        f"Where the lane gradient's time goes (K = {kp['K']}, Q = {kp['Q']}, one compiled call, "
+        f"chunks of {kp['chunk']} lanes; CPU ns per network-step): the pass without "
+        "sensitivities (the rollout and F) against the full pass, so their difference is eq. "
+        "(14)'s update and eq. (13); the m = 10 tanh of a step timed alone in an XLA loop; the "
+        "kernels (fusions, copies) of one loop iteration of h = 2 steps, and a bound on their "
+        "fixed cost (one small fused kernel per iteration, work included). The floor is tanh "
+        "plus streaming the update's bytes at the in-loop stream peak.",
+        "",
+        "| dtype | gradient | rollout alone | update (difference) | tanh | update GB/s (% of "
+        "stream) | kernels per iteration | fixed cost ≤ ns/step | floor (M steps/CPU-s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in ("float64", "float32"):
+        v, b = kp[name], lane_bounds(res, name)
+        out.append(
+            f"| {name} | {f(v['grad_ns_per_step'])} | {f(v['loss_ns_per_step'])} | "
+            f"{f(v['sensitivity_ns_per_step'])} | {f(v['tanh_ns_per_step'])} | "
+            f"{f(b['sens_gbs'], 0)} ({b['sens_of_stream']:.0%}) | "
+            f"{v['loop_kernels_per_iteration']} | {f(v['dispatch_ns_per_step'])} | "
+            f"{f(b['floor_ns'])} ns ({f(b['bound_msteps_per_core'])}) |"
+        )
+    return out
+
+
 def markdown(res: dict) -> str:
     """The "limits" section of RESULTS.md."""
     pk, ps = res["peaks"], res["per_step"]
@@ -600,8 +778,7 @@ def markdown(res: dict) -> str:
         f"{f(pk['matmul_gflops_float32'])} float32 (all cores); streaming update of cache-sized "
         f"(P, 128) arrays in an XLA loop {f(pk['stream_gbs_float64'])} GB/s per loop (by wall "
         f"time; per CPU-second {f(_peak(pk, 'matmul_gflops', 'float64'))} GFLOP float64, "
-        f"{f(_peak(pk, 'matmul_gflops', 'float32'))} float32). Nominal for 2 AVX-512 cores at "
-        "2.6 GHz: 166 GFLOP/s float64, 333 float32. Per "
+        f"{f(_peak(pk, 'matmul_gflops', 'float32'))} float32)." + _simd_text(pk) + " Per "
         f"network-step: gradient {ps['flops_grad']} FLOP and {ps['bytes_grad_float64']} B of "
         f"cache traffic (float64), Gauss-Newton {ps['flops_gn']} FLOP. Load average at start "
         f"{f(res['load_average_start'][0], 2)} on {os.cpu_count()} cores"
@@ -622,6 +799,7 @@ def markdown(res: dict) -> str:
         out.append(
             f"| {r[0]} | {f(r[1])} | {f(r[2])} | {f(r[3])} | {f(r[4])} | {f(r[5])} | {r[6]} |"
         )
+    out += _parts_table(res)
     eg = res["ensemble_gradient"]
     out += [
         "",
@@ -683,7 +861,9 @@ def markdown(res: dict) -> str:
         "each step's fixed cost (a few fused loops) is spread over more lanes, and levels off "
         "once the lane chunks are full (the engine vmaps blocks of 256 members, two chunks of "
         "128), at the lane kernel's rate above. LM levels off already at small K: its "
-        "per-member J^T J (2 P^2 FLOP a step) dominates. First-order `fit_ensemble` without "
+        "per-member J^T J (2 P^2 FLOP a step) dominates. "
+        + _lm_bound_text(res)
+        + " First-order `fit_ensemble` without "
         "validation data splits its members over host threads, one part per core (parts of at "
         "least two blocks, so from K = 1024 on two cores), as `ensemble_loss_and_grad` does; LM "
         "runs on one core: split the same way it hung (see `jaxdrn._rtrl_lanes.in_workers`).",

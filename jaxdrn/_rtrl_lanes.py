@@ -13,11 +13,23 @@ J^T W J and J^T W r of Levenberg-Marquardt, or F alone (LM's trial points). For 
 sensitivity rows of one loop iteration are stacked and multiplied in one matrix product per
 iteration, instead of one (P, P) outer product per step; the (Q, P) Jacobian never exists.
 
-Where the time goes (m = 10 on the 2-core benchmark machine, see benchmarks/limits.py): per
-network-step the forward pass (ten tanh in float64 take about a fifth of it) and the update of
-the sensitivity ring and the gradient, a few passes over (P, chunk) arrays that stay in cache; so
-the kernel is bound by the per-element cost of XLA's loop fusions, far from the FLOP peak, and
-float32 is about twice as fast as float64. One compiled call runs on one core: to use several,
+Where the time goes (m = 10, chunks of 128, one core of the 2-core benchmark machine; measured
+by `kernel_parts` in benchmarks/limits.py, CPU time on a shared machine): of 58 ns per
+network-step in float64, the rollout alone (the same loop without sensitivities) takes 29, of
+which its ten tanh take 17 (XLA's tanh was the fastest of the forms tried: 1.7 ns an element,
+against 6 for 1 - 2 / (exp(2n) + 1)); eq. (14)'s update and eq. (13) take the other 29 ns,
+streaming five (P, 128) passes (2440 B) at about 80 GB/s, some 77 % of an in-loop streaming
+update's rate. In float32: 28 ns, of which rollout 11.5 (tanh 6), update 16.6. So with the
+rollout and the update in separate fused loops, as XLA makes them, one core can do no better
+than tanh plus streaming, about 40 ns (25 M network-steps/s) in float64 and 19 ns (54 M/s) in
+float32. The fixed cost of XLA:CPU's 19 kernels a loop iteration (two steps) is included in
+those times, at most about 20 ns a network-step. Tried and slower (measured, not kept): one
+reduction for c and eq. (14)'s coefficients instead of three (no change), sums over the hidden
+units written as adds (XLA then recomputed the tanh inside every (P, B) loop: 2.5x slower), a
+period form that reads each (P, B) array once per p steps (eq. 14's coefficients are scalars
+per member, so s(t0 + j) is a combination of the slots handed in and the explicit terms; but
+XLA:CPU recomputed the scalar recursions per row, then ran three times as many small kernels:
+0.3x), and chunks of 32, 64 or 256 lanes. One compiled call runs on one core: to use several,
 `in_workers` splits the members into parts dispatched from host threads, one per core.
 `groups` > 1 (independent loops in one program) is kept for experiments; XLA:CPU ran them one
 after another (jax 0.10.2).
