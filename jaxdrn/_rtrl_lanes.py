@@ -22,14 +22,16 @@ streaming five (P, 128) passes (2440 B) at about 80 GB/s, some 77 % of an in-loo
 update's rate. In float32: 28 ns, of which rollout 11.5 (tanh 6), update 16.6. So with the
 rollout and the update in separate fused loops, as XLA makes them, one core can do no better
 than tanh plus streaming, about 40 ns (25 M network-steps/s) in float64 and 19 ns (54 M/s) in
-float32. The fixed cost of XLA:CPU's 19 kernels a loop iteration (two steps) is included in
-those times, at most about 20 ns a network-step. Tried and slower (measured, not kept): one
-reduction for c and eq. (14)'s coefficients instead of three (no change), sums over the hidden
-units written as adds (XLA then recomputed the tanh inside every (P, B) loop: 2.5x slower), a
-period form that reads each (P, B) array once per p steps (eq. 14's coefficients are scalars
-per member, so s(t0 + j) is a combination of the slots handed in and the explicit terms; but
-XLA:CPU recomputed the scalar recursions per row, then ran three times as many small kernels:
-0.3x), and chunks of 32, 64 or 256 lanes. One compiled call runs on one core: to use several,
+float32. The fixed cost of XLA:CPU's 17 kernels a loop iteration (two steps) is included in
+those times: about 0.08 us a kernel (one reduction for c and eq. (14)'s coefficients instead
+of three, two kernels fewer, made the pass 1-2 % faster), some 6 ns a network-step. Tried
+and slower (measured, not kept): sums over the hidden units written as adds (XLA then
+recomputed the tanh inside every (P, B) loop: 2.5x slower); a period form that reads each
+(P, B) array once per p steps (eq. 14's coefficients are scalars per member, so s(t0 + j) is a
+combination of the slots handed in and the explicit terms; but XLA:CPU recomputed the scalar
+recursions per row, then ran three times as many small kernels: 0.3x); two or more rings per
+loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes. One compiled call runs on one
+core: to use several,
 `in_workers` splits the members into parts dispatched from host threads, one per core.
 `groups` > 1 (independent loops in one program) is kept for experiments; XLA:CPU ran them one
 after another (jax 0.10.2).
@@ -198,12 +200,18 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
         n = b1 + sum(w1[:, i] * z_in[i] for i in range(di))  # eq. (11)
         n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
         y = jnp.tanh(n)  # eq. (10)
-        c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
+        delta = w2 * (1.0 - y * y)  # (m, B)
+        if sens:
+            # c of eq. (9) and eq. (14)'s coefficients de c/dc(t - d_k) = sum_j delta_j w3[j, k]
+            # as one reduction: one kernel a step instead of 1 + df (measured 1-2 % faster)
+            red = jnp.sum(jnp.stack([w2 * y] + [delta * w3[:, k] for k in range(df)]), axis=1)
+            c, coef = red[0] + b2, [red[1 + k] for k in range(df)]
+        else:
+            c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
         r = c - yn
         new = (phist, (c,) + chist[:-1])
         if not sens:
             return new + (slots, (acc[0] + wgt * r * r,)), (None, None)
-        delta = w2 * (1.0 - y * y)  # (m, B)
         ex = jnp.concatenate(
             [
                 (delta[:, None] * z_in[None, :, None]).reshape(m * di, b),
@@ -214,8 +222,8 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
             ]
         )
         s = ex
-        for k, d in enumerate(delays):  # eq. (14): de c/dc(t-d) = sum_j delta_j w3[j, k]
-            s = s + jnp.sum(delta * w3[:, k], axis=0) * slots[(phase - d) % h]
+        for k, d in enumerate(delays):  # eq. (14)
+            s = s + coef[k] * slots[(phase - d) % h]
         slots = slots[:phase] + (s,) + slots[phase + 1 :]  # s(t - h) is no longer needed
         wr = wgt * r
         if want == "grad":
