@@ -501,7 +501,9 @@ def run(quick: bool = False) -> dict:
     res["per_step"] = per_step()
     res["ensemble_gradient"] = ensemble_gradient(k, q, reps)
     print(res["ensemble_gradient"], flush=True)
-    res["kernel_parts"] = kernel_parts(k // 4, q, reps)
+    # Q = 1000 and a few chunks even in a quick run: the difference of two CPU times is
+    # only meaningful for calls of tens of milliseconds
+    res["kernel_parts"] = kernel_parts(256 if quick else 1024, 1000, max(reps, 5))
     print(res["kernel_parts"], flush=True)
     res["reverse_mode"] = reverse_mode_lanes(k // 4, q, reps)
     print(res["reverse_mode"], flush=True)
