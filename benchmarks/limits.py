@@ -826,9 +826,9 @@ def markdown(res: dict) -> str:
         sp = lambda n, v: rm[n][v]["msteps_per_cpu_s"]
         slower = all(sp(n, "reverse_lanes") < sp(n, "rtrl_lanes") for n in ("float64", "float32"))
         verdict = (
-            "Fewer FLOPs do not make it faster: both passes are loops of small fused steps, "
-            "bound by the per-step cost of XLA:CPU's loop fusions as RTRL is, and reverse mode "
-            "runs two such loops and stores and reloads the states; so the RTRL lanes stay the "
+            "Fewer FLOPs do not make it faster: its forward scan is the same tanh-bound rollout "
+            "as RTRL's first half (see the table of parts above), and it adds a backward loop of "
+            "small fused steps and stores and reloads the states; so the RTRL lanes stay the "
             "ensemble gradient."
             if slower
             else "Reverse mode was faster here in at least one dtype (the library still uses "
