@@ -555,8 +555,9 @@ def _peak(pk: dict, key: str, name: str) -> float:
 
 
 _GN_BOUND = (
-    "latency of the two per-step loops (the rollout, eq. 14's recursion: a few small fused "
-    "ops a step); J^T W J is one matrix product per block of 1024 steps"
+    "J^T W J, one (P x L)(L x P) matrix product per block of up to 1024 steps that XLA:CPU runs "
+    "on one core (about a third of the pass, measured apart), and the latency of the two "
+    "per-step loops (the rollout, eq. 14's recursion: a few small fused ops a step)"
 )
 _SCAN_BOUND = "per-step op dispatch: ~10 small fused loops a step, the (P, P) update among them"
 
