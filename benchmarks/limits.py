@@ -48,6 +48,12 @@ from jaxdrn._rtrl_lanes import default_workers, lanes_pass, member_fn
 
 NAME = "limits"
 M = 10
+LM_ROUNDS = 5  # side-by-side LM rounds against pyrenn behind the verdict (median)
+
+
+def _count_word(n: int) -> str:
+    """A small count as a word (as the report has written it), else digits."""
+    return {3: "three", 4: "four", 5: "five", 6: "six", 7: "seven"}.get(n, str(n))
 
 
 def _signals(q: int, dtype):
@@ -451,8 +457,9 @@ def lm_vs_pyrenn(quick: bool) -> dict:
         out[f"pyrenn_over_{name}"] = pr / v["fit_ms_per_iteration"]
     if not quick:
         # one round swings by +-20 % with what else the machine does at that moment (pyrenn
-        # more than jaxdrn): three more rounds, pyrenn and jaxdrn in turn, and their median
-        out["rounds"] = peers.lm_side_by_side(iterations, 7, rounds=3)
+        # more than jaxdrn): more rounds, pyrenn and jaxdrn in turn, and their median (five:
+        # with three, single rounds of 92-141x left the median near the 100x line)
+        out["rounds"] = peers.lm_side_by_side(iterations, 7, rounds=LM_ROUNDS)
     return out
 
 
@@ -675,7 +682,8 @@ def headline(res: dict) -> list[dict]:
                 else ""
             )
             + (
-                f"; three more rounds: median {statistics.median(rounds):.1f}× "
+                f"; {_count_word(len(rounds))} more rounds: median "
+                f"{statistics.median(rounds):.1f}× "
                 f"({min(rounds):.1f}–{max(rounds):.1f}×)"
                 if rounds
                 else ""

@@ -303,7 +303,7 @@ def lm_breakdown(p, u, y, iterations: int, repeats: int) -> dict:
     return out
 
 
-def lm_side_by_side(iterations: int = 20, repeats: int = 7, rounds: int = 3) -> dict:
+def lm_side_by_side(iterations: int = 20, repeats: int = 7, rounds: int = 5) -> dict:
     """pyrenn and jaxdrn (both Gauss-Newton variants) per LM iteration, ``rounds`` times in turn.
 
     The paper's data, Q = 1000, m = 10, float64; the ratio of each round is taken within the
