@@ -30,11 +30,11 @@ recomputed the tanh inside every (P, B) loop: 2.5x slower); a period form that r
 (P, B) array once per p steps (eq. 14's coefficients are scalars per member, so s(t0 + j) is a
 combination of the slots handed in and the explicit terms; but XLA:CPU recomputed the scalar
 recursions per row, then ran three times as many small kernels: 0.3x); two or more rings per
-loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes. One compiled call runs on one
-core: to use several,
-`in_workers` splits the members into parts dispatched from host threads, one per core.
-`groups` > 1 (independent loops in one program) is kept for experiments; XLA:CPU ran them one
-after another (jax 0.10.2).
+loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes.
+
+One compiled call runs on one core: to use several, `in_workers` splits the members into parts
+dispatched from host threads, one per core. `groups` > 1 (independent loops in one program) is
+kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
 """
 
 from __future__ import annotations
