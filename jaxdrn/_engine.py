@@ -85,10 +85,17 @@ def init_state(x, plan: Plan, mu) -> TrainState:
 _code = lambda item: int(item._value)
 
 
-def _epoch(state: TrainState, problem: AbstractProblem, data, val, plan: Plan, hp: Hyper):
+def _epoch(
+    state: TrainState, problem: AbstractProblem, data, val, plan: Plan, hp: Hyper, outputs=None
+):
+    """One epoch; with `outputs` (LM only: `problem.loss_and_outputs`' outputs at state.x) the
+    Gauss-Newton pass reuses them, and the new point's outputs are returned beside the state."""
     x, k = state.x, state.epoch
     if plan.kind == "lm":
-        f, jtj, jtr = problem.gauss_newton(x, data)
+        if outputs is None:
+            f, jtj, jtr = problem.gauss_newton(x, data)
+        else:
+            f, jtj, jtr = problem.gauss_newton_at(x, data, outputs)
         g = 2.0 * jtr
     else:
         f, g = problem.loss_and_grad(x, data)
@@ -122,28 +129,38 @@ def _epoch(state: TrainState, problem: AbstractProblem, data, val, plan: Plan, h
     done = stop != _code(StopReason.running)
 
     def step(_):
+        if plan.kind == "lm" and outputs is not None:
+            x_new, _, mu_new, _, out_new = lm_step(
+                lambda xx: problem.loss_and_outputs(xx, data), x, f, jtj, jtr, state.mu,
+                mu_dec=hp.mu_dec, mu_inc=hp.mu_inc, mu_max=hp.mu_max, outputs=outputs,
+            )  # fmt: skip
+            return x_new, state.opt_state, mu_new, out_new
         if plan.kind == "lm":
             x_new, _, mu_new, _ = lm_step(
                 lambda xx: problem.loss(xx, data), x, f, jtj, jtr, state.mu,
                 mu_dec=hp.mu_dec, mu_inc=hp.mu_inc, mu_max=hp.mu_max,
             )  # fmt: skip
-            return x_new, state.opt_state, mu_new
+            return x_new, state.opt_state, mu_new, outputs
         updates, opt_state = plan.first_order(hp.learning_rate).update(g, state.opt_state, x)
-        return optax.apply_updates(x, updates), opt_state, state.mu
+        return optax.apply_updates(x, updates), opt_state, state.mu, outputs
 
-    x_new, opt_state, mu_new = jax.lax.cond(
-        done, lambda _: (x, state.opt_state, state.mu), step, None
+    x_new, opt_state, mu_new, out_new = jax.lax.cond(
+        done, lambda _: (x, state.opt_state, state.mu, outputs), step, None
     )
-    return TrainState(
+    new = TrainState(
         x=x_new, opt_state=opt_state, mu=mu_new, best_x=best_x, best_val=best_val,
         best_epoch=best_epoch, fail=fail, epoch=jnp.where(done, k, k + 1), done=done, stop=stop,
         loss=state.loss.at[k].set(f),
         val_loss=state.val_loss.at[k].set(vf) if plan.has_val else state.val_loss,
         mu_hist=state.mu_hist.at[k].set(state.mu),
     )  # fmt: skip
+    return new if outputs is None else (new, out_new)
 
 
-def run_chunk(state: TrainState, problem: AbstractProblem, data, val, plan: Plan, hp: Hyper, n):
+def run_chunk(
+    state: TrainState, problem: AbstractProblem, data, val, plan: Plan, hp: Hyper, n,
+    reuse: bool = False,
+):  # fmt: skip
     """Advance training by up to `n` epochs in one `lax.while_loop`, stopping early when done.
 
     **Arguments:**
@@ -154,11 +171,28 @@ def run_chunk(state: TrainState, problem: AbstractProblem, data, val, plan: Plan
     - `plan`: the static settings.
     - `hp`: the numeric settings as arrays.
     - `n`: number of epochs (a traced integer, so changing it does not recompile).
+    - `reuse`: Levenberg-Marquardt only: carry the problem's rollout outputs
+        (`loss_and_outputs`) through the loop, so each Gauss-Newton pass starts from the accepted
+        trial point's outputs instead of rolling the network out again (one rollout per chunk
+        instead of one per epoch; the same numbers). Off for ensembles, where the carry would be
+        members x record long and whose Gauss-Newton pass does not use it.
 
     **Returns:**
 
     The advanced state.
     """
+    zero = jnp.asarray(0, jnp.int32)
+    if reuse and plan.kind == "lm":
+        # A loop carry, not a TrainState field: checkpoints keep their format, and a resumed or
+        # next chunk recomputes the outputs from x (one rollout, as the first pass did before).
+        def body_out(carry):
+            s, i, out = carry
+            s, out = _epoch(s, problem, data, val, plan, hp, out)
+            return s, i + 1, out
+
+        init = (state, zero, problem.loss_and_outputs(state.x, data)[1])
+        cond_out = lambda carry: (~carry[0].done) & (carry[1] < n)
+        return jax.lax.while_loop(cond_out, body_out, init)[0]
 
     def cond(carry):
         s, i = carry
@@ -168,7 +202,7 @@ def run_chunk(state: TrainState, problem: AbstractProblem, data, val, plan: Plan
         s, i = carry
         return _epoch(s, problem, data, val, plan, hp), i + 1
 
-    return jax.lax.while_loop(cond, body, (state, jnp.asarray(0, jnp.int32)))[0]
+    return jax.lax.while_loop(cond, body, (state, zero))[0]
 
 
 # Counted, so tests can check that changing numbers does not recompile (eqx.debug.get_num_traces).
@@ -266,7 +300,7 @@ def train(
             resume, state, opts, problem.fingerprint(), data=fp, check_data=same_data
         )
     state = drive(
-        lambda s, n: _run_chunk(s, problem, data, validation, plan, hp, n), state,
+        lambda s, n: _run_chunk(s, problem, data, validation, plan, hp, n, reuse=True), state,
         n_recorded=lambda s: int(s.epoch) + int(bool(s.done)), chunk=chunk, times=times,
         progress=progress, summary=_summary(plan, int(stopping.epochs)),
         save=checkpoint_saver(path, problem, opts, data=fp), every=every,

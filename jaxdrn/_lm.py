@@ -8,7 +8,9 @@ from jax.scipy.linalg import cho_solve
 MAX_TRIALS = 100  # trial steps per LM iteration at most (see lm_step)
 
 
-def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float):
+def lm_step(
+    loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float, outputs=None
+):
     """Raise mu until a trial step lowers F, then lower it (trainlm's inner loop).
 
     The step solves (J^T J + mu I) dx = -J^T r by Cholesky; J = dc/dx comes from the RTRL pass, so
@@ -23,35 +25,45 @@ def lm_step(loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max
     - `jtj`, `jtr`: J^T W J (P, P) and J^T W r (P,) at `x`.
     - `mu`: current damping.
     - `mu_dec`, `mu_inc`, `mu_max`: trainlm's factors and limit.
+    - `outputs`: None, or what the problem's rollout produced at `x` (a PyTree); then `loss_fn`
+        returns (F, outputs) and the accepted trial point's outputs are returned too, so that the
+        next Gauss-Newton pass need not roll the network out again.
 
     **Returns:**
 
-    (new x, new F, new mu, accepted); x and F unchanged when no step was accepted
-    before mu exceeded `mu_max` (or within `MAX_TRIALS` trials; the next iteration goes on from
-    the raised mu).
+    (new x, new F, new mu, accepted), and with `outputs` the outputs at the new x as a fifth
+    entry; x and F unchanged when no step was accepted before mu exceeded `mu_max` (or within
+    `MAX_TRIALS` trials; the next iteration goes on from the raised mu).
     """
+    with_outputs = outputs is not None
+    if not with_outputs:
+        plain_loss = loss_fn
+        loss_fn, outputs = (lambda xx: (plain_loss(xx), ())), ()
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
 
     # At most MAX_TRIALS trial steps per call, whatever the settings: with mu_inc close to 1 (or
     # an inf mu_max) "raise mu until accepted or above mu_max" could take forever inside one
     # compiled loop, where Ctrl-C does not reach. trainlm's defaults need at most ~31 trials.
     def cond(carry):
-        _, _, mu_c, accepted, i = carry
+        _, _, mu_c, accepted, i, _ = carry
         return (~accepted) & (mu_c <= mu_max) & (i < MAX_TRIALS)
 
     def body(carry):
-        _, _, mu_c, _, i = carry
+        _, _, mu_c, _, i, _ = carry
         chol = jnp.linalg.cholesky(jtj + mu_c * eye)
         x_try = x - cho_solve((chol, True), jtr)
-        f_try = loss_fn(x_try)
+        f_try, out_try = loss_fn(x_try)
         ok = jnp.isfinite(f_try) & (f_try < f)
         # trainlm floors mu at 1e-20 after a decrease.
         mu_next = jnp.where(ok, jnp.maximum(mu_c * mu_dec, 1e-20), mu_c * mu_inc)
         x_new, f_new = jnp.where(ok, x_try, x), jnp.where(ok, f_try, f)
-        return x_new, f_new, mu_next.astype(mu_c.dtype), ok, i + 1
+        # a rejected trial leaves the outputs of x (the loop stops at the first accepted one)
+        out_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), out_try, outputs)
+        return x_new, f_new, mu_next.astype(mu_c.dtype), ok, i + 1, out_new
 
-    init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32))
-    return jax.lax.while_loop(cond, body, init)[:4]
+    init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32), outputs)
+    out = jax.lax.while_loop(cond, body, init)
+    return out[:4] + (out[5],) if with_outputs else out[:4]
 
 
 def check_lm_settings(*, mu, mu_dec, mu_inc, mu_max, dtype=None) -> None:

@@ -10,6 +10,12 @@ The engine (`jaxdrn._engine.train`, `train_ensemble`) trains a flat parameter ve
 - `loss_and_grad(x, data)`: (F, grad F), what first-order optimisers need; by default from
   `gauss_newton`, which a model with a cheaper gradient overrides.
 
+Two optional hooks let Levenberg-Marquardt reuse work between iterations:
+`loss_and_outputs(x, data)` gives F together with what the rollout produced (a PyTree, e.g. the
+closed-loop outputs), and `gauss_newton_at(x, data, outputs)` takes those outputs of the same x
+instead of recomputing them. The engine hands the accepted trial point's outputs to the next
+Gauss-Newton pass. The defaults (no outputs, plain `gauss_newton`) change nothing.
+
 An optional hook, `parallel_members()`, says whether an ensemble's first-order epochs may be
 split into parts run from host threads (one per CPU core). Two optional hooks serve
 checkpoints: `fingerprint()` (JSON-able values that must agree for a checkpoint to be resumed,
@@ -80,6 +86,37 @@ class AbstractProblem(eqx.Module):
         """
         f, _, jtr = self.gauss_newton(x, data)
         return f, 2.0 * jnp.asarray(jtr)
+
+    def loss_and_outputs(self, x: Float[Array, " P"], data):
+        """F(x) and the outputs its computation produced, for `gauss_newton_at` (default: none).
+
+        The F must be the number `loss` gives (Levenberg-Marquardt compares trial points by it).
+
+        **Arguments:**
+
+        - `x`: the flat parameters.
+        - `data`: the training data PyTree.
+
+        **Returns:**
+
+        (the scalar F, a PyTree of arrays; `()` when nothing is reused).
+        """
+        return self.loss(x, data), ()
+
+    def gauss_newton_at(self, x: Float[Array, " P"], data, outputs):
+        """`gauss_newton(x, data)`, given `loss_and_outputs(x, data)`'s outputs at the same `x`.
+
+        **Arguments:**
+
+        - `x`: the flat parameters.
+        - `data`: the training data PyTree.
+        - `outputs`: the outputs of `loss_and_outputs(x, data)`.
+
+        **Returns:**
+
+        (F, J^T J of shape (P, P), J^T r of shape (P,)), the numbers of `gauss_newton`.
+        """
+        return self.gauss_newton(x, data)
 
     def parallel_members(self) -> bool:
         """Whether an ensemble's first-order epochs may run in parts from host threads.

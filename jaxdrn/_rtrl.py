@@ -216,7 +216,12 @@ def rtrl_scan(
     return acc
 
 
-def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
+def uses_outputs(data, sensitivity: str = "structured") -> bool:
+    """Whether `gauss_newton` on `data` runs the blocked pass (which can take given outputs)."""
+    return sensitivity == "structured" and isinstance(data, SeqData) and bool(GN_BLOCK)
+
+
+def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured", outputs=None):
     """F, J^T W J and J^T W r summed over a batch of sequences (leading axis), for
     Levenberg-Marquardt.
 
@@ -229,6 +234,9 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
     - `model`: the DRN.
     - `data`: prepared sequences stacked on a leading experiment axis.
     - `sensitivity`: `"structured"`, `"vjp"` or `"jvp"`.
+    - `outputs`: None, or the closed-loop outputs of `model` on `data` in normalised units,
+        (experiments, Q, n_out), as `model.rollout` gives them (e.g. from LM's accepted trial
+        point): the blocked pass then skips its own rollout. Used only where `uses_outputs`.
 
     **Returns:**
 
@@ -237,32 +245,36 @@ def gauss_newton(model: DRN, data: SeqData, *, sensitivity: str = "structured"):
     scan = lambda mm, d: _over_experiments(
         lambda e: rtrl_scan(mm, e, want="gn", sensitivity=sensitivity), d
     )
-    if sensitivity != "structured" or not isinstance(data, SeqData) or not GN_BLOCK:
+    if not uses_outputs(data, sensitivity):
         return scan(model, data)
     x = ravel_pytree(model)[0]
     # the layout from host zeros, so that neither function below closes over traced arrays
     shape = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), model)
     unravel = ravel_pytree(shape)[1]
-    blocked = lambda xx, d: _over_experiments(lambda e: gauss_newton_blocks(unravel(xx), e), d)
+    blocked = lambda xx, d, c: _over_experiments(
+        lambda e: gauss_newton_blocks(unravel(xx), e[0], outputs=e[1]), (d, c)
+    )
     fn = jax.custom_batching.custom_vmap(blocked)
 
     @fn.def_vmap
-    def _members(axis_size, in_batched, xx, d):
-        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(in_batched))
+    def _members(axis_size, in_batched, xx, d, c):
+        # the one-step scan computes c(t) in its loop anyway: the outputs are not needed
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(in_batched[:2]))
         out = jax.vmap(lambda a, e: scan(unravel(a), e), in_axes=axes)(xx, d)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return fn(x, data)
+    return fn(x, data, outputs)
 
 
-def _gn_block(model: DRN, carry, z_in, yn, w):
+def _gn_block(model: DRN, carry, z_in, yn, w, c=None):
     """Advance the blocked Gauss-Newton pass over one block of L time steps (L static).
 
     The carry holds c(t0-1..t0-h) (h, n_out), dc(t0-k)/dx (h, n_out, P) and the accumulators
     (F, its compensation, J^T W J, J^T W r). The closed-loop outputs come from the rollout
     (eqs. 9-11); with them every z_fb(t) is known, so the explicit derivatives of eqs. (9)-(11)
     are computed for all L steps at once. Only the linear recursion of eq. (14) stays a loop
-    over time, and J^T W J of the block is one matrix product of its (P, L) rows.
+    over time, and J^T W J of the block is one matrix product of its (P, L) rows. `c`, when
+    given, is the block's rollout (L, n_out) computed elsewhere (the same numbers).
     """
     chist, shist, f0, comp0, jtj0, jtr0 = carry
     x, _ = ravel_pytree(model)
@@ -270,7 +282,7 @@ def _gn_block(model: DRN, carry, z_in, yn, w):
     n_out, m, h = model.n_out, model.hidden, model.max_feedback_delay
     w1, w3, b1, w2 = model.w1, model.w3, model.b1, model.output_weights()
     dtype = x.dtype
-    c = model.rollout(z_in, chist)  # (L, n_out), eqs. (9)-(11)
+    c = model.rollout(z_in, chist) if c is None else c  # (L, n_out), eqs. (9)-(11)
     chain = jnp.concatenate([chist[::-1], c])  # chain[h + t] = c(t0 + t)
     z_fb = jnp.concatenate([chain[h - d : h - d + n_steps] for d in model.feedback_delays], 1)
     y = jnp.tanh(z_in @ w1.T + z_fb @ w3.T + b1)  # (L, m), eqs. (10)-(11)
@@ -317,7 +329,7 @@ def _gn_block(model: DRN, carry, z_in, yn, w):
     return chain[n_steps:][::-1], hist, f, comp, jtj, jtr
 
 
-def gauss_newton_blocks(model: DRN, data: SeqData, *, block: int | None = None):
+def gauss_newton_blocks(model: DRN, data: SeqData, *, block: int | None = None, outputs=None):
     """F, J^T W J and J^T W r of one prepared sequence, block by block (structured derivatives).
 
     The same numbers as `rtrl_scan(model, data, want="gn")` (to rounding), faster for one
@@ -330,6 +342,8 @@ def gauss_newton_blocks(model: DRN, data: SeqData, *, block: int | None = None):
     - `model`: the DRN.
     - `data`: one prepared sequence (no leading axis).
     - `block`: time steps per block (default `GN_BLOCK`).
+    - `outputs`: None, or `model.rollout(data.z_in, data.c0)` (Q, n_out) already computed: then
+        no block rolls the network out again.
 
     **Returns:**
 
@@ -346,7 +360,7 @@ def gauss_newton_blocks(model: DRN, data: SeqData, *, block: int | None = None):
         return zero, carry[4], carry[5]
     size = min(int(block or GN_BLOCK or q), q)
     n_blocks, tail = divmod(q, size)
-    arrays = (data.z_in, data.yn, data.w)
+    arrays = (data.z_in, data.yn, data.w) + (() if outputs is None else (outputs,))
     if n_blocks == 1:
         carry = _gn_block(model, carry, *(a[:size] for a in arrays))
     else:

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -23,7 +24,7 @@ from ._loss import as_dataset, check_data, check_drn
 from ._options import Checkpoint, Stopping, keyword_options
 from ._problem import AbstractProblem
 from ._records_in import model_records
-from ._rtrl import gauss_newton
+from ._rtrl import gauss_newton, uses_outputs
 from ._rtrl_lanes import member_fn
 from ._rtrl_lanes import supported as lanes_supported
 from ._validate import check_choice
@@ -53,6 +54,30 @@ class DRNProblem(AbstractProblem):
 
     def gauss_newton(self, x, data):
         return gauss_newton(self._unravel(x), data, sensitivity=SENSITIVITY[self.gradient])
+
+    def loss_and_outputs(self, x, data):
+        # F as `loss` computes it (`total_sse`), keeping the closed-loop outputs, which the
+        # blocked Gauss-Newton pass of the same x would otherwise roll out again (`fit`'s LM
+        # hands the accepted trial point's outputs to the next epoch's pass).
+        if not uses_outputs(data, SENSITIVITY[self.gradient]):
+            return self.loss(x, data), ()
+        model = self._unravel(x)
+
+        def one(d):
+            c = model.rollout(d.z_in, d.c0)
+            return jnp.sum(d.w * (d.yn - c) ** 2), c
+
+        if data.z_in.shape[0] == 1:  # as in total_sse: vmap over one experiment would copy it
+            f, c = one(jax.tree_util.tree_map(lambda a: a[0], data))
+            return f, c[None]
+        f, c = jax.vmap(one)(data)
+        return jnp.sum(f), c
+
+    def gauss_newton_at(self, x, data, outputs):
+        if not uses_outputs(data, SENSITIVITY[self.gradient]):
+            return self.gauss_newton(x, data)
+        model = self._unravel(x)
+        return gauss_newton(model, data, sensitivity=SENSITIVITY[self.gradient], outputs=outputs)
 
     def loss_and_grad(self, x, data):
         if self.gradient != "rtrl" or not lanes_supported(self.model):

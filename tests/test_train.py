@@ -184,3 +184,39 @@ def test_mimo_with_scaling_lm():
     assert np.isclose(f, res.history["loss"][-1], rtol=1e-10)
     assert res.model.output_scaling == model.output_scaling
     assert evaluate(res.model, u, y)["fit"].shape == (2,)
+
+
+def test_lm_reuses_the_accepted_rollout_same_iterates():
+    # fit's LM hands the accepted trial point's closed-loop outputs to the next Gauss-Newton
+    # pass instead of rolling the network out again; every number must stay the same
+    from jaxdrn._loop import grow_history
+    from jaxdrn._plan import make_plan
+    from jaxdrn._rtrl import gauss_newton_blocks
+    from jaxdrn._train import DRNProblem, _ravel, prepare_data
+
+    data, _ = prepare_data(M0, [U, UV], [Y, YV], None)
+    x, problem = _ravel(M0), DRNProblem(M0)
+    call = eqx.filter_jit(lambda name, *args: getattr(problem, name)(*args))
+    f, c = call("loss_and_outputs", x, data)
+    assert c.shape == (2, U.shape[0], 1) and f == call("loss", x, data)
+    plain = call("gauss_newton", x, data)
+    at = lambda *args: call("gauss_newton_at", *args)
+    assert all(np.array_equal(a, b) for a, b in zip(at(x, data, c), plain, strict=True))
+    # the outputs are really used: wrong ones give another F
+    assert at(x, data, c + 0.5)[0] != plain[0]
+    # blocks with a tail: each block takes its slice of the given outputs
+    one = jax.tree_util.tree_map(lambda a: a[0], data)
+    blocks = jax.jit(gauss_newton_blocks, static_argnames="block")
+    ref = blocks(M0, one, block=50)
+    got = blocks(M0, one, block=50, outputs=c[0])
+    assert all(np.array_equal(a, b) for a, b in zip(got, ref, strict=True))
+    plan, hp, mu = make_plan(LevenbergMarquardt(), Stopping(12), False, x.dtype)
+    state = grow_history(_engine._init_state(x, plan, mu), 13)
+    n = jnp.asarray(12, jnp.int32)
+    new, old = (
+        _engine._run_chunk(state, problem, data, None, plan, hp, n, reuse=r) for r in (1, 0)
+    )
+    assert int(new.epoch) == 12 and np.all(np.diff(np.asarray(new.loss)[:12]) <= 0)
+    same = lambda a, b: np.array_equal(a, b, equal_nan=True)  # NaN: epochs not run
+    assert same(new.loss, old.loss) and same(new.mu_hist, old.mu_hist)
+    assert np.array_equal(new.x, old.x)
