@@ -706,8 +706,10 @@ def _breakdown_table(lm: dict) -> list[str]:
     rows = [
         ("fit, per iteration", "fit_ms_per_iteration"),
         ("compiled epochs alone (no host)", "chunk_ms_per_iteration"),
+        ("  the same, rolling out again in every pass (before)", "chunk_no_reuse_ms_per_iteration"),
         ("Gauss-Newton pass (F, J^T J, J^T r), each compiled alone", "gn_pass_ms"),
-        ("  its share per iteration (n + 1 passes for n iterations)", "gn_share_ms"),
+        ("  the same given the accepted trial's rollout (fit)", "gn_pass_given_rollout_ms"),
+        ("  its share per iteration (n + 1 passes, 1 rollout per n)", "gn_share_ms"),
         ("trial loss (one closed-loop rollout)", "trial_loss_ms"),
         ("damped Cholesky solve", "solve_ms"),
         ("trial steps per iteration", "trials_per_iteration"),
@@ -725,7 +727,7 @@ def _breakdown_table(lm: dict) -> list[str]:
         "| part | blocks (now) | one-step scan (before) |",
         "|---|---|---|",
     ]
-    out += [f"| {t} | {f(v['blocked'][k])} | {f(v['step_scan'][k])} |" for t, k in rows]
+    out += [f"| {t} | {f(v['blocked'].get(k))} | {f(v['step_scan'].get(k))} |" for t, k in rows]
     if pr:
         out.append(
             f"| pyrenn over jaxdrn (pyrenn {pr * 1e3:.1f} ms) | "

@@ -246,6 +246,8 @@ def _lm_variant(model, uj, yj, iterations: int, repeats: int) -> dict:
         return jax.jit(lambda x: jax.lax.fori_loop(0, reps, body, x))
 
     gn = looped(lambda x: problem.gauss_newton(x, data))
+    outputs = jax.jit(lambda x, d: problem.loss_and_outputs(x, d)[1])(x0, data)
+    gn_at = looped(lambda x: problem.gauss_newton_at(x, data, outputs))
     loss = looped(lambda x: problem.loss(x, data))
     solve = looped(lambda x: cho_solve((jnp.linalg.cholesky(jtj + 1e-3 * eye), True), jtr + x))
     ms = lambda fn, k=repeats: C.time_median(fn, repeats=k, warmup=1)["median_s"] * 1e3
@@ -253,17 +255,28 @@ def _lm_variant(model, uj, yj, iterations: int, repeats: int) -> dict:
     res = run()
     mus = np.asarray(res.history["mu"])
     trials = np.log(mus[1:] / mus[:-1] / lm.mu_dec) / np.log(lm.mu_inc) + 1
-    chunk = lambda: _engine._run_chunk(state, problem, data, None, plan, hp, n)
+    # fit's chunk (the accepted trial's rollout reused by the next Gauss-Newton pass) and, in
+    # the same run, the chunk that rolls out again in every pass (what fit ran before)
+    chunk = lambda r=True: _engine._run_chunk(state, problem, data, None, plan, hp, n, reuse=r)
     v = {
         "fit_ms_per_iteration": ms(run) / iterations,
         "chunk_ms_per_iteration": ms(chunk) / iterations,
+        "chunk_no_reuse_ms_per_iteration": ms(lambda: chunk(False)) / iterations,
         "gn_pass_ms": ms(lambda: gn(x0)) / reps,
+        "gn_pass_given_rollout_ms": ms(lambda: gn_at(x0)) / reps,
         "trial_loss_ms": ms(lambda: loss(x0)) / reps,
         "solve_ms": ms(lambda: solve(x0)) / reps,
         "trials_per_iteration": float(np.mean(np.round(trials))),
         "final_loss": float(res.history["loss"][-1]),
     }
-    v["gn_share_ms"] = v["gn_pass_ms"] * (iterations + 1) / iterations
+    # n + 1 passes for n iterations, given the rollout, plus the chunk's one initial rollout;
+    # where the pass takes no outputs (the one-step scan), n + 1 full passes
+    if isinstance(outputs, tuple):
+        v["gn_share_ms"] = v["gn_pass_ms"] * (iterations + 1) / iterations
+    else:
+        v["gn_share_ms"] = (
+            v["gn_pass_given_rollout_ms"] * (iterations + 1) + v["trial_loss_ms"]
+        ) / iterations
     v["trials_ms"] = v["trials_per_iteration"] * (v["trial_loss_ms"] + v["solve_ms"])
     v["other_ms"] = v["chunk_ms_per_iteration"] - v["gn_share_ms"] - v["trials_ms"]
     v["host_ms"] = v["fit_ms_per_iteration"] - v["chunk_ms_per_iteration"]
@@ -277,11 +290,14 @@ def lm_breakdown(p, u, y, iterations: int, repeats: int) -> dict:
     Per variant: ``fit`` per iteration (median of ``repeats`` after one warm-up call); the
     compiled epochs alone (the engine's chunk from the initial state, no host work); and, each
     compiled on its own and run ten times in one compiled loop (no dispatch counted), the
-    Gauss-Newton pass (F, J^T J, J^T r), one trial loss (a closed-loop rollout) and one damped
-    Cholesky solve. The trial steps per iteration are read from the
-    fit's mu history (mu rises by mu_inc per rejected trial, falls by mu_dec on acceptance).
-    ``other`` is what the chunk costs beyond n+1 Gauss-Newton passes and the trials (the
-    stopping checks, the loops, the parameter update); ``host`` is fit minus the chunks.
+    Gauss-Newton pass (F, J^T J, J^T r), the same pass given the rollout's outputs (what
+    ``fit`` runs: the accepted trial point's rollout is reused), one trial loss (a closed-loop
+    rollout) and one damped Cholesky solve. The chunk is also timed rolling out again in every
+    pass (``chunk_no_reuse_ms_per_iteration``, what ``fit`` ran before), in the same run. The
+    trial steps per iteration are read from the fit's mu history (mu rises by mu_inc per
+    rejected trial, falls by mu_dec on acceptance). ``other`` is what the chunk costs beyond its
+    Gauss-Newton share and the trials (the stopping checks, the loops, the parameter update);
+    ``host`` is fit minus the chunks.
     """
     from jaxdrn import _rtrl
 
