@@ -129,24 +129,28 @@ def _epoch(
     done = stop != _code(StopReason.running)
 
     def step(_):
-        if plan.kind == "lm" and outputs is not None:
-            x_new, _, mu_new, _, out_new = lm_step(
-                lambda xx: problem.loss_and_outputs(xx, data), x, f, jtj, jtr, state.mu,
-                mu_dec=hp.mu_dec, mu_inc=hp.mu_inc, mu_max=hp.mu_max, outputs=outputs,
-            )  # fmt: skip
-            return x_new, state.opt_state, mu_new, out_new
-        if plan.kind == "lm":
-            x_new, _, mu_new, _ = lm_step(
-                lambda xx: problem.loss(xx, data), x, f, jtj, jtr, state.mu,
-                mu_dec=hp.mu_dec, mu_inc=hp.mu_inc, mu_max=hp.mu_max,
-            )  # fmt: skip
-            return x_new, state.opt_state, mu_new, outputs
         updates, opt_state = plan.first_order(hp.learning_rate).update(g, state.opt_state, x)
-        return optax.apply_updates(x, updates), opt_state, state.mu, outputs
+        return optax.apply_updates(x, updates), opt_state, state.mu
 
-    x_new, opt_state, mu_new, out_new = jax.lax.cond(
-        done, lambda _: (x, state.opt_state, state.mu, outputs), step, None
-    )
+    if plan.kind == "lm":
+        # no lax.cond around the trials: `skip=done` takes none once training has stopped
+        # (x and mu unchanged, as the cond gave), and under vmap the trial losses keep their
+        # batching rule (an ensemble's members roll out in lanes; see lm_step)
+        lm = dict(mu_dec=hp.mu_dec, mu_inc=hp.mu_inc, mu_max=hp.mu_max, skip=done)
+        opt_state, out_new = state.opt_state, outputs
+        if outputs is None:
+            loss_fn = lambda xx: problem.loss(xx, data)
+            x_new, _, mu_new, _ = lm_step(loss_fn, x, f, jtj, jtr, state.mu, **lm)
+        else:
+            loss_fn = lambda xx: problem.loss_and_outputs(xx, data)
+            x_new, _, mu_new, _, out_new = lm_step(
+                loss_fn, x, f, jtj, jtr, state.mu, outputs=outputs, **lm
+            )
+    else:
+        x_new, opt_state, mu_new = jax.lax.cond(
+            done, lambda _: (x, state.opt_state, state.mu), step, None
+        )
+        out_new = outputs
     new = TrainState(
         x=x_new, opt_state=opt_state, mu=mu_new, best_x=best_x, best_val=best_val,
         best_epoch=best_epoch, fail=fail, epoch=jnp.where(done, k, k + 1), done=done, stop=stop,

@@ -9,8 +9,9 @@ MAX_TRIALS = 100  # trial steps per LM iteration at most (see lm_step)
 
 
 def lm_step(
-    loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float, outputs=None
-):
+    loss_fn, x, f, jtj, jtr, mu, *, mu_dec: float, mu_inc: float, mu_max: float, outputs=None,
+    skip=None,
+):  # fmt: skip
     """Raise mu until a trial step lowers F, then lower it (trainlm's inner loop).
 
     The step solves (J^T J + mu I) dx = -J^T r by Cholesky; J = dc/dx comes from the RTRL pass, so
@@ -28,6 +29,11 @@ def lm_step(
     - `outputs`: None, or what the problem's rollout produced at `x` (a PyTree); then `loss_fn`
         returns (F, outputs) and the accepted trial point's outputs are returned too, so that the
         next Gauss-Newton pass need not roll the network out again.
+    - `skip`: None, or a boolean scalar: when true no trial step is taken (x, F and mu come back
+        unchanged). The engine passes "training has stopped" here instead of wrapping the call
+        in `lax.cond`: under `vmap` a cond with a batched predicate runs both branches anyway,
+        and the batching rules of the problem's loss (e.g. the DRN's lane pass) are not
+        applied inside its branches.
 
     **Returns:**
 
@@ -61,7 +67,8 @@ def lm_step(
         out_new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), out_try, outputs)
         return x_new, f_new, mu_next.astype(mu_c.dtype), ok, i + 1, out_new
 
-    init = (x, f, mu, jnp.asarray(False), jnp.asarray(0, jnp.int32), outputs)
+    start = jnp.asarray(False) if skip is None else jnp.asarray(skip)  # "accepted": no trial
+    init = (x, f, mu, start, jnp.asarray(0, jnp.int32), outputs)
     out = jax.lax.while_loop(cond, body, init)
     return out[:4] + (out[5],) if with_outputs else out[:4]
 
