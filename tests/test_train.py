@@ -51,6 +51,10 @@ def test_lm_rejects_non_finite_trial_steps():
     )
     assert bool(ok) and np.isfinite(x).all() and float(f) < 9.0
     assert np.isclose(float(mu), 1.0)  # raised 1e-3 -> 10 (accepted), then lowered by mu_dec
+    # once training has stopped (skip), no trial is taken: x, F and mu come back unchanged
+    args = (loss_fn, x0, 9.0, jnp.eye(1), x0, jnp.asarray(1e-3))
+    x, f, mu, _ = lm_step(*args, mu_dec=0.1, mu_inc=10.0, mu_max=1e10, skip=jnp.asarray(True))
+    assert float(x[0]) == 3.0 and float(f) == 9.0 and float(mu) == 1e-3
 
 
 def test_validation_stopping_returns_best(capsys):
