@@ -344,7 +344,10 @@ def _experiments(data: SeqData) -> list[SeqData]:
     return [jax.tree_util.tree_map(lambda a, i=i: a[i], data) for i in range(data.z_in.shape[0])]
 
 
-def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None):
+def member_fn(
+    template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None,
+    min_lanes: int = 1,
+):  # fmt: skip
     """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
 
     For a training loop written for one network and vmapped over an ensemble: unbatched it is
@@ -361,6 +364,9 @@ def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1
       results, e.g. the one-network scan of `jaxdrn._rtrl`); default the lane pass on one lane.
       Only the template's configuration and shapes are used, never its values, so neither it
       nor `single` may close over traced arrays.
+    - `min_lanes`: batches of fewer members run `single` vmapped instead of the lanes (one
+      lane's rollout, 0.12 ms at Q = 1000, m = 10, is slower than the one-network scan's 0.094;
+      LM members on a CPU mesh run one at a time).
 
     **Returns:** a function of (x, data) with data a `SeqData` with a leading experiment axis;
     it returns `F`, `(F, grad)` or `(F, JtJ, Jtr)` for one member (grad = dF/dx = 2 Jtr).
@@ -392,6 +398,8 @@ def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1
                 data_batched,
             )
             out = jax.lax.map(lambda xd: fn(*xd), (x, data))
+        elif axis_size < min_lanes:
+            out = jax.vmap(single, in_axes=(0, None))(x, data)
         else:
             seqs = _experiments(data)
             out = lanes_pass(

@@ -61,9 +61,10 @@ class DRNProblem(AbstractProblem):
         # lanes (jaxdrn._rtrl_lanes, `want="loss"`), the same F to rounding (2.4e-15 relative
         # measured); one network runs `total_sse` as before. Measured (K = 256, Q = 1000,
         # m = 10, float64, shared machine): 0.028 against 0.19 CPU-ms per member and trial.
+        # One member at a time (LM on a CPU mesh) keeps the scan, which is faster on one lane.
         shape, unravel = self._layout()
         one = lambda xx, d: total_sse(unravel(xx), d)
-        return member_fn(shape, "loss", chunk=LANE_CHUNK, single=one)(x, data)
+        return member_fn(shape, "loss", chunk=LANE_CHUNK, single=one, min_lanes=2)(x, data)
 
     def gauss_newton(self, x, data):
         return gauss_newton(self._unravel(x), data, sensitivity=SENSITIVITY[self.gradient])

@@ -62,7 +62,15 @@ def test_member_fn_vmap():
     for a, b in zip(gn(xs[1], data), ref, strict=True):
         _close(a, b[1])
     loss = member_fn(template, "loss", chunk=3)
-    _close(jax.vmap(loss, (0, None))(xs, data), jax.vmap(lambda mm: total_sse(mm, data))(models))
+    ref_loss = jax.vmap(lambda mm: total_sse(mm, data))(models)
+    _close(jax.vmap(loss, (0, None))(xs, data), ref_loss)
+    # fewer members than min_lanes run the one-network function vmapped, more the lanes (a
+    # marked `single`, 2 F, tells the two apart)
+    unravel = ravel_pytree(template)[1]
+    one = lambda x, d: 2.0 * total_sse(unravel(x), d)
+    few = jax.vmap(member_fn(template, "loss", chunk=3, single=one, min_lanes=2), (0, None))
+    _close(few(xs[:1], data), 2.0 * ref_loss[:1])
+    _close(few(xs, data), ref_loss)
 
 
 @pytest.mark.slow
