@@ -13,14 +13,28 @@ J^T W J and J^T W r of Levenberg-Marquardt, or F alone (LM's trial points). For 
 sensitivity rows of one loop iteration are stacked and multiplied in one matrix product per
 iteration, instead of one (P, P) outer product per step; the (Q, P) Jacobian never exists.
 
-Where the time goes (m = 10 on the 2-core benchmark machine, see benchmarks/limits.py): per
-network-step the forward pass (ten tanh in float64 take about a fifth of it) and the update of
-the sensitivity ring and the gradient, a few passes over (P, chunk) arrays that stay in cache; so
-the kernel is bound by the per-element cost of XLA's loop fusions, far from the FLOP peak, and
-float32 is about twice as fast as float64. One compiled call runs on one core: to use several,
-`in_workers` splits the members into parts dispatched from host threads, one per core.
-`groups` > 1 (independent loops in one program) is kept for experiments; XLA:CPU ran them one
-after another (jax 0.10.2).
+Where the time goes (m = 10, chunks of 128, one core of the 2-core benchmark machine; measured
+by `kernel_parts` in benchmarks/limits.py, CPU time on a shared machine): of 58 ns per
+network-step in float64, the rollout alone (the same loop without sensitivities) takes 29, of
+which its ten tanh take 17 (XLA's tanh was the fastest of the forms tried: 1.7 ns an element,
+against 6 for 1 - 2 / (exp(2n) + 1)); eq. (14)'s update and eq. (13) take the other 29 ns,
+streaming five (P, 128) passes (2440 B) at about 80 GB/s, some 77 % of an in-loop streaming
+update's rate. In float32: 28 ns, of which rollout 11.5 (tanh 6), update 16.6. So with the
+rollout and the update in separate fused loops, as XLA makes them, one core can do no better
+than tanh plus streaming, about 40 ns (25 M network-steps/s) in float64 and 19 ns (54 M/s) in
+float32. The fixed cost of XLA:CPU's 17 kernels a loop iteration (two steps) is included in
+those times: about 0.08 us a kernel (one reduction for c and eq. (14)'s coefficients instead
+of three, two kernels fewer, made the pass 1-2 % faster), some 6 ns a network-step. Tried
+and slower (measured, not kept): sums over the hidden units written as adds (XLA then
+recomputed the tanh inside every (P, B) loop: 2.5x slower); a period form that reads each
+(P, B) array once per p steps (eq. 14's coefficients are scalars per member, so s(t0 + j) is a
+combination of the slots handed in and the explicit terms; but XLA:CPU recomputed the scalar
+recursions per row, then ran three times as many small kernels: 0.3x); two or more rings per
+loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes.
+
+One compiled call runs on one core: to use several, `in_workers` splits the members into parts
+dispatched from host threads, one per core. `groups` > 1 (independent loops in one program) is
+kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
 """
 
 from __future__ import annotations
@@ -186,12 +200,18 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
         n = b1 + sum(w1[:, i] * z_in[i] for i in range(di))  # eq. (11)
         n = n + sum(w3[:, k] * z_fb[k] for k in range(df))
         y = jnp.tanh(n)  # eq. (10)
-        c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
+        delta = w2 * (1.0 - y * y)  # (m, B)
+        if sens:
+            # c of eq. (9) and eq. (14)'s coefficients de c/dc(t - d_k) = sum_j delta_j w3[j, k]
+            # as one reduction: one kernel a step instead of 1 + df (measured 1-2 % faster)
+            red = jnp.sum(jnp.stack([w2 * y] + [delta * w3[:, k] for k in range(df)]), axis=1)
+            c, coef = red[0] + b2, [red[1 + k] for k in range(df)]
+        else:
+            c = jnp.sum(w2 * y, axis=0) + b2  # eq. (9)
         r = c - yn
         new = (phist, (c,) + chist[:-1])
         if not sens:
             return new + (slots, (acc[0] + wgt * r * r,)), (None, None)
-        delta = w2 * (1.0 - y * y)  # (m, B)
         ex = jnp.concatenate(
             [
                 (delta[:, None] * z_in[None, :, None]).reshape(m * di, b),
@@ -202,8 +222,8 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
             ]
         )
         s = ex
-        for k, d in enumerate(delays):  # eq. (14): de c/dc(t-d) = sum_j delta_j w3[j, k]
-            s = s + jnp.sum(delta * w3[:, k], axis=0) * slots[(phase - d) % h]
+        for k, d in enumerate(delays):  # eq. (14)
+            s = s + coef[k] * slots[(phase - d) % h]
         slots = slots[:phase] + (s,) + slots[phase + 1 :]  # s(t - h) is no longer needed
         wr = wgt * r
         if want == "grad":
@@ -324,7 +344,10 @@ def _experiments(data: SeqData) -> list[SeqData]:
     return [jax.tree_util.tree_map(lambda a, i=i: a[i], data) for i in range(data.z_in.shape[0])]
 
 
-def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None):
+def member_fn(
+    template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None,
+    min_lanes: int = 1,
+):  # fmt: skip
     """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
 
     For a training loop written for one network and vmapped over an ensemble: unbatched it is
@@ -341,6 +364,9 @@ def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1
       results, e.g. the one-network scan of `jaxdrn._rtrl`); default the lane pass on one lane.
       Only the template's configuration and shapes are used, never its values, so neither it
       nor `single` may close over traced arrays.
+    - `min_lanes`: batches of fewer members run `single` vmapped instead of the lanes (one
+      lane's rollout, 0.12 ms at Q = 1000, m = 10, is slower than the one-network scan's 0.094;
+      LM members on a CPU mesh run one at a time).
 
     **Returns:** a function of (x, data) with data a `SeqData` with a leading experiment axis;
     it returns `F`, `(F, grad)` or `(F, JtJ, Jtr)` for one member (grad = dF/dx = 2 Jtr).
@@ -372,6 +398,8 @@ def member_fn(template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1
                 data_batched,
             )
             out = jax.lax.map(lambda xd: fn(*xd), (x, data))
+        elif axis_size < min_lanes:
+            out = jax.vmap(single, in_axes=(0, None))(x, data)
         else:
             seqs = _experiments(data)
             out = lanes_pass(

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -23,7 +24,7 @@ from ._loss import as_dataset, check_data, check_drn
 from ._options import Checkpoint, Stopping, keyword_options
 from ._problem import AbstractProblem
 from ._records_in import model_records
-from ._rtrl import gauss_newton
+from ._rtrl import gauss_newton, uses_outputs
 from ._rtrl_lanes import member_fn
 from ._rtrl_lanes import supported as lanes_supported
 from ._validate import check_choice
@@ -48,20 +49,56 @@ class DRNProblem(AbstractProblem):
     def _unravel(self, x) -> DRN:
         return ravel_pytree(self.model)[1](x)
 
+    def _layout(self):
+        # the flat layout from host zeros, so that the lane hooks close over no traced arrays
+        shape = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), self.model)
+        return shape, ravel_pytree(shape)[1]
+
     def loss(self, x, data):
-        return total_sse(self._unravel(x), data)
+        if not lanes_supported(self.model):
+            return total_sse(self._unravel(x), data)
+        # Under vmap (an ensemble's LM trial points, validation losses) the members roll out in
+        # lanes (jaxdrn._rtrl_lanes, `want="loss"`), the same F to rounding (2.4e-15 relative
+        # measured); one network runs `total_sse` as before. Measured (K = 256, Q = 1000,
+        # m = 10, float64, shared machine): 0.028 against 0.19 CPU-ms per member and trial.
+        # One member at a time (LM on a CPU mesh) keeps the scan, which is faster on one lane.
+        shape, unravel = self._layout()
+        one = lambda xx, d: total_sse(unravel(xx), d)
+        return member_fn(shape, "loss", chunk=LANE_CHUNK, single=one, min_lanes=2)(x, data)
 
     def gauss_newton(self, x, data):
         return gauss_newton(self._unravel(x), data, sensitivity=SENSITIVITY[self.gradient])
+
+    def loss_and_outputs(self, x, data):
+        # F as `loss` computes it (`total_sse`), keeping the closed-loop outputs, which the
+        # blocked Gauss-Newton pass of the same x would otherwise roll out again (`fit`'s LM
+        # hands the accepted trial point's outputs to the next epoch's pass).
+        if not uses_outputs(data, SENSITIVITY[self.gradient]):
+            return self.loss(x, data), ()
+        model = self._unravel(x)
+
+        def one(d):
+            c = model.rollout(d.z_in, d.c0)
+            return jnp.sum(d.w * (d.yn - c) ** 2), c
+
+        if data.z_in.shape[0] == 1:  # as in total_sse: vmap over one experiment would copy it
+            f, c = one(jax.tree_util.tree_map(lambda a: a[0], data))
+            return f, c[None]
+        f, c = jax.vmap(one)(data)
+        return jnp.sum(f), c
+
+    def gauss_newton_at(self, x, data, outputs):
+        if not uses_outputs(data, SENSITIVITY[self.gradient]):
+            return self.gauss_newton(x, data)
+        model = self._unravel(x)
+        return gauss_newton(model, data, sensitivity=SENSITIVITY[self.gradient], outputs=outputs)
 
     def loss_and_grad(self, x, data):
         if self.gradient != "rtrl" or not lanes_supported(self.model):
             return flat_loss_and_grad(self._unravel(x), data, self.gradient)
         # Under vmap (ensembles) the members run in lanes (jaxdrn._rtrl_lanes), the same numbers
-        # to rounding; one network runs the one-network scan. The layout comes from host zeros,
-        # so the hook closes over no traced arrays.
-        shape = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), self.model)
-        unravel = ravel_pytree(shape)[1]
+        # to rounding; one network runs the one-network scan.
+        shape, unravel = self._layout()
         one = lambda xx, d: flat_loss_and_grad(unravel(xx), d, "rtrl")
         return member_fn(shape, "grad", chunk=LANE_CHUNK, single=one)(x, data)
 
