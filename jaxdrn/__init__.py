@@ -86,6 +86,7 @@ from ._online_fit import OnlineResult as OnlineResult
 # --- linear baseline: ARX by least squares ---
 from ._arx import ARX as ARX
 from ._arx import choose_arx as choose_arx
+from ._arx import drn_from_arx as drn_from_arx
 from ._arx import fit_arx as fit_arx
 
 # --- measured data: records, prediction, residual analysis, identification ---

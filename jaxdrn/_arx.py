@@ -284,3 +284,86 @@ def choose_arx(
     if best is None:
         raise ValueError("no ARX candidate could be fitted; give longer records or lower orders.")
     return best, scores
+
+
+def drn_from_arx(arx: ARX, model, *, epsilon: float = 1e-3):
+    """A DRN that reproduces an ARX model: the linear initialisation of a DRN.
+
+    PNLSS starts from the best linear approximation; a DRN can start from the best ARX model.
+    In the network's normalised units the ARX reads c(t) = sum_i A~_i c(t-i) + sum_k B~_k
+    u~(t-nk-k) + c~, with A~_i = S_y^-1 A_i S_y, B~_k = S_y^-1 B_k S_u and c~ = S_y^-1 (c +
+    sum_i A_i o_y + sum_k B_k o_u - o_y) for the DRN's offsets o and scales S. Hidden neuron o
+    (one per output) gets the input and feedback weights epsilon times output o's row of those
+    coefficients and bias 0, its output weight 1 / epsilon, and b2 = c~: since
+    tanh(epsilon n) / epsilon = n (1 - epsilon^2 n^2 / 3 + ...), eqs. (9)-(11) then give the ARX
+    output to a relative error of about epsilon^2 n^2 / 3. The other neurons keep their input
+    weights and get output weight 0, so the network's output is the ARX's and training can
+    grow them where the data need a nonlinearity.
+
+    **Arguments:**
+
+    - `arx`: the ARX model (physical units, as `fit_arx` returns it), with the DRN's channels.
+    - `model`: a DRN (no member axis) that gives the structure, scaling and the other
+      neurons' input weights; its delays must cover the ARX's: feedback delays 1..na and input
+      delays nk..nk+nb-1, and it needs at least as many hidden neurons as outputs.
+    - `epsilon`: the linear neurons' input gain, > 0 (smaller: closer to the ARX).
+
+    **Returns:** a DRN like `model` whose free run is the ARX's free run (to the accuracy above).
+    """
+    from ._drn import DRN
+
+    if not isinstance(arx, ARX):
+        raise TypeError(f"`arx` must be an ARX (from fit_arx); got {type(arx).__name__}.")
+    if not isinstance(model, DRN) or model.w1.ndim != 2:
+        raise TypeError("`model` must be one DRN (no member axis).")
+    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not epsilon > 0:
+        raise ValueError(f"`epsilon` must be a positive number; got {epsilon!r}.")
+    if (arx.n_u, arx.n_y) != (model.n_in, model.n_out):
+        raise ValueError(
+            f"`arx` has {arx.n_u} input(s) and {arx.n_y} output(s); `model` has {model.n_in} "
+            f"and {model.n_out}."
+        )
+    fb, di = model.feedback_delays, model.input_delays
+    missing = [i for i in range(1, arx.na + 1) if i not in fb]
+    missing += [arx.nk + k for k in range(arx.nb) if arx.nk + k not in di]
+    if missing:
+        raise ValueError(
+            f"`arx` (na={arx.na}, nb={arx.nb}, nk={arx.nk}) needs delays {sorted(set(missing))} "
+            f"that `model` (input delays {di}, feedback delays {fb}) lacks."
+        )
+    if model.hidden < model.n_out:
+        raise ValueError(
+            f"`model` needs at least {model.n_out} hidden neurons (one per output) to hold the "
+            f"ARX; it has {model.hidden}."
+        )
+    n_in, n_out = model.n_in, model.n_out
+    o_u, s_u = (np.zeros(n_in), np.ones(n_in)) if model.input_scaling is None else (
+        np.asarray(v, np.float64) for v in model.input_scaling
+    )  # fmt: skip
+    o_y, s_y = (np.zeros(n_out), np.ones(n_out)) if model.output_scaling is None else (
+        np.asarray(v, np.float64) for v in model.output_scaling
+    )  # fmt: skip
+    A, B, c = (np.asarray(a, np.float64) for a in (arx.A, arx.B, arx.c))
+    w1 = np.zeros((n_out, n_in * len(di)))
+    w3 = np.zeros((n_out, n_out * len(fb)))
+    for i in range(1, arx.na + 1):  # column k * n_out + p multiplies c_p(t - fb[k])
+        k = fb.index(i)
+        w3[:, k * n_out : (k + 1) * n_out] = A[i - 1] * s_y[None, :] / s_y[:, None]
+    for j in range(arx.nb):  # column k * n_in + q multiplies u~_q(t - di[k])
+        k = di.index(arx.nk + j)
+        w1[:, k * n_in : (k + 1) * n_in] = B[j] * s_u[None, :] / s_y[:, None]
+    const = (c + A.sum(axis=0) @ o_y + B.sum(axis=0) @ o_u - o_y) / s_y
+    dt = model.w1.dtype
+    lin = jnp.arange(n_out)
+    w2 = jnp.zeros((n_out, model.hidden), dt).at[lin, lin].set(1.0 / epsilon)
+    return eqx.tree_at(
+        lambda m: (m.w1, m.w3, m.b1, m.w2, m.b2),
+        model,
+        (
+            model.w1.at[:n_out].set(jnp.asarray(epsilon * w1, dt)),
+            model.w3.at[:n_out].set(jnp.asarray(epsilon * w3, dt)),
+            model.b1.at[:n_out].set(0.0),
+            w2.reshape(model.w2.shape),
+            jnp.asarray(const, dt).reshape(model.b2.shape),
+        ),
+    )

@@ -158,3 +158,77 @@ def test_host_simulation_used_for_selection_matches_simulate():
     u, y = rng.normal(size=(80, 2)), rng.normal(size=(80, 2))
     m = jaxdrn.fit_arx(u, y, na=3, nb=2, nk=0, intercept=True)
     np.testing.assert_allclose(_simulate_host(m, u), np.asarray(m.simulate(u)), rtol=1e-10)
+
+
+def _mimo_arx_data(q=300, seed=6):
+    # a coupled 2-input, 2-output system with offsets, so the normalisation matters
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1, 1, (q, 2)) * [2.0, 0.5] + [3.0, -1.0]
+    A1, A2 = np.array([[0.5, 0.2], [-0.1, 0.4]]), np.array([[0.2, 0.0], [0.1, -0.2]])
+    B0, B1 = np.array([[0.3, 0.0], [0.2, -0.5]]), np.array([[0.4, 0.1], [0.0, 0.6]])
+    y = np.zeros((q, 2))
+    for t in range(2, q):
+        y[t] = A1 @ y[t - 1] + A2 @ y[t - 2] + B0 @ u[t] + B1 @ u[t - 1] + [1.0, -2.0]
+    return u, y + 0.01 * rng.normal(size=(q, 2))
+
+
+@pytest.mark.parametrize("mimo", [False, True])
+def test_drn_from_arx_reproduces_the_arx_free_run(mimo):
+    # tanh(eps n) / eps = n (1 - eps^2 n^2 / 3 + ...): with eps = 1e-3 and |n| of a few units
+    # each step is the ARX's to ~1e-6 relative, ~1e-5 after the loop's amplification, whatever
+    # the offsets and scales
+    import jax
+
+    if mimo:
+        u, y = _mimo_arx_data()
+        arx = jaxdrn.fit_arx(u, y, na=2, nb=2, nk=0, intercept=True)
+        delays = dict(input_delays=(0, 1, 2), feedback_delays=(1, 2, 3))
+    else:
+        u, y = _siso_data(noise=0.02)
+        y = y + 4.0
+        arx = jaxdrn.fit_arx(u, y, na=2, nb=2, nk=1, intercept=True)
+        delays = dict(input_delays=(0, 1, 2), feedback_delays=(1, 2))
+    n = 2 if mimo else 1
+    scaling = dict(
+        input_scaling=(np.mean(u, 0), np.std(u, 0)), output_scaling=(np.mean(y, 0), np.std(y, 0))
+    )
+    model = jaxdrn.DRN(5, key=jax.random.PRNGKey(3), n_in=n, n_out=n, **delays, **scaling)
+    drn = jaxdrn.drn_from_arx(arx, model)
+    h = 3
+    y0, u0 = y[h - 3 : h][::-1], u[h - 3 : h][::-1]  # the same past for both models
+    sim = np.asarray(arx.simulate(u[h:], y_init=y0[: arx.na], u_init=u0[: arx.nk + arx.nb - 1]))
+    out = np.asarray(drn(u[h:], y_init=y0[: model.max_feedback_delay], u_init=u0[:2]))
+    err = np.max(np.abs(out - sim)) / np.std(sim)
+    assert err < 1e-4, err
+    # the other neurons keep their input weights and get zero output weights
+    np.testing.assert_array_equal(np.asarray(drn.w1[n:]), np.asarray(model.w1[n:]))
+    assert np.all(np.asarray(drn.output_weights())[:, n:] == 0.0)
+    # a larger epsilon departs from the ARX as eps^2 (within the loop's amplification)
+    rough = jaxdrn.drn_from_arx(arx, model, epsilon=1e-2)
+    out2 = np.asarray(rough(u[h:], y_init=y0[: model.max_feedback_delay], u_init=u0[:2]))
+    err2 = np.max(np.abs(out2 - sim)) / np.std(sim)
+    assert 30 * err < err2 < 300 * err, (err, err2)
+
+
+def test_drn_from_arx_bad_input_is_named():
+    import jax
+
+    u, y = _siso_data()
+    arx = jaxdrn.fit_arx(u, y, na=3, nb=1, nk=0, intercept=True)
+    small = jaxdrn.DRN(3, key=jax.random.PRNGKey(0))  # feedback delays (1, 2)
+    with pytest.raises(ValueError, match=r"arx.*needs delays \[3\]"):
+        jaxdrn.drn_from_arx(arx, small)
+    arx2 = jaxdrn.fit_arx(u, y, na=1, nb=1, nk=2)
+    with pytest.raises(ValueError, match=r"needs delays \[2\]"):
+        jaxdrn.drn_from_arx(arx2, small)
+    ok = jaxdrn.fit_arx(u, y, na=2, nb=2, nk=0)
+    with pytest.raises(ValueError, match="epsilon"):
+        jaxdrn.drn_from_arx(ok, small, epsilon=0.0)
+    with pytest.raises(TypeError, match="arx"):
+        jaxdrn.drn_from_arx("arx", small)
+    with pytest.raises(ValueError, match="hidden neurons"):
+        uu, yy = _mimo_arx_data()
+        m2 = jaxdrn.fit_arx(uu, yy, na=1, nb=1, nk=0)
+        jaxdrn.drn_from_arx(m2, jaxdrn.DRN(1, key=jax.random.PRNGKey(0), n_in=2, n_out=2))
+    with pytest.raises(ValueError, match="input"):
+        jaxdrn.drn_from_arx(ok, jaxdrn.DRN(3, key=jax.random.PRNGKey(0), n_in=2))
