@@ -202,6 +202,7 @@ def fit_records(
     max_fail: int = 8,
     bayes_every: int | None = None,
     criterion: str = "holdout",
+    skip_warm_start=None,
     progress=False,
 ) -> RecordsFit:
     """Train an ensemble of DRNs on measured records with Levenberg-Marquardt.
@@ -224,6 +225,10 @@ def fit_records(
     - `criterion`: what keeps the best iterate and stops a closed-loop phase early:
       `"holdout"` (the hold-out error) or `"guarded"` (the hold-out error, or the training error
       in the same relative units where that is larger, see `Guarded`).
+    - `skip_warm_start`: optional boolean mask (K,) of members that enter the closed-loop
+      phase from their initial weights, not from the warm start (members initialised from a
+      linear model, `drn_from_arx`: they already are the series-parallel least-squares fit of
+      their linear part, and a warm start would trade their free-run error for a one-step one).
     - `progress`: passed to the engine.
 
     **Returns:** a `RecordsFit`.
@@ -253,8 +258,14 @@ def fit_records(
             raise ValueError(f"`regularisation` (the decay) must be >= 0; got {regularisation!r}.")
     train, holdout = as_records(train, "train"), as_records(holdout, "holdout")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
-    xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
+    xs = x0 = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
     k = xs.shape[0]
+    skip = None if skip_warm_start is None else np.asarray(skip_warm_start)
+    if skip is not None and (skip.shape != (k,) or skip.dtype != bool):
+        raise ValueError(
+            f"`skip_warm_start` must be a boolean mask of the {k} members; got "
+            f"{skip.dtype} of shape {skip.shape}."
+        )
     lm = LevenbergMarquardt()
     warm = np.zeros(k, int)
     if training == "open-closed" and warm_start_epochs > 0:
@@ -265,6 +276,9 @@ def fit_records(
             validation=one_step_data(template, holdout), progress=progress,
         )  # fmt: skip
         xs, warm = out.x_best, np.asarray(out.best_epoch)
+        if skip is not None:
+            xs = jnp.where(jnp.asarray(skip)[:, None], x0, xs)
+            warm = np.where(skip, 0, warm)
     seq, val = window_data(template, train), window_data(template, holdout)
     base = DRNProblem(template)
     if criterion == "guarded":
