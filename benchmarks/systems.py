@@ -28,7 +28,10 @@ Run: ``python benchmarks/systems.py [--quick] [--only silverbox,tanks,wiener_ham
 keyword arguments of `identify` that override its defaults (to compare settings).
 ``--tanks-csv PATH``: also run on the REAL Cascaded Tanks records, from the benchmark's own file
 ``dataBenchmark.csv`` (not in this repository; train on the estimation record, score on the test
-record, as the benchmark defines); ``--only none`` runs only that.
+record, as the benchmark defines); ``--only none`` runs only that. ``--robot-arm-csv PATH``: also
+run on the REAL DaISy flexible robot arm record (1,024 samples of torque u and arm acceleration y,
+not in this repository; columns u, y; no split is defined, so the first 75 % trains and the last
+25 % tests).
 """
 
 from __future__ import annotations
@@ -134,6 +137,12 @@ def cascaded_tanks_csv(path) -> tuple:
     return read("uEst", "yEst"), read("uVal", "yVal")
 
 
+def robot_arm_csv(path) -> tuple:
+    """The real DaISy flexible robot arm record (columns u, y; 1,024 samples, sample time not
+    given, taken as 1): `(train, test)` = its first 75 % and its last 25 %."""
+    return jaxdrn.read_csv(path, input="u", output="y", dt=1.0).split(0.75)
+
+
 def run_one(name: str, quick: bool, overrides: dict | None = None, records=None) -> dict:
     """Identify one system with the defaults (or `overrides` of them) and score it on its test
     record; `records` = (train, test) in place of the simulated ones."""
@@ -189,6 +198,9 @@ def main(argv=None):
     extra.add_argument(
         "--tanks-csv", default=None, help="the real Cascaded Tanks file (dataBenchmark.csv)"
     )
+    extra.add_argument(
+        "--robot-arm-csv", default=None, help="the real DaISy robot arm file (columns u, y)"
+    )
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     names = known.only.split(",") if known.only else list(SYSTEMS)
@@ -201,6 +213,8 @@ def main(argv=None):
     jobs = [(name, None) for name in names]
     if known.tanks_csv:
         jobs.append(("cascaded_tanks_real", cascaded_tanks_csv(known.tanks_csv)))
+    if known.robot_arm_csv:
+        jobs.append(("robot_arm_real", robot_arm_csv(known.robot_arm_csv)))
     runs = []
     for name, records in jobs:
         runs.append(run_one(name, args.quick, overrides, records))

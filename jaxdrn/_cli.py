@@ -145,6 +145,21 @@ def _baseline_text(result) -> str | None:
     return "\n".join(lines)
 
 
+def _initialisation(s: dict) -> str:
+    """The report's line on the linear initialisation and which family the choice kept."""
+    share = s.get("linear_init", 0.0)
+    if not share:
+        return "random weights"
+    text = f"{share:.0%} of the members from the best ARX model their delays hold"
+    fam = s.get("initialisation")
+    if fam is not None:
+        text += (
+            f"; {fam['chosen']}-initialised members kept (median score {fam['linear_median']:.4g}"
+            f" linear, {fam['random_median']:.4g} random)"
+        )
+    return text + ("; the chosen network started linear" if s.get("chosen_from_linear") else "")
+
+
 def _report(result, train, test, resid) -> str:
     s = result.settings
     lines = ["# jaxdrn identification report", "", "## Data", "", f"- training: {_describe(train)}"]
@@ -176,6 +191,7 @@ def _report(result, train, test, resid) -> str:
         f"max_fail {s['max_fail']}, seed {s['seed']}, regularisation "
         f"{s['regularisation'] or 'none'}"
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip
+        f"- initialisation: {_initialisation(s)}",
         f"- wall time {result.seconds:.1f} s",
         "",
         "## Metrics",
@@ -229,7 +245,7 @@ def _identify(args) -> int:
     print(f"jaxdrn identify: {_describe(train)}", file=sys.stderr, flush=True)
     kw = {}
     for name in ("hidden", "orders", "ensemble", "epochs", "holdout", "seed", "training",
-                 "regularisation"):  # fmt: skip
+                 "regularisation", "linear_init"):  # fmt: skip
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     try:
@@ -318,6 +334,10 @@ def parser() -> argparse.ArgumentParser:
     pi.add_argument(
         "--regularisation", type=_regularisation, default=None,
         help="'bayes' (trainbr) or a weight decay; default none (early stopping only)",
+    )  # fmt: skip
+    pi.add_argument(
+        "--linear-init", type=float, default=None,
+        help="share of members started from the best ARX model (default 0.5; 0: all random)",
     )  # fmt: skip
     pi.add_argument("--quiet", action="store_true", help="no progress lines")
     pe = sub.add_parser("evaluate", help="score a saved model on a CSV log")

@@ -12,8 +12,12 @@ The procedure is meant for data nobody tuned it on:
    (simulation error) for `search_epochs`, every record rolled out from its own initial window,
    each phase stopped early on the hold-out part; optionally with weight decay or Bayesian
    regularisation. Long records are cut for this search (a window of `search_samples` per
-   record) to bound its cost.
-4. The candidate with the smallest score of any member wins: the hold-out free-run NRMSE (each
+   record) to bound its cost. A share `linear_init` of every ensemble starts from the best ARX
+   model the candidate's delays can hold (`linear_start`, `drn_from_arx`), free-running as that
+   ARX does, and skips the warm start; the rest starts from random weights.
+4. Where ensembles hold both, the initialisation (linear or random) whose members' scores have
+   the lower median over all candidates is kept, and the choice below is among its members.
+   The candidate with the smallest score of any member wins: the hold-out free-run NRMSE (each
    hold-out record started from its own initial window), or the member's free-run NRMSE on the
    records it trained on where that is larger (`criterion="guarded"`, the default; the same rule
    keeps each member's best iterate and stops its training). A network that does better on a
@@ -293,6 +297,101 @@ def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
     }
 
 
+def _arx_holdout_score(arx, hold_parts) -> float:
+    """An ARX model's mean free-run NRMSE over outputs on the hold-out records (inf if not
+    finite), each record run from its own initial window."""
+    from ._metrics import metrics
+
+    with np.errstate(all="ignore"):
+        pairs = [_arx_free_run(arx, r) for r in hold_parts]
+    meas = np.concatenate([p[0] for p in pairs])
+    sim = np.concatenate([p[1] for p in pairs])
+    if not np.all(np.isfinite(sim)):
+        return math.inf
+    value = float(np.mean(metrics(meas, sim)["nrmse"]))
+    return value if math.isfinite(value) else math.inf
+
+
+def linear_start(fit_parts, hold_parts, cand: Candidate, cache: dict | None = None):
+    """The best ARX model (with a constant) that a candidate's delays can hold, for its linear
+    initialisation (`drn_from_arx`).
+
+    Every ARX with na <= the candidate's output order and nk + nb <= its input order is fitted
+    by least squares on `fit_parts` and scored in free run on `hold_parts` (each record from
+    its own initial window); the best wins. Never sees test data.
+
+    **Arguments:**
+
+    - `fit_parts`, `hold_parts`: the training and hold-out records.
+    - `cand`: the candidate.
+    - `cache`: optional dict reused across candidates ({(na, nb, nk): (model, score)}).
+
+    **Returns:** `(arx, hold-out NRMSE)`, or `(None, inf)` when no ARX runs finite.
+    """
+    from ._arx import fit_arx
+
+    cache = {} if cache is None else cache
+    best, best_score = None, math.inf
+    for na in range(1, cand.output_order + 1):
+        for nk in range(cand.input_order):
+            for nb in range(1, cand.input_order - nk + 1):
+                key = (na, nb, nk)
+                if key not in cache:
+                    try:
+                        arx = fit_arx([r.u for r in fit_parts], [r.y for r in fit_parts],
+                                      na=na, nb=nb, nk=nk, intercept=True)  # fmt: skip
+                    except ValueError:  # too few samples for these orders
+                        cache[key] = (None, math.inf)
+                        continue
+                    cache[key] = (arx, _arx_holdout_score(arx, hold_parts))
+                arx, score = cache[key]
+                if score < best_score:
+                    best, best_score = arx, score
+    return best, best_score
+
+
+def _linear_members(models: DRN, arx, n: int) -> DRN:
+    """The ensemble with its first `n` members replaced by their linear initialisation."""
+    from ._arx import drn_from_arx
+
+    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
+    members = [drn_from_arx(arx, pick(i)) if i < n else pick(i) for i in range(_size(models))]
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members)
+
+
+def _size(models: DRN) -> int:
+    return int(models.w1.shape[0])
+
+
+def _initialisation_family(trained) -> dict | None:
+    """Which initialisation the choice keeps, where candidates have linear and random members.
+
+    The family whose members' scores (pooled over all candidates) have the lower median wins:
+    which initialisation suits the data is a setting like the structure, and the median of a
+    couple of dozen members is a far steadier estimate of it than the one luckiest member,
+    which is what the best score is. (On the real Cascaded Tanks record a random member won
+    the hold-out part by luck while the linear-initialised members, better on median,
+    extrapolated far better.)
+    """
+    mixed = [(sc, lin) for _, sc, lin in trained if lin.any()]
+    if not mixed or all(lin.all() for _, lin in mixed):
+        return None
+    pool = lambda want: [
+        s for _, sc, lin in trained for s, f in zip(sc, lin, strict=True) if f == want
+    ]
+    lin_med, rand_med = float(np.median(pool(True))), float(np.median(pool(False)))
+    pick = "linear" if lin_med <= rand_med and math.isfinite(lin_med) else "random"
+    return {"chosen": pick, "linear_median": lin_med, "random_median": rand_med}
+
+
+def _restricted(scores, linear, family) -> list[float]:
+    """Member scores with the members of the losing initialisation family set to inf."""
+    if family is None:
+        return list(scores)
+    keep = linear if family["chosen"] == "linear" else ~linear
+    return [s if f else math.inf for s, f in zip(scores, keep, strict=True)]
+
+
 def identify(
     train,
     *,
@@ -310,6 +409,7 @@ def identify(
     warm_start_epochs: int = 30,
     regularisation=None,
     criterion: str = "guarded",
+    linear_init: float = 0.5,
     seed: int = 0,
     dtype=None,
     progress: bool = False,
@@ -342,6 +442,10 @@ def identify(
     - `criterion`: what ranks members and candidates, keeps each member's best iterate and
       stops its training: `"guarded"` (the hold-out free-run error, or the error on the records
       the member trained on where that is larger) or `"holdout"` (the hold-out error alone).
+    - `linear_init`: the share of every candidate's members that start from the best ARX model
+      its delays can hold (`linear_start`, `drn_from_arx`: the network's free run starts at the
+      ARX's, and the best iterate is kept from there), skipping the warm start; the others
+      start from random weights. 0: all random.
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
@@ -370,6 +474,10 @@ def identify(
         raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
     if criterion not in CRITERIA:
         raise ValueError(f"`criterion` must be one of {CRITERIA}; got {criterion!r}.")
+    if isinstance(linear_init, bool) or not isinstance(linear_init, (int, float, np.floating)):
+        raise TypeError(f"`linear_init` must be a number in [0, 1]; got {linear_init!r}.")
+    if not 0.0 <= float(linear_init) <= 1.0:
+        raise ValueError(f"`linear_init` must be in [0, 1]; got {linear_init!r}.")
     guarded = criterion == "guarded"
     train_kw = dict(regularisation=regularisation, max_fail=max_fail, criterion=criterion)
     h_max = max(max(c.input_order - 1, c.output_order) for c in grid)
@@ -395,6 +503,8 @@ def identify(
     )
     key = jax.random.PRNGKey(seed)
     first = min(search_epochs, epochs)
+    n_linear = int(round(linear_init * k))
+    arx_cache: dict = {}
     table, trained = [], []
     for i, cand in enumerate(grid):
         t0 = time.perf_counter()
@@ -404,25 +514,63 @@ def identify(
             input_delays=cand.input_delays, feedback_delays=cand.feedback_delays,
             input_scaling=in_scale, output_scaling=out_scale, dtype=dtype,
         )  # fmt: skip
+        linear = np.zeros(k, bool)
+        arx, arx_score = (None, math.inf) if n_linear == 0 else linear_start(
+            fit_parts, hold_parts, cand, arx_cache
+        )  # fmt: skip
+        if arx is not None and cand.hidden >= records[0].n_out:
+            models = _linear_members(models, arx, n_linear)
+            linear[:n_linear] = True
         res = fit_records(models, search, hold_parts, training=training, epochs=first,
-                          warm_start_epochs=warm_start_epochs, **train_kw)  # fmt: skip
+                          warm_start_epochs=warm_start_epochs, skip_warm_start=linear,
+                          **train_kw)  # fmt: skip
         scores = _member_scores(res.models, k, hold_parts, search if guarded else None)
         row = _row(cand, res, scores, time.perf_counter() - t0, hold_parts, search)
+        row["linear_members"] = int(linear.sum())
+        row["linear_orders"] = None if not linear.any() else [arx.na, arx.nb, arx.nk]
+        row["linear_holdout_nrmse"] = arx_score if linear.any() else None
+        row["best_linear"] = bool(linear[int(np.argmin(scores))])
         table.append(row)
-        trained.append((res, scores))
+        trained.append((res, scores, linear))
         _say(
             progress,
             f"  candidate {i + 1}/{len(grid)}: hidden {cand.hidden}, input delays "
             f"{list(cand.input_delays)}, feedback delays {list(cand.feedback_delays)}: score "
             f"best {row['score']:.4g} (hold-out NRMSE {row['holdout_nrmse']:.4g}, training "
-            f"{row['train_nrmse']:.4g}), median {row['score_median']:.4g} "
-            f"({row['seconds']:.1f} s)",
+            f"{row['train_nrmse']:.4g}), median {row['score_median']:.4g}"
+            + (
+                f"; {row['linear_members']} members from ARX {row['linear_orders']} (hold-out "
+                f"NRMSE {arx_score:.4g}), best {'linear' if row['best_linear'] else 'random'}-"
+                "initialised"
+                if row["linear_members"]
+                else ""
+            )
+            + f" ({row['seconds']:.1f} s)",
         )
     clock.mark("search")
+    family = _initialisation_family(trained)
+    if family is not None:
+        # the table's rows then describe the members the choice is among
+        for i, (r, sc, lin) in enumerate(trained):
+            keep = lin if family["chosen"] == "linear" else ~lin
+            sub = _restricted(sc, lin, family)
+            if not keep.any():
+                table[i].update(score=math.inf, score_median=math.inf)
+                continue
+            extra = {key: table[i][key] for key in ("linear_members", "linear_orders",
+                                                    "linear_holdout_nrmse", "seconds")}  # fmt: skip
+            table[i] = _row(grid[i], r, sub, extra["seconds"], hold_parts, search)
+            table[i].update(extra, score_median=float(np.median(np.asarray(sc)[keep])),
+                            diverged=int(np.sum(~np.isfinite(np.asarray(sc)[keep]))))  # fmt: skip
+            table[i]["best_linear"] = bool(lin[int(np.argmin(sub))])
+        trained = [(r, _restricted(sc, lin, family), lin) for r, sc, lin in trained]
+        _say(progress, f"  {family['chosen']}-initialised members win (median score "
+                       f"{family['linear_median']:.4g} linear, {family['random_median']:.4g} "
+                       "random); choosing among them")  # fmt: skip
     chosen = int(np.argmin([row["score"] for row in table]))
     if not math.isfinite(table[chosen]["score"]):
         raise RuntimeError("every member of every candidate diverged; check the data scaling.")
-    res, scores = trained[chosen]
+    res, scores, linear = trained[chosen]
     continued = None
     if epochs > first:
         # only the chosen candidate trains on to `epochs`, and only the better half of its
@@ -447,6 +595,7 @@ def identify(
             decay=np.where(better, more.decay, res.decay[keep]),
         )
         scores = [min(a, b) for a, b in zip(new_scores, old_scores, strict=True)]
+        linear = linear[keep]
         continued = _row(grid[chosen], res, scores, time.perf_counter() - t0, hold_parts, search)
         _say(
             progress,
@@ -456,6 +605,7 @@ def identify(
     clock.mark("continued")
     j = int(np.argmin(scores))
     model = jax.tree_util.tree_map(lambda a: a[j], res.models)
+    from_linear = bool(linear[j])
     refined = False
     if n_search < n_fit and refine_epochs > 0:
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
@@ -495,6 +645,9 @@ def identify(
         "warm_start_epochs": warm_start_epochs,
         "initial_window": window_length(model),
         "criterion": criterion,
+        "linear_init": linear_init,
+        "initialisation": family,
+        "chosen_from_linear": from_linear,
         "selection": (
             "smallest score of any member: the hold-out free-run NRMSE (mean over outputs), or "
             "the NRMSE on the records it trained on where that is larger"

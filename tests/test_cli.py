@@ -46,8 +46,9 @@ def test_identify_then_evaluate(tmp_path, capsys):
     want = jaxdrn.prediction_metrics(model, test_rec)["fit"][0]
     assert m["validation"]["fit"][0] == pytest.approx(float(want), rel=1e-6)
     report = (out / "report.md").read_text()
-    for part in ("## Candidates", "initial window", "## Residual analysis", "FIT"):
-        assert part in report
+    for part in ("## Candidates", "initial window", "## Residual analysis", "FIT",
+                 "initialisation: 50% of the members from the best ARX"):  # fmt: skip
+        assert part in report, part
     err = capsys.readouterr().err
     assert "candidate 1/1" in err  # progress on the terminal
 
@@ -65,6 +66,9 @@ def test_identify_then_evaluate(tmp_path, capsys):
 
 def test_cli_errors(tmp_path):
     train = _csv(tmp_path / "train.csv", 100, 0)
+    with pytest.raises(SystemExit, match="linear_init"):
+        main(["identify", str(train), "--input", "cmd", "--output", "pos", "--out",
+              str(tmp_path), "--linear-init", "2"])  # fmt: skip
     with pytest.raises(SystemExit, match="no column 'nope'"):
         main(["identify", str(train), "--input", "nope", "--output", "pos", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="model"):

@@ -125,29 +125,44 @@ def test_fit_records_bad_options():
             fit_records(_models(), r, r, regularisation=-1.0, bayes_every=5)
 
 
+def _member(models, i):
+    return jax.tree_util.tree_map(lambda a: a[i], models)
+
+
+def _linear_ensemble(train):
+    arx = jaxdrn.fit_arx(train.u, train.y, na=2, nb=2, nk=0, intercept=True)
+    models = _models()
+    start = [jaxdrn.drn_from_arx(arx, _member(models, i)) for i in (0, 1)]
+    return start, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *start)
+
+
 def test_linear_start_is_never_lost():
     # members initialised from the best ARX (drn_from_arx) skip the warm start and keep their
     # best iterate by the guarded criterion, which epoch 0 (the ARX itself) enters: what comes
-    # back is never worse than the ARX on that criterion, and on this nonlinear plant better
+    # back is never worse than the ARX on that criterion, and on this nonlinear plant better.
+    # The shapes and settings of the guarded case above, so the compiled programs are shared.
     from jaxdrn._identify import _guarded_score
 
     train, hold = _plant(300, 0, -2.0), _plant(100, 1, 2.5)
-    arx = jaxdrn.fit_arx(train.u, train.y, na=2, nb=2, nk=0, intercept=True)
-    models = _models()
-    pick = lambda ms, i: jax.tree_util.tree_map(lambda a: a[i], ms)
-    start = [jaxdrn.drn_from_arx(arx, pick(models, i)) for i in range(2)]
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *start)
-    res = fit_records(stacked, train, hold, epochs=8, warm_start_epochs=5, criterion="guarded",
+    start, stacked = _linear_ensemble(train)
+    res = fit_records(stacked, train, hold, epochs=20, warm_start_epochs=10, criterion="guarded",
                       skip_warm_start=np.array([True, False]))  # fmt: skip
     assert res.warm_start_epochs[0] == 0 and res.warm_start_epochs[1] > 0
     before = _guarded_score(start[0], [train], [hold])
-    after = _guarded_score(pick(res.models, 0), [train], [hold])
+    after = _guarded_score(jax.tree_util.tree_map(lambda a: a[0], res.models), [train], [hold])
     assert after <= before * (1 + 1e-9), (before, after)
     assert after < 0.8 * before, (before, after)
-    # trained on, validated on the training record itself: the training error never rises
-    res2 = fit_records(stacked, train, train, training="closed", epochs=5)
-    for i in range(2):
-        err = lambda m: jaxdrn.prediction_metrics(m, train, math.inf)["nrmse"][0]
-        assert err(pick(res2.models, i)) <= err(start[i]) * (1 + 1e-9)
     with pytest.raises(ValueError, match="skip_warm_start"):
         fit_records(stacked, train, hold, skip_warm_start=np.array([1, 0]))
+
+
+@pytest.mark.slow  # ~10 s: its own compiled programs
+def test_training_never_returns_worse_than_its_linear_start():
+    # trained and validated on the training record itself, from the ARX: the training error of
+    # what comes back never exceeds the start's
+    train = _plant(300, 0, -2.0)
+    start, stacked = _linear_ensemble(train)
+    res = fit_records(stacked, train, train, training="closed", epochs=5)
+    err = lambda m: jaxdrn.prediction_metrics(m, train, math.inf)["nrmse"][0]
+    for i in range(2):
+        assert err(_member(res.models, i)) <= err(start[i]) * (1 + 1e-9)

@@ -118,6 +118,27 @@ def test_identify_bad_input():
         jaxdrn.identify(r, holdout="0.2")
     with pytest.raises(ValueError, match="criterion"):
         jaxdrn.identify(r, criterion="test")
+    with pytest.raises(ValueError, match="linear_init"):
+        jaxdrn.identify(r, linear_init=1.5)
+    with pytest.raises(TypeError, match="linear_init"):
+        jaxdrn.identify(r, linear_init=True)
+
+
+def test_linear_start_tries_every_order_the_delays_hold():
+    from jaxdrn._identify import Candidate, _arx_holdout_score, linear_start
+
+    fit_part, hold = _plant(400, 0).split(0.8)
+    cache = {}
+    arx, score = linear_start([fit_part], [hold], Candidate(3, 2, 2), cache)
+    # na <= 2 fed-back outputs, input delays nk..nk+nb-1 within 0..1
+    want = {(na, nb, nk) for na in (1, 2) for nk in (0, 1) for nb in range(1, 3 - nk)}
+    assert set(cache) == want
+    assert score == min(s for _, s in cache.values()) and math.isfinite(score)
+    assert arx.na <= 2 and arx.nk + arx.nb <= 2
+    assert score == pytest.approx(_arx_holdout_score(arx, [hold]), rel=1e-12)
+    # the cache is reused: a smaller candidate's orders are a subset, nothing is refitted
+    again, _ = linear_start([fit_part], [hold], Candidate(5, 1, 1), cache)
+    assert set(cache) == want and again is cache[(again.na, again.nb, again.nk)][0]
 
 
 @pytest.fixture(scope="module")
@@ -156,6 +177,11 @@ def test_search_then_continue(example_run):
     # the guarded score: the hold-out error, or the training error where that is larger
     assert final["score"] == pytest.approx(max(nrmse(hold), nrmse(fit_part)), rel=1e-6)
     assert res.settings["criterion"] == "guarded" and res.settings["continued"] == final
+    # the linear initialisation: the example's one member starts from the best ARX model
+    k = res.settings["ensemble"]
+    assert row["linear_members"] == round(res.settings["linear_init"] * k)
+    if row["linear_members"]:
+        assert len(row["linear_orders"]) == 3 and row["linear_holdout_nrmse"] > 0
 
 
 def test_linear_baseline_when_arx_is_available():
@@ -167,3 +193,21 @@ def test_linear_baseline_when_arx_is_available():
     base = linear_baseline([fit_part], [hold], [test])
     assert len(base["orders"]) == 3 and len(base["free_run"]["fit"]) == 1
     assert 0.0 < base["free_run"]["fit"][0] < 100.0
+
+
+def test_initialisation_family_by_median():
+    from jaxdrn._identify import _initialisation_family, _restricted
+
+    lin = np.array([True, True, False, False])
+    # the random family has the single best member (0.1) but the worse median: linear wins
+    trained = [(None, [0.3, 0.35, 0.1, 0.9], lin), (None, [0.32, 0.4, 0.8, 0.7], lin)]
+    fam = _initialisation_family(trained)
+    assert fam["chosen"] == "linear"
+    assert fam["linear_median"] == pytest.approx(np.median([0.3, 0.35, 0.32, 0.4]))
+    assert _restricted(trained[0][1], lin, fam) == [0.3, 0.35, math.inf, math.inf]
+    # diverged linear members (inf) lose to finite random ones
+    fam2 = _initialisation_family([(None, [math.inf, math.inf, 0.5, 0.6], lin)])
+    assert fam2["chosen"] == "random"
+    # one family only: no choice to make
+    assert _initialisation_family([(None, [0.1, 0.2], np.array([False, False]))]) is None
+    assert _initialisation_family([(None, [0.1, 0.2], np.array([True, True]))]) is None
