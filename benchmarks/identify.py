@@ -12,14 +12,16 @@ DRN's free-run FIT% per output on the test record and, where ``jaxdrn.choose_arx
 ARX model's (orders chosen on the same hold-out part). The load average is recorded too: on a
 shared machine the wall time says little, the CPU time more.
 
-Run: ``python benchmarks/identify.py [--quick] [--sizes 2000,100000]``; writes
-``results/identify.json``.
+Run: ``python benchmarks/identify.py [--quick] [--sizes 2000,100000] [--options JSON]``; writes
+``results/identify.json``. ``--options '{"linear_init": 0}'``: keyword arguments of `identify`
+that override its defaults (to compare settings).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
 import sys
 import tempfile
@@ -139,6 +141,7 @@ def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argparse.ArgumentParser(add_help=False)
     extra.add_argument("--sizes", default=None)
+    extra.add_argument("--options", default=None, help="JSON dict of identify() overrides")
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     if known.sizes:
@@ -146,6 +149,7 @@ def main(argv=None):
     else:
         sizes = [600] if args.quick else [2000, 100_000]
     options = dict(hidden=(3,), orders=((2, 2),), ensemble=2, epochs=10) if args.quick else {}
+    options.update(json.loads(known.options) if known.options else {})
     runs = []
     for q in sizes:
         runs.append(run_one(q, 300 if args.quick else 2000, options))
