@@ -31,7 +31,9 @@ keyword arguments of `identify` that override its defaults (to compare settings)
 record, as the benchmark defines); ``--only none`` runs only that. ``--robot-arm-csv PATH``: also
 run on the REAL DaISy flexible robot arm record (1,024 samples of torque u and arm acceleration y,
 not in this repository; columns u, y; no split is defined, so the first 75 % trains and the last
-25 % tests).
+25 % tests). ``--exchanger-csv PATH``: also run on the REAL DaISy liquid-saturated steam heat
+exchanger record (columns ts, q = liquid flow rate, th = outlet temperature; sampled every
+second; first 75 % trains, last 25 % tests).
 """
 
 from __future__ import annotations
@@ -143,6 +145,12 @@ def robot_arm_csv(path) -> tuple:
     return jaxdrn.read_csv(path, input="u", output="y", dt=1.0).split(0.75)
 
 
+def exchanger_csv(path) -> tuple:
+    """The real DaISy heat exchanger record (columns ts, q, th; 1 s): `(train, test)` = its first
+    75 % and its last 25 %."""
+    return jaxdrn.read_csv(path, input="q", output="th", time="ts").split(0.75)
+
+
 def run_one(name: str, quick: bool, overrides: dict | None = None, records=None) -> dict:
     """Identify one system with the defaults (or `overrides` of them) and score it on its test
     record; `records` = (train, test) in place of the simulated ones."""
@@ -201,6 +209,9 @@ def main(argv=None):
     extra.add_argument(
         "--robot-arm-csv", default=None, help="the real DaISy robot arm file (columns u, y)"
     )
+    extra.add_argument(
+        "--exchanger-csv", default=None, help="the real DaISy heat exchanger file (ts, q, th)"
+    )
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     names = known.only.split(",") if known.only else list(SYSTEMS)
@@ -215,6 +226,8 @@ def main(argv=None):
         jobs.append(("cascaded_tanks_real", cascaded_tanks_csv(known.tanks_csv)))
     if known.robot_arm_csv:
         jobs.append(("robot_arm_real", robot_arm_csv(known.robot_arm_csv)))
+    if known.exchanger_csv:
+        jobs.append(("exchanger_real", exchanger_csv(known.exchanger_csv)))
     runs = []
     for name, records in jobs:
         runs.append(run_one(name, args.quick, overrides, records))
