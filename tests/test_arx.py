@@ -172,11 +172,12 @@ def _mimo_arx_data(q=300, seed=6):
     return u, y + 0.01 * rng.normal(size=(q, 2))
 
 
-@pytest.mark.parametrize("mimo", [False, True])
+@pytest.mark.parametrize("mimo", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_drn_from_arx_reproduces_the_arx_free_run(mimo):
     # tanh(eps n) / eps = n (1 - eps^2 n^2 / 3 + ...): with eps = 1e-3 and |n| of a few units
     # each step is the ARX's to ~1e-6 relative, ~1e-5 after the loop's amplification, whatever
     # the offsets and scales
+    import equinox as eqx
     import jax
 
     if mimo:
@@ -197,7 +198,10 @@ def test_drn_from_arx_reproduces_the_arx_free_run(mimo):
     h = 3
     y0, u0 = y[h - 3 : h][::-1], u[h - 3 : h][::-1]  # the same past for both models
     sim = np.asarray(arx.simulate(u[h:], y_init=y0[: arx.na], u_init=u0[: arx.nk + arx.nb - 1]))
-    out = np.asarray(drn(u[h:], y_init=y0[: model.max_feedback_delay], u_init=u0[:2]))
+    # one compiled free run for both networks below (the MIMO case runs by default; the SISO
+    # one, same code on one channel, is marked slow)
+    run = eqx.filter_jit(lambda m: m(u[h:], y_init=y0[: model.max_feedback_delay], u_init=u0[:2]))
+    out = np.asarray(run(drn))
     err = np.max(np.abs(out - sim)) / np.std(sim)
     assert err < 1e-4, err
     # the other neurons keep their input weights and get zero output weights
@@ -205,7 +209,7 @@ def test_drn_from_arx_reproduces_the_arx_free_run(mimo):
     assert np.all(np.asarray(drn.output_weights())[:, n:] == 0.0)
     # a larger epsilon departs from the ARX as eps^2 (within the loop's amplification)
     rough = jaxdrn.drn_from_arx(arx, model, epsilon=1e-2)
-    out2 = np.asarray(rough(u[h:], y_init=y0[: model.max_feedback_delay], u_init=u0[:2]))
+    out2 = np.asarray(run(rough))
     err2 = np.max(np.abs(out2 - sim)) / np.std(sim)
     assert 30 * err < err2 < 300 * err, (err, err2)
 
