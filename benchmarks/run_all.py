@@ -772,19 +772,23 @@ def blocks(res: dict) -> dict[str, str]:
     out = {}
     rows = headline(res)
     if rows:
-        dates = sorted(
-            {
-                res[n]["environment"]["date_utc"][:10]
-                for n in ("peers", "rtrl_vs_bptt", "training", "online", "limits", "identify")
-                if n in res
-            }
+        sources = [
+            res[n]["environment"]
+            for n in ("peers", "rtrl_vs_bptt", "training", "online", "limits", "identify")
+            if n in res
+        ]
+        dates = sorted({e["date_utc"][:10] for e in sources})
+        # The runs behind one table can come from different machines (each session gets its
+        # own); a ratio is only ever taken within one run, but the reader should see which CPUs.
+        machines = ", ".join(
+            dict.fromkeys(f"{e['cpu_model']} ({e['cpu_cores']} cores)" for e in sources)
         )
         env = next(iter(res.values()))["environment"]
         out["headline"] = "\n".join(
             [
                 headline_table(rows, detail=False),
                 "",
-                f"{env['precision']}, {env['cpu_model']} ({env['cpu_cores']} cores), jax "
+                f"{env['precision']}, {machines}, jax "
                 f"{env['jax']}; runs of {', '.join(dates)}; generated from "
                 "`benchmarks/results/*.json` by `benchmarks/run_all.py`.",
             ]
