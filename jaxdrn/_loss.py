@@ -104,8 +104,15 @@ def sse(model: DRN, data: SeqData) -> Float[Array, ""]:
 
     The scalar F.
     """
+    return sse_and_outputs(model, data)[0]
+
+
+def sse_and_outputs(model: DRN, data: SeqData):
+    """`sse` together with the closed-loop outputs it compared, (Q, n_out) in normalised units
+    (Levenberg-Marquardt hands them to the next Gauss-Newton pass instead of rolling out again).
+    """
     c = model.rollout(data.z_in, data.c0)
-    return jnp.sum(data.w * (data.yn - c) ** 2)
+    return jnp.sum(data.w * (data.yn - c) ** 2), c
 
 
 def _experiments(u, y, u_init, y_init, name: str):

@@ -10,11 +10,10 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._bptt import total_sse
+from ._bptt import total_sse, total_sse_and_outputs
 from ._convert import as_experiments
 from ._drn import DRN
 from ._engine import train
@@ -75,17 +74,7 @@ class DRNProblem(AbstractProblem):
         # hands the accepted trial point's outputs to the next epoch's pass).
         if not uses_outputs(data, SENSITIVITY[self.gradient]):
             return self.loss(x, data), ()
-        model = self._unravel(x)
-
-        def one(d):
-            c = model.rollout(d.z_in, d.c0)
-            return jnp.sum(d.w * (d.yn - c) ** 2), c
-
-        if data.z_in.shape[0] == 1:  # as in total_sse: vmap over one experiment would copy it
-            f, c = one(jax.tree_util.tree_map(lambda a: a[0], data))
-            return f, c[None]
-        f, c = jax.vmap(one)(data)
-        return jnp.sum(f), c
+        return total_sse_and_outputs(self._unravel(x), data)
 
     def gauss_newton_at(self, x, data, outputs):
         if not uses_outputs(data, SENSITIVITY[self.gradient]):
