@@ -15,7 +15,13 @@ from ._drn import DRN
 from ._loss import as_dataset, check_data, check_drn, prepare, raw_sequences, stack
 from ._records_in import model_records, record_windows
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
-from ._rtrl_lanes import default_workers, in_workers, lanes_loss_and_flat_grad, supported
+from ._rtrl_lanes import (
+    default_workers,
+    in_workers,
+    lanes_loss_and_flat_grad,
+    native_choice,
+    supported,
+)
 from ._validate import check_choice, check_finite, check_positive_int
 
 GRADIENT_METHODS = ("rtrl", "vjp", "jvp", "bptt")
@@ -117,7 +123,7 @@ def blocked_vmap(fn, k: int, block: int):
 
 
 @eqx.filter_jit
-def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=None):
+def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=None, native=False):
     # `inits`: per experiment (u_init, y_init) (records' initial windows), else zeros
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     if lanes:
@@ -126,7 +132,7 @@ def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=No
         else:
             seqs = [s for (ui, yi), a, b in zip(inits, u, y, strict=True)
                     for s in raw_sequences(template, a, b, u_init=ui, y_init=yi)]  # fmt: skip
-        f, g = lanes_loss_and_flat_grad(models, seqs, chunk=lanes, unroll=unroll)
+        f, g = lanes_loss_and_flat_grad(models, seqs, chunk=lanes, unroll=unroll, native=native)
         return f, jax.vmap(ravel_pytree(template)[1])(g)
     if inits is None:
         data = as_dataset(template, u, y)
@@ -173,6 +179,7 @@ def ensemble_loss_and_grad(
     chunk: int = LANE_CHUNK,
     unroll: int = LANE_UNROLL,
     workers: int | None = None,
+    native: bool | None = None,
 ):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
@@ -195,6 +202,10 @@ def ensemble_loss_and_grad(
         its own host thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off).
         Inside `jit`, or with parts of fewer than about 1e6 network-steps, the members run as
         one call.
+    - `native`: lane layout only: run it in the native CPU kernel (`jaxdrn._native`: C++ built
+        on first use, the same F and gradient to rounding, faster). None (default): where it
+        works, unless the environment variable `JAXDRN_NATIVE=0`; False: the XLA lane pass;
+        True: the kernel or an error.
 
     **Returns:**
 
@@ -208,6 +219,8 @@ def ensemble_loss_and_grad(
     workers = default_workers() if workers is None else check_positive_int("workers", workers)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     template = jax.tree_util.tree_map(lambda a: a[0], models)
+    # chosen here, not in the jitted pass, so that JAXDRN_NATIVE counts at every call
+    native = bool(fast) and native_choice(template, template.w1.dtype, native)
     records = model_records(template, u, y)
     inits = None
     if records is not None:
@@ -219,7 +232,7 @@ def ensemble_loss_and_grad(
             raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
         u, y = _convert_data(models, u, y)
         check_data(u, y)
-    run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll, inits)
+    run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll, inits, native)
     if not fast:  # only the lane pass is split: see in_workers on programs with parallel ops
         return run(models)
     # a part worth a thread: a full lane chunk and ~1e6 network-steps (tens of ms), against

@@ -23,8 +23,9 @@ update's rate. In float32: 28 ns, of which rollout 11.5 (tanh 6), update 16.6. S
 rollout and the update in separate fused loops, as XLA makes them, one core can do no better
 than tanh plus streaming, about 40 ns (25 M network-steps/s) in float64 and 19 ns (54 M/s) in
 float32. The fixed cost of XLA:CPU's 17 kernels a loop iteration (two steps) is included in
-those times: about 0.08 us a kernel (one reduction for c and eq. (14)'s coefficients instead
-of three, two kernels fewer, made the pass 1-2 % faster), some 6 ns a network-step. Tried
+those times: about 0.021 us a kernel, some 1.4 ns a network-step (quiet run of `kernel_parts`;
+one reduction for c and eq. (14)'s coefficients instead of three, two kernels fewer, made the
+pass 1-2 % faster). Tried
 and slower (measured, not kept): sums over the hidden units written as adds (XLA then
 recomputed the tanh inside every (P, B) loop: 2.5x slower); a period form that reads each
 (P, B) array once per p steps (eq. 14's coefficients are scalars per member, so s(t0 + j) is a
@@ -35,6 +36,22 @@ loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes.
 One compiled call runs on one core: to use several, `in_workers` splits the members into parts
 dispatched from host threads, one per core. `groups` > 1 (independent loops in one program) is
 kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
+
+On a CPU, `want="grad"` and `"loss"` run by default in a native kernel instead
+(`jaxdrn._native`, lanes.cc: an XLA FFI custom call built on first use), the XLA pass being
+its reference and fallback. There a block of 16 members (float64; 32 in float32: four AVX2
+registers) runs all Q steps with its whole state (outputs, the h x P ring, the gradient) in
+L1, so eq. (14)'s update no longer streams through memory: it costs its loads, stores and
+FMAs, and the rollout its tanh (the kernel's own, an expm1 by Taylor series and one division,
+within 5 ulp; XLA's is within 7). F and the gradient agree with this pass to rounding (about
+1e-15 relative in float64, tests/test_native.py). Measured side by side on the shared 2-core
+machine (one core, K = 256-1024, Q = 1000, CPU ns per network-step, under load): 45-50
+against 58-83 in float64, 19-21 against 27-41 in float32. Not kept there: a tile of 8 steps
+per pass over the sensitivity rows (each row's recursion in registers: 52 against 48 ns,
+compiled 4x longer), one register per block (latency-bound rollout: 32 against 26 ns),
+blocks as 512-bit GCC vectors on AVX2 (partly scalarised: 4.4x slower), one division for two
+tanh (2x slower as compiled), the coefficients copied to local arrays (kept on the stack:
+63 against 41 ns).
 """
 
 from __future__ import annotations
@@ -48,10 +65,14 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from . import _native
 from ._drn import DRN
 from ._loss import RawSeq, SeqData
 
 WANTS = ("grad", "gn", "loss")
+# Threads the native kernel splits one call's member blocks over (in_workers already runs one
+# call per core from host threads).
+NATIVE_THREADS = 1
 
 
 def supported(models: DRN) -> bool:
@@ -167,6 +188,50 @@ def _reader(template: DRN, seq: RawSeq | SeqData, dtype):
     return tuple(seq.p0[k] for k in range(seq.p0.shape[0])), (seq.u, seq.y), read
 
 
+def native_choice(template: DRN, dtype, native: bool | None = None) -> bool:
+    """Whether the lane pass of this configuration runs the native kernel (`want` "grad"/"loss").
+
+    **Arguments:**
+
+    - `template`: a DRN of the configuration.
+    - `dtype`: the parameters' dtype.
+    - `native`: None: where usable, as `JAXDRN_NATIVE` says (`jaxdrn._native.usable`); False:
+        never; True: always (RuntimeError where it cannot run).
+
+    **Returns:**
+
+    The choice. It is made when a computation is traced, so a jitted function keeps it.
+    """
+    if native is False:
+        return False
+    fits = len(template.feedback_delays) > 0
+    if native is None:
+        return _native.usable(dtype, fits)
+    if not (fits and _native.library() is not None):
+        raise RuntimeError("`native=True` but the native lane kernel cannot run this case.")
+    return True
+
+
+def _streams(template: DRN, seq: RawSeq | SeqData, dtype):
+    """What the native kernel reads of one experiment: (z_in (Q, di), yn (Q,), w (Q,), c0 (h,)).
+
+    The same quantities `_reader` hands the XLA pass step by step, built for all Q at once
+    (O(Q di) memory, the size of the data itself).
+    """
+    if isinstance(seq, SeqData):
+        return seq.z_in.astype(dtype), seq.yn[:, 0], seq.w[:, 0], seq.c0[:, 0]
+    pt = template._scale_in(seq.u.astype(dtype))  # (Q, n_in)
+    hi, q = seq.p0.shape[0], pt.shape[0]
+    full = jnp.concatenate(
+        [seq.p0[::-1].astype(dtype), pt]
+    )  # full[hi + t] = pt(t), p0[k] = pt(-1-k)
+    z_in = jnp.concatenate([full[hi - d : hi - d + q] for d in template.input_delays], axis=1)
+    out_sc = template.output_scaling
+    wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
+    yn = template._unscale_out(seq.y.astype(dtype))[:, 0]
+    return z_in, yn, jnp.full((q,), wgt, dtype), seq.c0[:, 0]
+
+
 def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
     """One chunk of B members, flat weights xc (P, B): F (B,) and, by `want`, the derivatives.
 
@@ -277,8 +342,9 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
 
 
 def lanes_pass(
-    template: DRN, xs, seqs: list[RawSeq], *, want: str, chunk: int, unroll: int = 1, groups=1
-):
+    template: DRN, xs, seqs: list[RawSeq], *, want: str, chunk: int, unroll: int = 1, groups=1,
+    native: bool | None = None,
+):  # fmt: skip
     """F (and its derivatives) for K flat parameter vectors of one configuration, in lanes.
 
     **Arguments:**
@@ -293,11 +359,21 @@ def lanes_pass(
     - `groups`: independent loops the chunks are split into, in one program; `None` for one
       per CPU core (`default_groups`). XLA:CPU ran such loops one after another (measured), so
       1 is the default; `in_workers` is what uses several cores.
+    - `native`: `want="grad"` and `"loss"` only: run the native CPU kernel (`jaxdrn._native`)
+      instead of the XLA pass. None (default): where it is usable (`JAXDRN_NATIVE` decides,
+      see `jaxdrn._native`); False: the XLA pass; True: the kernel or an error. `chunk`,
+      `unroll` and `groups` apply to the XLA pass only.
 
     **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
     """
     if want not in WANTS:
         raise ValueError(f"`want` must be one of {WANTS}; got {want!r}.")
+    if want != "gn" and native_choice(template, xs.dtype, native):
+        streams = [_streams(template, s, xs.dtype) for s in seqs]
+        return _native.lanes_call(
+            xs, streams, hidden=template.hidden, delays=template.feedback_delays, want=want,
+            threads=NATIVE_THREADS,
+        )  # fmt: skip
     k, p = xs.shape
     b = min(chunk, k)
     n = -(-k // b)
@@ -320,7 +396,7 @@ def lanes_pass(
 
 
 def lanes_loss_and_flat_grad(
-    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1
+    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1, native=None
 ):
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
@@ -328,7 +404,7 @@ def lanes_loss_and_flat_grad(
 
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`, `unroll`, `groups`: as for `lanes_pass`.
+    - `chunk`, `unroll`, `groups`, `native`: as for `lanes_pass`.
 
     **Returns:**
 
@@ -336,7 +412,9 @@ def lanes_loss_and_flat_grad(
     """
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)
-    return lanes_pass(template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups)
+    return lanes_pass(
+        template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups, native=native
+    )
 
 
 def _experiments(data: SeqData) -> list[SeqData]:

@@ -1,0 +1,394 @@
+// Native CPU kernel for the lane RTRL pass of jaxdrn._rtrl_lanes (F and dF/dx of K single-output
+// DRNs on the same data, eqs. (9)-(14) of the paper), as an XLA FFI custom call.
+//
+// Why a kernel of its own: XLA:CPU runs every step of the lane pass as separate fused loops over
+// (P, 128) arrays, so eq. (14)'s update streams the sensitivity ring through memory five times a
+// step (bandwidth-bound). Here one small block of members (L lanes, a few SIMD registers wide)
+// runs all Q steps with its whole state (outputs, the h x P sensitivity ring, the gradient) in L1,
+// so the update costs its FLOPs only. The arithmetic is the XLA pass's, term for term in the same
+// order (only fused multiply-adds and tanh round differently), so both give F and the gradient to
+// rounding. Built by jaxdrn._native on first use (see build flags there: no -ffast-math).
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+template <typename T>
+struct Traits;
+
+// tanh(x) = e / (e + 2) with e = expm1(2|x|), sign restored. expm1(z) = 2^n expm1(r) + (2^n - 1),
+// z = n ln2 + r, |r| <= ln2 / 2, expm1(r) by its Taylor series (1/k!, degree NT: truncation below
+// the type's rounding); |x| is clamped where tanh rounds to 1. No branch, one division.
+template <>
+struct Traits<double> {
+  using I = int64_t;
+  static constexpr int W = 4;       // lanes per AVX2 register
+  static constexpr int NT = 13;     // r^14 / 14! / r < 2e-17 for |r| <= ln2 / 2
+  static constexpr double CLAMP = 20.0;  // tanh(20) = 1 - 8e-18 rounds to 1
+  static constexpr double MAGIC = 6755399441055744.0;  // 1.5 * 2^52: adds round to an integer
+  static constexpr int MANT = 52;
+  static constexpr I BIAS = 1023;
+  static constexpr double LN2_HI = 6.93147180369123816490e-01;  // ln2 split so that n * hi is exact
+  static constexpr double LN2_LO = 1.90821492927058770002e-10;
+};
+
+template <>
+struct Traits<float> {
+  using I = int32_t;
+  static constexpr int W = 8;
+  static constexpr int NT = 7;  // r^8 / 8! / r < 2e-8 for |r| <= ln2 / 2
+  static constexpr float CLAMP = 9.5f;  // tanh(9.5) = 1 - 1.1e-8 rounds to 1
+  static constexpr float MAGIC = 12582912.0f;  // 1.5 * 2^23
+  static constexpr int MANT = 23;
+  static constexpr I BIAS = 127;
+  static constexpr float LN2_HI = 6.9314575195e-01f;
+  static constexpr float LN2_LO = 1.4286067653e-06f;
+};
+
+// 1/k! for k = 1..NT, each rounded once (at compile time) from the exact k! (exact in double up
+// to 22!); a running product of rounded coefficients put 2 more ulp into tanh (measured).
+template <typename T>
+struct Taylor {
+  T c[Traits<T>::NT];
+  constexpr Taylor() : c() {
+    double f = 1;
+    for (int k = 0; k < Traits<T>::NT; ++k) {
+      f *= k + 1;
+      c[k] = T(1.0 / f);
+    }
+  }
+};
+template <typename T>
+constexpr Taylor<T> kTaylor{};
+
+// One SIMD register of W lanes (GCC vector extensions: AVX2 code with -march=native).
+template <typename T>
+struct Lanes {
+  static constexpr int W = Traits<T>::W;
+  typedef T V __attribute__((vector_size(sizeof(T) * W)));
+  typedef typename Traits<T>::I I __attribute__((vector_size(sizeof(T) * W)));
+};
+
+// a < b ? a : b lane by lane, as one instruction (vminpd / vminps) where there is one
+template <typename V>
+__attribute__((always_inline)) inline V vmin(V a, V b) {
+#ifdef __AVX__
+  if constexpr (sizeof(V) == 32 && sizeof(a[0]) == 8) return (V)_mm256_min_pd((__m256d)a, (__m256d)b);
+  if constexpr (sizeof(V) == 32 && sizeof(a[0]) == 4) return (V)_mm256_min_ps((__m256)a, (__m256)b);
+#endif
+  return a < b ? a : b;
+}
+
+// tanh(x) = num / den (see Traits), sign bit of x apart
+template <typename T, typename V = typename Lanes<T>::V, typename I = typename Lanes<T>::I>
+__attribute__((always_inline)) inline void vtanh_parts(V x, V& num, V& den, I& xsign) {
+  using Tr = Traits<T>;
+  const V zero = V{} + T(0), clamp = zero + Tr::CLAMP, magic = zero + Tr::MAGIC;
+  const I sign = ((I){} + 1) << (8 * sizeof(T) - 1);  // the sign bit alone
+  xsign = (I)x & sign;
+  V ax = (V)((I)x ^ xsign);
+  ax = vmin(ax, clamp);  // NaN -> clamp here, restored at the end
+  V z = ax + ax;
+  V t = z * T(1.4426950408889634) + Tr::MAGIC;  // n = round(z / ln2) sits in t's low bits
+  V n = t - Tr::MAGIC;
+  V r = (z - n * Tr::LN2_HI) - n * Tr::LN2_LO;
+  // expm1(r) = r (1 + r/2! + ... + r^(NT-1)/NT!), by Estrin's scheme (pairs, then pairs of
+  // pairs: a short dependency chain, as the step's feedback loop waits for it)
+  V c[Tr::NT];
+#pragma GCC unroll 16
+  for (int k = 0; k < Tr::NT; ++k) c[k] = zero + kTaylor<T>.c[k];
+  V pw = r;
+#pragma GCC unroll 8
+  for (int len = Tr::NT; len > 1; len = (len + 1) / 2) {
+#pragma GCC unroll 8
+    for (int i = 0; i < len / 2; ++i) c[i] = c[2 * i] + c[2 * i + 1] * pw;
+    if (len % 2) c[len / 2] = c[len - 1];
+    pw = pw * pw;
+  }
+  V em_r = c[0] * r;
+  I bits = ((I)t - (I)magic + Tr::BIAS) << Tr::MANT;  // 2^n: n + bias in the exponent field
+  V two_n = (V)bits;
+  V e = two_n * em_r + (two_n - T(1));
+  num = e;
+  den = e + T(2);
+}
+
+// tanh = num / den with the sign of x; NaN stays NaN
+template <typename V, typename I>
+__attribute__((always_inline)) inline V vtanh_done(V x, V q, I xsign) {
+  V y = (V)((I)q | xsign);
+  return x == x ? y : x;
+}
+
+template <typename T, typename V = typename Lanes<T>::V, typename I = typename Lanes<T>::I>
+__attribute__((always_inline)) inline V vtanh(V x) {
+  V num, den;
+  I xsign;
+  vtanh_parts<T>(x, num, den, xsign);
+  return vtanh_done(x, num / den, xsign);
+}
+
+// A block of members: NV registers side by side. Every step of the recursion waits for the
+// previous step's output (eq. 9's c feeds eq. 11), a chain of ~170 cycles through tanh; NV
+// independent registers keep the core busy meanwhile (one register: latency-bound, measured).
+#ifndef JAXDRN_NV
+#define JAXDRN_NV 4
+#endif
+constexpr int NV = JAXDRN_NV;
+#define FOR_U _Pragma("GCC unroll 8") for (int u = 0; u < NV; ++u)
+
+template <typename T>
+struct Pk {
+  typename Lanes<T>::V v[NV];
+};
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> operator+(const Pk<T>& a, const Pk<T>& b) {
+  Pk<T> r;
+  FOR_U r.v[u] = a.v[u] + b.v[u];
+  return r;
+}
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> operator-(const Pk<T>& a, const Pk<T>& b) {
+  Pk<T> r;
+  FOR_U r.v[u] = a.v[u] - b.v[u];
+  return r;
+}
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> operator*(const Pk<T>& a, const Pk<T>& b) {
+  Pk<T> r;
+  FOR_U r.v[u] = a.v[u] * b.v[u];
+  return r;
+}
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> operator*(const Pk<T>& a, T b) {
+  Pk<T> r;
+  FOR_U r.v[u] = a.v[u] * b;
+  return r;
+}
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> operator-(const Pk<T>& a, T b) {
+  Pk<T> r;
+  FOR_U r.v[u] = a.v[u] - b;
+  return r;
+}
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> splat(T a) {
+  Pk<T> r;
+  FOR_U r.v[u] = typename Lanes<T>::V{} + a;
+  return r;
+}
+
+template <typename T>
+struct Problem {
+  int64_t k, p, m, di, df, h;
+  std::vector<int64_t> delays;
+  const T* xs;      // (K, P) flat parameters, ravel_pytree order: w1 (m, di), w3 (m, df), b1, w2, b2
+  const T* zin;     // (sum Q, di) network inputs z_in(t), all experiments one after another
+  const T* yn;      // (sum Q,) normalised targets
+  const T* wt;      // (sum Q,) weights of eq. (12)
+  const T* c0;      // (E, h): c(-1 - k) of each experiment
+  const int64_t* off;  // (E + 1,) experiment boundaries in the rows above
+  int64_t n_exp;
+  bool grad;
+  T* f;  // (K,)
+  T* g;  // (K, P) when grad
+};
+
+template <typename T>
+constexpr int block_lanes() {
+  return Lanes<T>::W * NV;
+}
+
+// One block of members [k0, k0 + block_lanes) (lanes past K copy member K - 1 and are not
+// written back).
+template <typename T, int DF>
+void run_block(const Problem<T>& pr, int64_t k0) {
+  using X = Pk<T>;
+  constexpr int W = Lanes<T>::W;
+  constexpr int L = block_lanes<T>();
+  const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df, h = pr.h, P = pr.p;
+  const X zero = splat<T>(0), one = splat<T>(1);
+  std::vector<X> x(P), slots(pr.grad ? h * P : 0), g(pr.grad ? P : 0);
+  for (int64_t q = 0; q < P; ++q)
+    for (int l = 0; l < L; ++l) x[q].v[l / W][l % W] = pr.xs[std::min(k0 + l, pr.k - 1) * P + q];
+  const X* w1 = x.data();
+  const X* w3 = w1 + m * di;
+  const X* b1 = w3 + m * df;
+  const X* w2 = b1 + m;
+  const X b2 = w2[m];
+  std::vector<X> y(m), delta(m), cring(h), zfb(df), coef(df);
+  std::vector<int64_t> srcs(df);
+  X ftot = zero;
+  for (int64_t e = 0; e < pr.n_exp; ++e) {
+    for (int64_t kk = 0; kk < h; ++kk) cring[((-1 - kk) % h + h) % h] = splat(pr.c0[e * h + kk]);
+    std::fill(slots.begin(), slots.end(), zero);  // s(-k) = 0: initial conditions fixed
+    X fe = zero;
+    for (int64_t t = pr.off[e], tl = 0; t < pr.off[e + 1]; ++t, ++tl) {
+      const T* zi = pr.zin + t * di;
+      for (int64_t kk = 0; kk < df; ++kk) zfb[kk] = cring[((tl - pr.delays[kk]) % h + h) % h];
+      for (int64_t j = 0; j < m; ++j) {  // eq. (11), then eqs. (10), (9)
+        X n = b1[j];
+        for (int64_t i = 0; i < di; ++i) n = n + w1[j * di + i] * zi[i];
+        for (int64_t kk = 0; kk < df; ++kk) n = n + w3[j * df + kk] * zfb[kk];
+        X yj;
+        FOR_U yj.v[u] = vtanh<T>(n.v[u]);
+        y[j] = yj;
+        delta[j] = w2[j] * (one - yj * yj);
+      }
+      X c = zero;
+      for (int64_t j = 0; j < m; ++j) c = c + w2[j] * y[j];
+      c = c + b2;
+      const X r = c - pr.yn[t];
+      const X wr = r * pr.wt[t];
+      fe = fe + wr * r;
+      cring[tl % h] = c;
+      if (!pr.grad) continue;
+      for (int64_t kk = 0; kk < df; ++kk) {  // de c / dc(t - d_k) = sum_j delta_j w3[j, k]
+        X a = zero;
+        for (int64_t j = 0; j < m; ++j) a = a + delta[j] * w3[j * df + kk];
+        coef[kk] = a;
+        int64_t s = (tl - pr.delays[kk]) % h;
+        srcs[kk] = (s < 0 ? s + h : s) * P;
+      }
+      const X wr2 = wr * T(2);
+      X* dst = slots.data() + (tl % h) * P;
+      const X* sl = slots.data();
+      // eq. (14): s(t) = explicit de c/dx + sum_k coef_k s(t - d_k), then eq. (13)'s sum.
+      // The slot written is s(t - h)'s, read (when h is a delay) before it is overwritten.
+      auto row = [&](int64_t q, const X& ex) __attribute__((always_inline)) {
+        X s = ex;
+        for (int64_t kk = 0; kk < df; ++kk) s = s + coef[kk] * sl[srcs[kk] + q];
+        dst[q] = s;
+        g[q] = g[q] + wr2 * s;  // eq. (13), summed over the experiments too
+      };
+      int64_t q = 0;
+      for (int64_t j = 0; j < m; ++j)
+        for (int64_t i = 0; i < di; ++i) row(q++, delta[j] * zi[i]);
+      for (int64_t j = 0; j < m; ++j)
+        for (int64_t kk = 0; kk < df; ++kk) row(q++, delta[j] * zfb[kk]);
+      for (int64_t j = 0; j < m; ++j) row(q++, delta[j]);
+      for (int64_t j = 0; j < m; ++j) row(q++, y[j]);
+      row(q++, one);
+    }
+    ftot = ftot + fe;
+  }
+  for (int l = 0; l < L && k0 + l < pr.k; ++l) {
+    pr.f[k0 + l] = ftot.v[l / W][l % W];
+    if (pr.grad)
+      for (int64_t q = 0; q < P; ++q) pr.g[(k0 + l) * P + q] = g[q].v[l / W][l % W];
+  }
+}
+
+template <typename T, int DF>
+struct Stepwise {
+  static void run(const Problem<T>& pr, int64_t k0) { run_block<T, DF>(pr, k0); }
+};
+
+template <typename T, typename Block>
+void run_all(const Problem<T>& pr, int64_t threads) {
+  constexpr int L = block_lanes<T>();
+  const int64_t blocks = (pr.k + L - 1) / L;
+  threads = std::max<int64_t>(1, std::min(threads, blocks));
+  auto part = [&](int64_t i) {
+    for (int64_t b = i; b < blocks; b += threads) Block::run(pr, b * L);
+  };
+  if (threads == 1) return part(0);
+  std::vector<std::thread> pool;
+  for (int64_t i = 1; i < threads; ++i) pool.emplace_back(part, i);
+  part(0);
+  for (auto& th : pool) th.join();
+}
+
+template <ffi::DataType DT>
+ffi::Error LanesImpl(ffi::Buffer<DT> xs, ffi::Buffer<DT> zin, ffi::Buffer<DT> yn, ffi::Buffer<DT> wt,
+                 ffi::Buffer<DT> c0, ffi::Buffer<ffi::S64> off, ffi::ResultBuffer<DT> f,
+                 ffi::ResultBuffer<DT> g, int64_t m, ffi::Span<const int64_t> delays,
+                 int64_t want_grad, int64_t threads) {
+  using T = ffi::NativeType<DT>;
+  auto xd = xs.dimensions(), zd = zin.dimensions(), cd = c0.dimensions();
+  if (xd.size() != 2 || zd.size() != 2 || cd.size() != 2)
+    return ffi::Error::InvalidArgument("jaxdrn lanes: xs, zin and c0 must be 2-d");
+  Problem<T> pr;
+  pr.k = xd[0];
+  pr.p = xd[1];
+  pr.m = m;
+  pr.di = zd[1];
+  pr.df = static_cast<int64_t>(delays.size());
+  pr.h = cd[1];
+  pr.delays.assign(delays.begin(), delays.end());
+  pr.n_exp = cd[0];
+  if (pr.p != m * (pr.di + pr.df + 2) + 1 || pr.df < 1 || pr.h < 1 ||
+      static_cast<int64_t>(off.element_count()) != pr.n_exp + 1)
+    return ffi::Error::InvalidArgument("jaxdrn lanes: inconsistent shapes");
+  for (int64_t d : pr.delays)
+    if (d < 1 || d > pr.h) return ffi::Error::InvalidArgument("jaxdrn lanes: bad delay");
+  pr.xs = xs.typed_data();
+  pr.zin = zin.typed_data();
+  pr.yn = yn.typed_data();
+  pr.wt = wt.typed_data();
+  pr.c0 = c0.typed_data();
+  pr.off = off.typed_data();
+  pr.grad = want_grad != 0;
+  pr.f = f->typed_data();
+  pr.g = g->typed_data();
+  if (pr.grad && static_cast<int64_t>(g->element_count()) != pr.k * pr.p)
+    return ffi::Error::InvalidArgument("jaxdrn lanes: gradient output has the wrong size");
+  switch (pr.df) {  // the common feedback-delay counts with the inner loops unrolled
+    case 1: run_all<T, Stepwise<T, 1>>(pr, threads); break;
+    case 2: run_all<T, Stepwise<T, 2>>(pr, threads); break;
+    default: run_all<T, Stepwise<T, 0>>(pr, threads); break;
+  }
+  return ffi::Error::Success();
+}
+
+template <typename T>
+void tanh_array(const T* x, T* y, int64_t n) {
+  using V = typename Lanes<T>::V;
+  constexpr int W = Lanes<T>::W;
+  int64_t i = 0;
+  for (; i + W <= n; i += W) {
+    V v;
+    std::memcpy(&v, x + i, sizeof(V));
+    v = vtanh<T>(v);
+    std::memcpy(y + i, &v, sizeof(V));
+  }
+  V v = V{};
+  for (int l = 0; i + l < n; ++l) v[l] = x[i + l];
+  v = vtanh<T>(v);
+  for (int l = 0; i + l < n; ++l) y[i + l] = v[l];
+}
+
+}  // namespace
+
+#define JAXDRN_BIND(DT)                              \
+  ffi::Ffi::Bind()                                   \
+      .Arg<ffi::Buffer<DT>>()                        \
+      .Arg<ffi::Buffer<DT>>()                        \
+      .Arg<ffi::Buffer<DT>>()                        \
+      .Arg<ffi::Buffer<DT>>()                        \
+      .Arg<ffi::Buffer<DT>>()                        \
+      .Arg<ffi::Buffer<ffi::S64>>()                  \
+      .Ret<ffi::Buffer<DT>>()                        \
+      .Ret<ffi::Buffer<DT>>()                        \
+      .Attr<int64_t>("m")                            \
+      .Attr<ffi::Span<const int64_t>>("delays")      \
+      .Attr<int64_t>("want_grad")                    \
+      .Attr<int64_t>("threads")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdrn_lanes_f64, LanesImpl<ffi::F64>, JAXDRN_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdrn_lanes_f32, LanesImpl<ffi::F32>, JAXDRN_BIND(ffi::F32));
+
+// The kernel's tanh on an array, for measuring its error (tests, benchmarks/limits.py).
+extern "C" void jaxdrn_tanh_f64(const double* x, double* y, int64_t n) { tanh_array(x, y, n); }
+extern "C" void jaxdrn_tanh_f32(const float* x, float* y, int64_t n) { tanh_array(x, y, n); }

@@ -1,0 +1,176 @@
+"""The native CPU kernel of the lane pass (jaxdrn._native) against the XLA lane pass, finite
+differences and its own tanh's error; and the fallback to the XLA pass where it cannot run."""
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import jaxdrn
+from jaxdrn import DRN, _native
+from jaxdrn import _rtrl_lanes as lanes
+from jaxdrn._loss import as_dataset, raw_sequences
+from jaxdrn._rtrl_lanes import lanes_pass, member_fn
+
+needs_kernel = pytest.mark.skipif(
+    _native.mode() == "0" or _native.library() is None,
+    reason="native lane kernel not built here (no compiler, not x86-64 AVX2, or JAXDRN_NATIVE=0)",
+)
+
+CONFIGS = [
+    dict(input_scaling=(0.2, 1.5), output_scaling=(0.1, 3.0)),  # the paper's delays, scaled
+    dict(n_in=2, input_delays=(0, 2), feedback_delays=(1, 3)),  # a delay that is not used
+    dict(input_delays=(1,), feedback_delays=(2,)),  # one delay each, no instantaneous input
+    dict(feedback_delays=(1, 2, 3)),  # the generic (not unrolled) delay count
+]
+
+
+def _case(cfg, k, hidden=4, seed=0, dtype=jnp.float64):
+    rng = np.random.default_rng(seed)
+    template = DRN(hidden, key=jax.random.PRNGKey(seed), dtype=dtype, **cfg)
+    draw = lambda a: jnp.asarray(rng.uniform(-0.8, 0.8, (k,) + a.shape), dtype)
+    xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(jax.tree_util.tree_map(draw, template))
+    # two experiments of different lengths (F sums over them), each from its own history
+    us = [rng.normal(size=(q, template.n_in)).astype(dtype) for q in (37, 11)]
+    ys = [np.tanh(np.cumsum(u[:, :1], 0) * 0.3)[:, 0].astype(dtype) for u in us]
+    return template, xs, us, ys
+
+
+def _run(template, xs, seqs, want, native):
+    fn = jax.jit(lambda x: lanes_pass(template, x, seqs, want=want, chunk=4, native=native))
+    return fn(xs)
+
+
+@needs_kernel
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_native_equals_xla_lane_pass_float64(cfg):
+    # K = 11: one full block of members and a padded one (16 lanes a block in float64)
+    template, xs, us, ys = _case(cfg, k=11)
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    seqs[1] = seqs[1]._replace(c0=seqs[1].c0 + 0.25)  # a nonzero initial output history
+    for want in ("grad", "loss"):
+        a = _run(template, xs, seqs, want, False)
+        b = _run(template, xs, seqs, want, True)
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_allclose(y, x, rtol=1e-11, atol=1e-13 * float(jnp.max(jnp.abs(x))))
+
+
+@needs_kernel
+def test_native_gradient_matches_finite_differences():
+    # central differences of F in float64 along every parameter of two members
+    template, xs, us, ys = _case(CONFIGS[0], k=2, hidden=3, seed=3)
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    f, g = _run(template, xs, seqs, "grad", True)
+    loss = jax.jit(lambda x: lanes_pass(template, x, seqs, want="loss", chunk=4, native=True)[0])
+    eps = 1e-6
+    eye = jnp.eye(xs.shape[1], dtype=xs.dtype)
+    for i in range(xs.shape[1]):
+        fd = (loss(xs + eps * eye[i]) - loss(xs - eps * eye[i])) / (2 * eps)
+        np.testing.assert_allclose(g[:, i], fd, rtol=2e-6, atol=2e-7 * float(jnp.max(f)))
+
+
+@needs_kernel
+def test_native_float32_and_prepared_data_under_vmap(monkeypatch):
+    # float32, and the vmap hook of the training engine (prepared data, zero-weight padding)
+    template, xs, us, ys = _case(CONFIGS[0], k=9, seed=5, dtype=jnp.float32)
+    data = as_dataset(template, us, ys)
+    outs = {}
+    for native in (False, True):
+        monkeypatch.setattr(lanes, "native_choice", lambda *a, n=native, **k: n)
+        hook = member_fn(template, "grad", chunk=4)
+        outs[native] = jax.jit(jax.vmap(hook, (0, None)))(xs, data)
+    for a, b in zip(outs[False], outs[True], strict=True):
+        np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(a))))
+
+
+@needs_kernel
+def test_native_nan_parameter_gives_nan():
+    # a diverged member stays visible (the kernel's tanh keeps NaN), the others are untouched
+    template, xs, us, ys = _case(CONFIGS[0], k=3)
+    seqs = raw_sequences(template, us[0], ys[0])
+    xs = xs.at[1, 0].set(jnp.nan)
+    f, g = (np.asarray(a) for a in _run(template, xs, seqs, "grad", True))
+    assert np.isnan(f[1]) and np.all(np.isfinite(f[[0, 2]])) and np.all(np.isfinite(g[[0, 2]]))
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype, bound", [(np.float64, 5.0), (np.float32, 5.0)])
+def test_native_tanh_error_in_ulp(dtype, bound):
+    # against tanh in extended precision; measured max 4.5 ulp (float64) and 3.9 (float32),
+    # XLA:CPU's own tanh 6.6 / 4.4 on the same points
+    rng = np.random.default_rng(0)
+    x = np.concatenate(
+        [rng.uniform(-1, 1, 200_000), rng.uniform(-25, 25, 200_000), rng.normal(0, 1e-3, 50_000)]
+    ).astype(dtype)
+    x = np.concatenate(
+        [x, np.array([0.0, -0.0, 1e-300 if dtype == np.float64 else 1e-40, 20, -20])]
+    )
+    x = x.astype(dtype)
+    ref = np.tanh(x.astype(np.longdouble))
+    ulp = np.spacing(np.abs(ref).astype(dtype)).astype(np.longdouble)
+    err = np.abs(_native.tanh(x).astype(np.longdouble) - ref) / ulp
+    assert float(err.max()) <= bound
+    special = _native.tanh(np.array([np.nan, np.inf, -np.inf, -0.0], dtype))
+    assert np.isnan(special[0]) and list(special[1:3]) == [1.0, -1.0] and np.signbit(special[3])
+
+
+@needs_kernel
+def test_ensemble_loss_and_grad_native_and_xla_agree():
+    # the public entry point with records (each from its own initial window), both paths
+    keys = jax.random.split(jax.random.PRNGKey(2), 6)
+    models = jaxdrn.init_ensemble(keys, 4, input_scaling=(0.0, 2.0), output_scaling=(0.5, 2.0))
+    rng = np.random.default_rng(2)
+    u, y = rng.normal(size=(60, 1)), np.sin(np.arange(60) * 0.2)
+    ref = jaxdrn.ensemble_loss_and_grad(models, u, y, native=False)
+    out = jaxdrn.ensemble_loss_and_grad(models, u, y, native=True)
+    np.testing.assert_allclose(out[0], ref[0], rtol=1e-12)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(out[1]), leaves(ref[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+
+
+def test_forced_off_runs_the_xla_pass(monkeypatch):
+    # JAXDRN_NATIVE=0: the kernel is never called (it would raise here), the results stand
+    monkeypatch.setenv("JAXDRN_NATIVE", "0")
+    monkeypatch.setattr(_native, "lanes_call", lambda *a, **k: 1 / 0)
+    template, xs, us, ys = _case(CONFIGS[0], k=3)
+    seqs = raw_sequences(template, us[0], ys[0])
+    f, g = lanes_pass(template, xs, seqs, want="grad", chunk=2)
+    ref = jax.vmap(lambda x: jax.value_and_grad(lambda z: _sse(template, z, us[0], ys[0]))(x))(xs)
+    np.testing.assert_allclose(f, ref[0], rtol=1e-10)
+    np.testing.assert_allclose(g, ref[1], rtol=1e-8, atol=1e-10 * float(jnp.max(jnp.abs(ref[1]))))
+    assert not _native.usable(jnp.float64)
+
+
+def _sse(template, x, u, y):
+    model = ravel_pytree(template)[1](x)
+    from jaxdrn._bptt import total_sse
+
+    return total_sse(model, as_dataset(model, u, y))
+
+
+def test_fallback_when_the_build_fails(monkeypatch, caplog):
+    # no compiler: logged at debug level, the XLA pass runs; JAXDRN_NATIVE=1 makes it an error
+    monkeypatch.setattr(_native, "_STATE", {})
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("JAXDRN_CACHE", "/nonexistent/cache")
+    monkeypatch.delenv("JAXDRN_NATIVE", raising=False)
+    with caplog.at_level(logging.DEBUG, logger="jaxdrn.native"):
+        assert _native.library() is None
+        assert not _native.usable(jnp.float64)
+    assert "XLA pass" in caplog.text
+    template, xs, us, ys = _case(CONFIGS[0], k=2)
+    seqs = raw_sequences(template, us[0], ys[0])
+    f, g = lanes_pass(template, xs, seqs, want="grad", chunk=2)
+    assert f.shape == (2,) and g.shape == xs.shape
+    monkeypatch.setenv("JAXDRN_NATIVE", "1")
+    with pytest.raises(RuntimeError, match="JAXDRN_NATIVE=1"):
+        _native.usable(jnp.float64)
+    with pytest.raises(RuntimeError, match="native=True"):
+        lanes_pass(template, xs, seqs, want="grad", chunk=2, native=True)
+    monkeypatch.setenv("JAXDRN_NATIVE", "yes")
+    with pytest.raises(ValueError, match="JAXDRN_NATIVE"):
+        _native.mode()
