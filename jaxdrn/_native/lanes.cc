@@ -266,20 +266,31 @@ void run_block(const Problem<T>& pr, int64_t k0) {
       const X* sl = slots.data();
       // eq. (14): s(t) = explicit de c/dx + sum_k coef_k s(t - d_k), then eq. (13)'s sum.
       // The slot written is s(t - h)'s, read (when h is a delay) before it is overwritten.
-      auto row = [&](int64_t q, const X& ex) __attribute__((always_inline)) {
-        X s = ex;
-        for (int64_t kk = 0; kk < df; ++kk) s = s + coef[kk] * sl[srcs[kk] + q];
-        dst[q] = s;
-        g[q] = g[q] + wr2 * s;  // eq. (13), summed over the experiments too
+      // register by register (a whole row's work on one register before the next: fewer live
+      // values than op by op across the block)
+      using V = typename Lanes<T>::V;
+      auto row = [&](int64_t q, auto ex) __attribute__((always_inline)) {
+        FOR_U {
+          V s = ex(u);
+          for (int64_t kk = 0; kk < df; ++kk) s = s + coef[kk].v[u] * sl[srcs[kk] + q].v[u];
+          dst[q].v[u] = s;
+          g[q].v[u] = g[q].v[u] + wr2.v[u] * s;  // eq. (13), summed over the experiments too
+        }
       };
       int64_t q = 0;
       for (int64_t j = 0; j < m; ++j)
-        for (int64_t i = 0; i < di; ++i) row(q++, delta[j] * zi[i]);
+        for (int64_t i = 0; i < di; ++i)
+          row(q++, [&](int u) __attribute__((always_inline)) { return delta[j].v[u] * zi[i]; });
       for (int64_t j = 0; j < m; ++j)
-        for (int64_t kk = 0; kk < df; ++kk) row(q++, delta[j] * zfb[kk]);
-      for (int64_t j = 0; j < m; ++j) row(q++, delta[j]);
-      for (int64_t j = 0; j < m; ++j) row(q++, y[j]);
-      row(q++, one);
+        for (int64_t kk = 0; kk < df; ++kk)
+          row(q++, [&](int u) __attribute__((always_inline)) {
+            return delta[j].v[u] * zfb[kk].v[u];
+          });
+      for (int64_t j = 0; j < m; ++j)
+        row(q++, [&](int u) __attribute__((always_inline)) { return delta[j].v[u]; });
+      for (int64_t j = 0; j < m; ++j)
+        row(q++, [&](int u) __attribute__((always_inline)) { return y[j].v[u]; });
+      row(q++, [&](int u) __attribute__((always_inline)) { return one.v[u]; });
     }
     ftot = ftot + fe;
   }
