@@ -42,9 +42,10 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import jaxdrn
+from jaxdrn import DRN, _native
 from jaxdrn._loss import as_dataset, raw_sequences
 from jaxdrn._rtrl import gauss_newton, rtrl_loss_and_flat_grad
-from jaxdrn._rtrl_lanes import default_workers, lanes_pass, member_fn
+from jaxdrn._rtrl_lanes import default_workers, lanes_pass, member_fn, native_choice
 
 NAME = "limits"
 M = 10
@@ -201,8 +202,14 @@ def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
     u, y = _signals(q, dt)
     # called eagerly, as a user calls it: inside jit the members run as one call
     api = jaxdrn.ensemble_loss_and_grad
-    one = lambda: api(models, u, y, workers=1)
-    t = timed({"workers=1": one, "default": lambda: api(models, u, y)}, repeats)
+    fns = {
+        "workers=1": lambda: api(models, u, y, workers=1),
+        "default": lambda: api(models, u, y),
+        # the XLA lane pass, the baseline of the native kernel, in the same run
+        "xla, workers=1": lambda: api(models, u, y, workers=1, native=False),
+        "xla, default": lambda: api(models, u, y, native=False),
+    }
+    t = timed(fns, repeats)
     for v in t.values():
         v["msteps_per_s"] = k * q / v["wall_s"] / 1e6
         v["msteps_per_s_best"] = k * q / v["wall_min_s"] / 1e6
@@ -215,6 +222,8 @@ def ensemble_gradient(k: int, q: int, repeats: int) -> dict:
     out = {"K": k, "Q": q, "workers_default": default_workers()}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         out[name] = _gradient_case(k, q, dt, repeats)
+        template = DRN(M, key=jax.random.key(0), dtype=dt)
+        out[f"native_{name}"] = native_choice(template, dt)  # what "default" ran
     return out
 
 
@@ -267,7 +276,7 @@ def _lane_case(k: int, q: int, dt, seed: int):
 
 def _reverse_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
     u, y, template, xs, seqs = _lane_case(k, q, dt, 0)
-    rtrl = jax.jit(lambda x: lanes_pass(template, x, seqs, want="grad", chunk=chunk))
+    rtrl = jax.jit(lambda x: lanes_pass(template, x, seqs, want="grad", chunk=chunk, native=False))
 
     def adjoint(x):
         lanes = x.reshape(-1, chunk, x.shape[1]).transpose(0, 2, 1)
@@ -327,7 +336,7 @@ def _per_element_ns(fn, shape, dt, steps: int, repeats: int) -> float:
 def _parts_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
     _, _, template, xs, seqs = _lane_case(k, q, dt, 3)
     fns = {
-        w: jax.jit(lambda x, w=w: lanes_pass(template, x, seqs, want=w, chunk=chunk))
+        w: jax.jit(lambda x, w=w: lanes_pass(template, x, seqs, want=w, chunk=chunk, native=False))
         for w in ("grad", "loss")
     }
     t = timed({w: (lambda f=f: f(xs)) for w, f in fns.items()}, repeats)
@@ -352,9 +361,48 @@ def _parts_case(k: int, q: int, dt, repeats: int, chunk: int) -> dict:
     }
 
 
+def _ulp_error(y, x) -> float:
+    """Max error of tanh values y at x in units in the last place (extended-precision tanh)."""
+    ref = np.tanh(x.astype(np.longdouble))
+    ulp = np.spacing(np.abs(ref).astype(x.dtype)).astype(np.longdouble)
+    return float(np.max(np.abs(np.asarray(y).astype(np.longdouble) - ref) / ulp))
+
+
+def _native_parts_case(k: int, q: int, dt, repeats: int) -> dict | None:
+    """The native kernel's gradient against its rollout alone, one call (one core), and its
+    tanh alone (CPU ns per element over a large array); its tanh's error next to XLA's."""
+    _, _, template, xs, seqs = _lane_case(k, q, dt, 3)
+    if not native_choice(template, xs.dtype):
+        return None
+    fns = {
+        w: jax.jit(lambda x, w=w: lanes_pass(template, x, seqs, want=w, chunk=128, native=True))
+        for w in ("grad", "loss")
+    }
+    t = timed({w: (lambda f=f: f(xs)) for w, f in fns.items()}, repeats)
+    ns = {w: v["cpu_s"] / (k * q) * 1e9 for w, v in t.items()}
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1, 1, 10**6), rng.uniform(-25, 25, 10**6)]).astype(dt)
+    # the time on an L1-sized array, many calls (a large one measures memory and page faults)
+    xs_small = x[:: x.size // 2048].copy()
+    reps = 500
+    many = lambda: [_native.tanh(xs_small) for _ in range(reps)]
+    tt = timed({"tanh": many}, repeats)["tanh"]
+    return {
+        "grad_ns_per_step": ns["grad"],
+        "loss_ns_per_step": ns["loss"],
+        "sensitivity_ns_per_step": ns["grad"] - ns["loss"],
+        "tanh_ns_per_step": tt["cpu_s"] / (reps * xs_small.size) * 1e9 * M,
+        "grad_msteps_per_cpu_s": 1e3 / ns["grad"],
+        "tanh_max_ulp": _ulp_error(_native.tanh(x), x),
+        "xla_tanh_max_ulp": _ulp_error(jax.jit(jnp.tanh)(x), x),
+    }
+
+
 def kernel_parts(k: int, q: int, repeats: int, chunk: int = 128) -> dict:
     """Where the lane gradient's time goes, per network-step, one core (one compiled call).
 
+    The XLA lane pass (`native=False`) and, where it is built, the native kernel
+    (`jaxdrn._native`, `native_float64` / `native_float32`).
     The gradient pass against the same pass without sensitivities (`want="loss"`: the rollout
     of eqs. 9-11 and F alone), so their difference is eq. (14)'s update and eq. (13); the tanh
     alone (the forward's ten per network-step, in an XLA loop over (m, chunk) arrays); and
@@ -365,6 +413,9 @@ def kernel_parts(k: int, q: int, repeats: int, chunk: int = 128) -> dict:
     out = {"K": k, "Q": q, "chunk": chunk}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         out[name] = _parts_case(k, q, dt, repeats, chunk)
+        native = _native_parts_case(k, q, dt, repeats)
+        if native is not None:
+            out[f"native_{name}"] = native
     return out
 
 
@@ -538,6 +589,11 @@ def summary(res: dict) -> dict:
             eg[name]["workers=1"]["wall_s"] / eg[name]["default"]["wall_s"]
         )
         s[f"grad_{name}_msteps_per_cpu_s"] = eg[name]["default"]["msteps_per_cpu_s"]
+        if "xla, default" in eg[name]:
+            s[f"grad_{name}_xla_msteps_per_s"] = eg[name]["xla, default"]["msteps_per_s"]
+            s[f"grad_{name}_native_over_xla"] = (
+                eg[name]["xla, default"]["wall_s"] / eg[name]["default"]["wall_s"]
+            )
     lm = res["lm_vs_pyrenn"]
     if "pyrenn_over_jaxdrn" in lm:
         s["lm_iteration_pyrenn_over_jaxdrn"] = lm["pyrenn_over_jaxdrn"]
@@ -781,6 +837,59 @@ def _parts_table(res: dict) -> list[str]:
     return out
 
 
+# FLOP of the native kernel's tanh (float64: clamp, reduction, Estrin degree 12, 2^n, one
+# division; float32: degree 6), counted from jaxdrn/_native/lanes.cc
+NATIVE_TANH_FLOP = {"float64": 41, "float32": 31}
+
+
+def _native_table(res: dict) -> list[str]:
+    """The native kernel's parts and its roofline (results that have it)."""
+    kp, eg = res.get("kernel_parts") or {}, res["ensemble_gradient"]
+    names = [n for n in ("float64", "float32") if f"native_{n}" in kp]
+    if not names:
+        return []
+    f = lambda v, d=1: "—" if v is None else f"{v:.{d}f}"
+    pk, ps = res["peaks"], res["per_step"]
+    out = [
+        "",
+        "The native kernel (`jaxdrn._native`, C++ built on first use; the default where it "
+        "builds): a block of 16 members (float64; 32 in float32) in four AVX2 registers runs "
+        "all Q steps with its state in L1, the XLA pass's arithmetic term for term. Its parts "
+        f"(K = {kp['K']}, Q = {kp['Q']}, one call, one core, CPU ns per network-step), FLOP "
+        f"per step ({ps['flops_grad']} + 10 tanh of its own) against the matmul peak per "
+        "CPU-second, and its tanh's largest error against XLA:CPU's on the same 2e6 points:",
+        "",
+        "| dtype | gradient | rollout alone | update | tanh | GFLOP/CPU-s (% of matmul) | "
+        "M steps/CPU-s | XLA lane pass, same run | tanh error (XLA's), ulp |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in names:
+        v, x = kp[f"native_{name}"], kp[name]
+        fl = (ps["flops_grad"] + 10 * NATIVE_TANH_FLOP[name]) / v["grad_ns_per_step"]
+        out.append(
+            f"| {name} | {f(v['grad_ns_per_step'])} | {f(v['loss_ns_per_step'])} | "
+            f"{f(v['sensitivity_ns_per_step'])} | {f(v['tanh_ns_per_step'])} | {f(fl)} "
+            f"({100 * fl / _peak(pk, 'matmul_gflops', name):.0f} %) | "
+            f"{f(v['grad_msteps_per_cpu_s'])} | {f(x['grad_msteps_per_cpu_s'])} | "
+            f"{f(v['tanh_max_ulp'], 2)} ({f(v['xla_tanh_max_ulp'], 2)}) |"
+        )
+    ratio = [
+        f"{n} {eg[n]['xla, default']['wall_s'] / eg[n]['default']['wall_s']:.2f}x"
+        for n in ("float64", "float32")
+        if "xla, default" in eg[n] and eg.get(f"native_{n}")
+    ]
+    out += [
+        "",
+        "Which bound applies: the rollout half is the tanh's (its division and ~40 FLOP per "
+        "element, a chain that each step's feedback waits for: the four registers of a block "
+        "hide its latency), the update half is L1-bound (per sensitivity row and register "
+        "three loads, two stores and four FMA: as many store as FMA cycles), and nothing leaves "
+        "the cache. Ensemble gradient, native over the XLA lane pass, both on the default host "
+        "threads, same run: " + ("; ".join(ratio) if ratio else "—") + ".",
+    ]
+    return out
+
+
 def markdown(res: dict) -> str:
     """The "limits" section of RESULTS.md."""
     pk, ps = res["peaks"], res["per_step"]
@@ -813,6 +922,7 @@ def markdown(res: dict) -> str:
             f"| {r[0]} | {f(r[1])} | {f(r[2])} | {f(r[3])} | {f(r[4])} | {f(r[5])} | {r[6]} |"
         )
     out += _parts_table(res)
+    out += _native_table(res)
     eg = res["ensemble_gradient"]
     out += [
         "",
