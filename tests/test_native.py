@@ -52,11 +52,15 @@ def test_native_equals_xla_lane_pass_float64(cfg):
     template, xs, us, ys = _case(cfg, k=11)
     seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
     seqs[1] = seqs[1]._replace(c0=seqs[1].c0 + 0.25)  # a nonzero initial output history
-    for want in ("grad", "loss"):
-        a = _run(template, xs, seqs, want, False)
-        b = _run(template, xs, seqs, want, True)
-        for x, y in zip(a, b, strict=True):
-            np.testing.assert_allclose(y, x, rtol=1e-11, atol=1e-13 * float(jnp.max(jnp.abs(x))))
+    close = lambda b, a: np.testing.assert_allclose(
+        b, a, rtol=1e-11, atol=1e-13 * float(jnp.max(jnp.abs(a)))
+    )
+    f, g = _run(template, xs, seqs, "grad", False)
+    fn, gn = _run(template, xs, seqs, "grad", True)
+    close(fn, f)
+    close(gn, g)
+    # the rollout alone (`want="loss"`) against the same F (one XLA compile fewer)
+    close(_run(template, xs, seqs, "loss", True)[0], f)
 
 
 @needs_kernel
