@@ -860,8 +860,8 @@ def _native_table(res: dict) -> list[str]:
         "CPU-second, and its tanh's largest error against XLA:CPU's on the same 2e6 points:",
         "",
         "| dtype | gradient | rollout alone | update | tanh | GFLOP/CPU-s (% of matmul) | "
-        "M steps/CPU-s | XLA lane pass, same run | tanh error (XLA's), ulp |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "update's L1 GB/s | M steps/CPU-s | XLA lane pass, same run | tanh error (XLA's), ulp |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names:
         v, x = kp[f"native_{name}"], kp[name]
@@ -870,6 +870,7 @@ def _native_table(res: dict) -> list[str]:
             f"| {name} | {f(v['grad_ns_per_step'])} | {f(v['loss_ns_per_step'])} | "
             f"{f(v['sensitivity_ns_per_step'])} | {f(v['tanh_ns_per_step'])} | {f(fl)} "
             f"({100 * fl / _peak(pk, 'matmul_gflops', name):.0f} %) | "
+            f"{f(ps[f'bytes_grad_{name}'] / v['sensitivity_ns_per_step'], 0)} | "
             f"{f(v['grad_msteps_per_cpu_s'])} | {f(x['grad_msteps_per_cpu_s'])} | "
             f"{f(v['tanh_max_ulp'], 2)} ({f(v['xla_tanh_max_ulp'], 2)}) |"
         )
@@ -883,9 +884,12 @@ def _native_table(res: dict) -> list[str]:
         "Which bound applies: the rollout half is the tanh's (its division and ~40 FLOP per "
         "element, a chain that each step's feedback waits for: the four registers of a block "
         "hide its latency), the update half is L1-bound (per sensitivity row and register "
-        "three loads, two stores and four FMA: as many store as FMA cycles), and nothing leaves "
-        "the cache. Ensemble gradient, native over the XLA lane pass, both on the default host "
-        "threads, same run: " + ("; ".join(ratio) if ratio else "—") + ".",
+        "three loads, two stores and four FMA: as many store as FMA cycles; the same "
+        f"{ps['bytes_grad_float64']} B a step in float64 as the XLA pass's streams, here from "
+        "L1), and nothing of the state leaves the cache. Ensemble gradient, native over the XLA "
+        "lane pass, both on the default host threads, same run: "
+        + ("; ".join(ratio) if ratio else "—")
+        + ".",
     ]
     return out
 
