@@ -382,10 +382,12 @@ def _native_parts_case(k: int, q: int, dt, repeats: int) -> dict | None:
     ns = {w: v["cpu_s"] / (k * q) * 1e9 for w, v in t.items()}
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(-1, 1, 10**6), rng.uniform(-25, 25, 10**6)]).astype(dt)
-    # the time on an L1-sized array, many calls (a large one measures memory and page faults)
-    xs_small = x[:: x.size // 2048].copy()
-    reps = 500
-    many = lambda: [_native.tanh(xs_small) for _ in range(reps)]
+    # the time on a cache-sized array into one output, many calls (a large array measured
+    # memory and page faults; a small one the call's own cost)
+    xs_small = x[:: x.size // 32768].copy()
+    buf = np.empty_like(xs_small)
+    reps = 100
+    many = lambda: [_native.tanh(xs_small, out=buf) for _ in range(reps)]
     tt = timed({"tanh": many}, repeats)["tanh"]
     return {
         "grad_ns_per_step": ns["grad"],
@@ -859,8 +861,9 @@ def _native_table(res: dict) -> list[str]:
         f"per step ({ps['flops_grad']} + 10 tanh of its own) against the matmul peak per "
         "CPU-second, and its tanh's largest error against XLA:CPU's on the same 2e6 points:",
         "",
-        "| dtype | gradient | rollout alone | update | tanh | GFLOP/CPU-s (% of matmul) | "
-        "update's L1 GB/s | M steps/CPU-s | XLA lane pass, same run | tanh error (XLA's), ulp |",
+        "| dtype | gradient | rollout alone | update | 10 tanh over an array | GFLOP/CPU-s "
+        "(% of matmul) | update's L1 GB/s | M steps/CPU-s | XLA lane pass, same run | "
+        "tanh error (XLA's), ulp |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in names:

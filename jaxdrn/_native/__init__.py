@@ -157,13 +157,16 @@ def usable(dtype, configured: bool = True) -> bool:
     return False
 
 
-def tanh(x) -> np.ndarray:
-    """The kernel's tanh of a float32 or float64 NumPy array (for measuring its error)."""
+def tanh(x, out=None) -> np.ndarray:
+    """The kernel's tanh of a float32 or float64 NumPy array (for measuring its error and
+    speed; `out`: a contiguous array of x's shape and dtype to write into)."""
     lib = library()
     if lib is None:
         raise RuntimeError(f"the native lane kernel is unavailable: {_STATE['error']}")
     x = np.ascontiguousarray(x)
-    y = np.empty_like(x)
+    y = np.empty_like(x) if out is None else out
+    if y.shape != x.shape or y.dtype != x.dtype or not y.flags.c_contiguous:
+        raise ValueError("`out` must be a contiguous array of x's shape and dtype.")
     fn = {np.dtype(np.float64): lib.jaxdrn_tanh_f64, np.dtype(np.float32): lib.jaxdrn_tanh_f32}
     fn[x.dtype](x.ctypes.data_as(ctypes.c_void_p), y.ctypes.data_as(ctypes.c_void_p),
                 ctypes.c_int64(x.size))  # fmt: skip
