@@ -652,33 +652,54 @@ def _roof_rows(res: dict) -> list[tuple]:
     """Per CPU-second: kernel, M steps, GFLOP, % of matmul, GB, % of stream, bound."""
     pk, ps = res["peaks"], res["per_step"]
     rows = []
+    eg = res["ensemble_gradient"]
     for name in ("float64", "float32"):
-        r = res["ensemble_gradient"][name]["default"]
-        sps = r["msteps_per_cpu_s"] * 1e6
-        fl = sps * ps["flops_grad"] / 1e9
-        by = sps * ps[f"bytes_grad_{name}"] / 1e9
-        parts = lane_bounds(res, name)
-        bound = (
-            "per-element cost of XLA:CPU's loop fusions (tanh included): below both the "
-            "FLOP and the stream peak; one core per part of the members"
-            if parts is None
-            else f"two halves: the rollout ({parts['loss_share']:.0%} of the time; its tanh "
-            f"alone {parts['tanh_share']:.0%}) and eq. (14)'s update, which streams its "
-            f"(P, 128) arrays at {parts['sens_gbs']:.0f} GB/s, {parts['sens_of_stream']:.0%} of "
-            "the in-loop stream peak; tanh + stream bound "
-            f"{parts['bound_msteps_per_core']:.1f} M steps/CPU-s"
-        )
-        rows.append(
-            (
-                f"ensemble gradient, {name}, K = {res['ensemble_gradient']['K']}",
-                r["msteps_per_cpu_s"],
-                fl,
-                100 * fl / _peak(pk, "matmul_gflops", name),
-                by,
-                100 * by / _peak(pk, "stream_gbs", name),
-                bound,
+        native = bool(eg.get(f"native_{name}"))
+        # the default ran the native kernel where it was built; the XLA lane pass beside it
+        variants = [("default", native)] + ([("xla, default", False)] if native else [])
+        for key, is_native in variants:
+            if key not in eg[name]:
+                continue
+            r = eg[name][key]
+            sps = r["msteps_per_cpu_s"] * 1e6
+            fl = sps * ps["flops_grad"] / 1e9
+            by = sps * ps[f"bytes_grad_{name}"] / 1e9
+            parts = lane_bounds(res, name)
+            nat = (res.get("kernel_parts") or {}).get(f"native_{name}")
+            if is_native:
+                bound = "native kernel: the rollout (tanh) and eq. (14)'s update from L1" + (
+                    f" ({nat['loss_ns_per_step'] / nat['grad_ns_per_step']:.0%} / "
+                    f"{nat['sensitivity_ns_per_step'] / nat['grad_ns_per_step']:.0%} of the "
+                    "time; FLOPs counted without its tanh, see the native table)"
+                    if nat
+                    else ""
+                )
+                by = None
+            elif parts is None:
+                bound = (
+                    "per-element cost of XLA:CPU's loop fusions (tanh included): below both "
+                    "the FLOP and the stream peak; one core per part of the members"
+                )
+            else:
+                bound = (
+                    f"two halves: the rollout ({parts['loss_share']:.0%} of the time; its tanh "
+                    f"alone {parts['tanh_share']:.0%}) and eq. (14)'s update, which streams its "
+                    f"(P, 128) arrays at {parts['sens_gbs']:.0f} GB/s, "
+                    f"{parts['sens_of_stream']:.0%} of the in-loop stream peak; tanh + stream "
+                    f"bound {parts['bound_msteps_per_core']:.1f} M steps/CPU-s"
+                )
+            label = f"ensemble gradient, {name}, K = {eg['K']}"
+            rows.append(
+                (
+                    label + (", XLA lane pass" if key != "default" else ""),
+                    r["msteps_per_cpu_s"],
+                    fl,
+                    100 * fl / _peak(pk, "matmul_gflops", name),
+                    by,
+                    None if by is None else 100 * by / _peak(pk, "stream_gbs", name),
+                    bound,
+                )
             )
-        )
     br = res["lm_vs_pyrenn"].get("breakdown")
     q = res["lm_vs_pyrenn"]["Q"]
     for name, label, bound in (
