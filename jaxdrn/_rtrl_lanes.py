@@ -51,7 +51,10 @@ per pass over the sensitivity rows (each row's recursion in registers: 52 agains
 compiled 4x longer), one register per block (latency-bound rollout: 32 against 26 ns),
 blocks as 512-bit GCC vectors on AVX2 (partly scalarised: 4.4x slower), one division for two
 tanh (2x slower as compiled), the coefficients copied to local arrays (kept on the stack:
-63 against 41 ns).
+63 against 41 ns), Horner's rule for tanh's polynomial (43-45 against 41-44 ns: its longer
+chain), a float32 reciprocal estimate and Newton step instead of the division (rollout
+10.5-11.3 against 8.8-9.2 ns), two steps per pass over the rows for delays (1, 2) (40.0
+against 40.1 ns: the update is not bound by its loads and stores).
 """
 
 from __future__ import annotations
