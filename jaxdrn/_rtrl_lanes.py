@@ -334,7 +334,9 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
         s0 = tuple(jnp.zeros((p, b), dtype) for _ in range(h)) if sens else ()
         zeros = jnp.zeros((b,), dtype), jnp.zeros((b, p, p), dtype), jnp.zeros((p, b), dtype)
         acc = {"loss": zeros[:1], "grad": (zeros[0], zeros[2]), "gn": zeros}[want]
-        carry = jax.lax.fori_loop(0, n_iter, body, (p0, c0, s0, acc))
+        carry = (p0, c0, s0, acc)
+        if n_iter:  # an experiment shorter than one period has only the tail below
+            carry = jax.lax.fori_loop(0, n_iter, body, carry)
         t0 = n_iter * period  # the last q mod period steps (period | t0)
         tail = jax.tree_util.tree_map(lambda a: a[t0:], xs)
         carry = run(carry, tail, [t % h for t in range(t0, q)], read)

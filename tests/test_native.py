@@ -29,13 +29,13 @@ CONFIGS = [
 ]
 
 
-def _case(cfg, k, hidden=4, seed=0, dtype=jnp.float64):
+def _case(cfg, k, hidden=4, seed=0, dtype=jnp.float64, lengths=(37, 11)):
     rng = np.random.default_rng(seed)
     template = DRN(hidden, key=jax.random.PRNGKey(seed), dtype=dtype, **cfg)
     draw = lambda a: jnp.asarray(rng.uniform(-0.8, 0.8, (k,) + a.shape), dtype)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(jax.tree_util.tree_map(draw, template))
     # two experiments of different lengths (F sums over them), each from its own history
-    us = [rng.normal(size=(q, template.n_in)).astype(dtype) for q in (37, 11)]
+    us = [rng.normal(size=(q, template.n_in)).astype(dtype) for q in lengths]
     ys = [np.tanh(np.cumsum(u[:, :1], 0) * 0.3)[:, 0].astype(dtype) for u in us]
     return template, xs, us, ys
 
@@ -61,6 +61,21 @@ def test_native_equals_xla_lane_pass_float64(cfg):
     close(gn, g)
     # the rollout alone (`want="loss"`) against the same F (one XLA compile fewer)
     close(_run(template, xs, seqs, "loss", True)[0], f)
+
+
+def test_experiments_shorter_than_the_delays():
+    # Q = 2 and 1 with h = 3: the XLA pass runs only its tail (its loop body's slices would not
+    # fit), the kernel its steps; both equal the one-network rollout's F
+    template, xs, us, ys = _case(CONFIGS[3], k=3, lengths=(2, 1))
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    unravel = ravel_pytree(template)[1]
+    sse = lambda x: sum(
+        total_sse(unravel(x), as_dataset(template, u, y)) for u, y in zip(us, ys, strict=True)
+    )
+    ref = [sse(x) for x in xs]
+    native = [True] if _native.usable(xs.dtype) else []
+    for nat in [False] + native:
+        np.testing.assert_allclose(_run(template, xs, seqs, "grad", nat)[0], ref, rtol=1e-12)
 
 
 @needs_kernel
