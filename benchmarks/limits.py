@@ -209,6 +209,20 @@ def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
         "xla, workers=1": lambda: api(models, u, y, workers=1, native=False),
         "xla, default": lambda: api(models, u, y, native=False),
     }
+    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    if native_choice(template, dt):
+        # the jitted lane pass alone (flat parameters, no API work around it), as one call on
+        # one thread and as one call whose kernel splits its member blocks over the cores (what
+        # paths without the host-thread split, e.g. fit_ensemble with validation data, could use)
+        xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
+        seqs = raw_sequences(template, u, y)
+        for n in sorted({1, default_workers()}):
+            one_call = jax.jit(
+                lambda x, n=n: lanes_pass(
+                    template, x, seqs, want="grad", chunk=128, native=True, native_threads=n
+                )
+            )
+            fns[f"lanes_pass jitted, {n} kernel thread(s)"] = lambda f=one_call: f(xs)
     t = timed(fns, repeats)
     for v in t.values():
         v["msteps_per_s"] = k * q / v["wall_s"] / 1e6

@@ -348,7 +348,7 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
 
 def lanes_pass(
     template: DRN, xs, seqs: list[RawSeq], *, want: str, chunk: int, unroll: int = 1, groups=1,
-    native: bool | None = None,
+    native: bool | None = None, native_threads: int | None = None,
 ):  # fmt: skip
     """F (and its derivatives) for K flat parameter vectors of one configuration, in lanes.
 
@@ -368,6 +368,8 @@ def lanes_pass(
       instead of the XLA pass. None (default): where it is usable (`JAXDRN_NATIVE` decides,
       see `jaxdrn._native`); False: the XLA pass; True: the kernel or an error. `chunk`,
       `unroll` and `groups` apply to the XLA pass only.
+    - `native_threads`: threads the kernel splits its member blocks over (default
+      `NATIVE_THREADS`, 1: `in_workers` runs one call per core).
 
     **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
     """
@@ -377,7 +379,7 @@ def lanes_pass(
         streams = [_streams(template, s, xs.dtype) for s in seqs]
         return _native.lanes_call(
             xs, streams, hidden=template.hidden, delays=template.feedback_delays, want=want,
-            threads=NATIVE_THREADS,
+            threads=NATIVE_THREADS if native_threads is None else int(native_threads),
         )  # fmt: skip
     k, p = xs.shape
     b = min(chunk, k)
