@@ -630,6 +630,11 @@ def _peak(pk: dict, key: str, name: str) -> float:
     if got is None:
         ratio = pk.get(f"matmul_cpu_over_wall_{name}", 1.0) if key == "matmul_gflops" else 1.0
         got = pk[f"{key}_{name}"] / ratio
+    if key == "stream_gbs" and got > 1.5 * pk[f"{key}_{name}"]:
+        # the stream loop runs on one thread, so per CPU-second it cannot move much more than
+        # per wall second; more is a failed CPU-time sample (seen: 3302 against 141 GB/s in
+        # float64), and the wall figure stands
+        got = pk[f"{key}_{name}"]
     return got
 
 
