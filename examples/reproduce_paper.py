@@ -67,7 +67,7 @@ OUTPUT_SCALING = (0.0, 1.57)
 # The validation input classes (metrics.json names) and the signal each one is.
 CLASSES = {"aprbs": "aprbs", "steps": "random_steps", "multisine": "multisine", "chirp": "chirp"}
 # A training-block class only: APRBS with stratified levels (see `stratified_aprbs`).
-DESIGN_CLASSES = (*CLASSES, "saprbs", "swing")
+DESIGN_CLASSES = (*CLASSES, "saprbs", "swing", "slowswing")
 # Selection records may also be `swing` blocks (full-range jumps; never a validation class).
 SELECTION_CLASSES = (*CLASSES, "swing")
 # Which record holds each class: "validation" is the APRBS record (the paper's kind of input).
@@ -151,7 +151,10 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # most members were still improving when the phase ended; the closed-loop phase rarely improves
 # the hold-out error of the best members, so the warm start is most of their training);
 # stratified APRBS levels cover the command range evenly in every block, and the swing part adds
-# the full-range jumps (saturated slews) that an APRBS block rarely holds; selection records of
+# the full-range jumps (saturated slews) that an APRBS block rarely holds, with hold times twice
+# the APRBS's (`slowswing`) so that the arm finishes those slews and reaches the extreme angles
+# that other records visit (with the short holds, joint 1 rarely passed +0.6 rad in a block,
+# where the other records of the seed reached +0.8 to +1.0); selection records of
 # all four classes stop the training and rank the members by their mean gap to each record's
 # reference FIT; the model per joint is the single best member (one DRN per joint, as in the
 # paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
@@ -160,7 +163,7 @@ BEST = Config(
     (0, 1),
     (1, 2),
     "siso",
-    (("saprbs", 0.5), ("swing", 0.25), ("chirp", 0.25)),
+    (("saprbs", 0.5), ("slowswing", 0.25), ("chirp", 0.25)),
     training="open-closed",
     warm_epochs=100,
     selection=tuple(CLASSES),
@@ -367,7 +370,7 @@ def _signal(cls: str, key, n: int):
     )
 
 
-def stratified_aprbs(key, n: int, swing: bool = False):
+def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
     """An APRBS whose L levels per channel lie one in each of L equal bins of +-AMPLITUDE.
 
     The hold times are those of the library's APRBS for `key`; the levels are replaced by
@@ -380,8 +383,22 @@ def stratified_aprbs(key, n: int, swing: bool = False):
     half in random order): an independent APRBS rarely jumps across the whole range, so the
     saturated full-range moves that such a jump causes are rare in a block; here about half of
     the jumps exceed the amplitude.
+
+    `hold_scale` multiplies the APRBS hold times (HOLD_MIN..HOLD_MAX samples): the servoed arm
+    needs more than the shortest holds to finish a full-range slew, so with short holds a swing
+    block turns back before the arm reaches the extreme angles that other records visit.
     """
-    u = np.array(_signal("aprbs", key, n))
+    u = np.array(
+        _make_signal(
+            "aprbs",
+            key,
+            n,
+            dt=DT,
+            amplitude=AMPLITUDE,
+            hold_min=HOLD_MIN * hold_scale,
+            hold_max=HOLD_MAX * hold_scale,
+        )
+    )
     for ch in range(u.shape[1]):
         new = np.r_[True, np.diff(u[:, ch]) != 0]  # where a level starts
         count = int(np.sum(new))
@@ -407,7 +424,9 @@ def design_signal(design, key, n: int):
     cuts = np.round(n * np.cumsum([0.0] + [w for _, w in design])).astype(int)
     spans = zip(design, keys, cuts[:-1], cuts[1:], strict=True)
     part = lambda c, k, m: (
-        stratified_aprbs(k, m, swing=c == "swing") if c in ("saprbs", "swing") else _signal(c, k, m)
+        stratified_aprbs(k, m, swing=c in ("swing", "slowswing"), hold_scale=1 + (c == "slowswing"))
+        if c in ("saprbs", "swing", "slowswing")
+        else _signal(c, k, m)
     )
     return jnp.concatenate([part(c, k, int(b - a)) for (c, _), k, a, b in spans if b > a])
 

@@ -209,6 +209,26 @@ def test_stratified_aprbs_puts_one_level_in_each_bin():
         assert sorted(bins) == list(range(len(levels)))
         upper = bins >= len(levels) // 2
         assert np.all(upper[1:] != upper[:-1])
+    # slowswing (hold_scale 2): the same alternation, on the APRBS hold times of twice the range
+    s = np.asarray(mod.design_signal((("slowswing", 1.0),), jax.random.key(5), 300))
+    slow = mod._make_signal(
+        "aprbs",
+        jax.random.split(jax.random.key(5), 1)[0],
+        300,
+        dt=mod.DT,
+        amplitude=mod.AMPLITUDE,
+        hold_min=2 * mod.HOLD_MIN,
+        hold_max=2 * mod.HOLD_MAX,
+    )
+    for ch in range(2):
+        starts = np.r_[True, np.diff(s[:, ch]) != 0]
+        np.testing.assert_array_equal(starts, np.r_[True, np.diff(np.asarray(slow)[:, ch]) != 0])
+        levels = s[starts, ch]
+        bins = np.floor((levels + mod.AMPLITUDE) / (2 * mod.AMPLITUDE) * len(levels)).astype(int)
+        upper = bins >= len(levels) // 2
+        assert np.all(upper[1:] != upper[:-1])
+        # fewer, longer holds than the swing class's: at least 2 * HOLD_MIN samples each
+        assert np.all(np.diff(np.flatnonzero(starts)) >= 2 * mod.HOLD_MIN)
 
 
 def test_worst_gap_ranks_by_the_record_a_member_does_worst_on():
