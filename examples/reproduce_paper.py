@@ -151,10 +151,10 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # most members were still improving when the phase ended; the closed-loop phase rarely improves
 # the hold-out error of the best members, so the warm start is most of their training);
 # stratified APRBS levels cover the command range evenly in every block, and the swing part adds
-# the full-range jumps (saturated slews) that an APRBS block rarely holds, with hold times twice
-# the APRBS's (`slowswing`) so that the arm finishes those slews and reaches the extreme angles
-# that other records visit (with the short holds, joint 1 rarely passed +0.6 rad in a block,
-# where the other records of the seed reached +0.8 to +1.0); selection records of
+# the full-range jumps (saturated slews) that an APRBS block rarely holds (a swing with hold
+# times twice as long, `slowswing`, reaches the extreme angles more often and helped joint 1,
+# but over twelve design sets it met the targets no more often and had more seed-cells below
+# -3: docs/reproducing.md, round 5); selection records of
 # all four classes stop the training and rank the members by their mean gap to each record's
 # reference FIT; the model per joint is the single best member (one DRN per joint, as in the
 # paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
@@ -163,7 +163,7 @@ BEST = Config(
     (0, 1),
     (1, 2),
     "siso",
-    (("saprbs", 0.5), ("slowswing", 0.25), ("chirp", 0.25)),
+    (("saprbs", 0.5), ("swing", 0.25), ("chirp", 0.25)),
     training="open-closed",
     warm_epochs=100,
     selection=tuple(CLASSES),
