@@ -258,7 +258,7 @@ def fit_records(
             raise ValueError(f"`regularisation` (the decay) must be >= 0; got {regularisation!r}.")
     train, holdout = as_records(train, "train"), as_records(holdout, "holdout")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
-    xs = x0 = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
+    xs = jax.vmap(lambda m: ravel_pytree(m)[0])(models)
     k = xs.shape[0]
     skip = None if skip_warm_start is None else np.asarray(skip_warm_start)
     if skip is not None and (skip.shape != (k,) or skip.dtype != bool):
@@ -268,17 +268,18 @@ def fit_records(
         )
     lm = LevenbergMarquardt()
     warm = np.zeros(k, int)
-    if training == "open-closed" and warm_start_epochs > 0:
+    # only the members that do not skip it run the warm start (its cost grows with the lanes)
+    warming = np.ones(k, bool) if skip is None else ~skip
+    if training == "open-closed" and warm_start_epochs > 0 and warming.any():
         op = OneStepProblem(template)
+        idx = np.flatnonzero(warming)
         out = train_ensemble(
-            op, xs, one_step_data(template, train), optimiser=lm,
+            op, xs if idx.size == k else xs[idx], one_step_data(template, train), optimiser=lm,
             stopping=Stopping(epochs=warm_start_epochs, max_fail=max_fail),
             validation=one_step_data(template, holdout), progress=progress,
         )  # fmt: skip
-        xs, warm = out.x_best, np.asarray(out.best_epoch)
-        if skip is not None:
-            xs = jnp.where(jnp.asarray(skip)[:, None], x0, xs)
-            warm = np.where(skip, 0, warm)
+        xs = xs.at[idx].set(out.x_best)
+        warm[idx] = np.asarray(out.best_epoch)
     seq, val = window_data(template, train), window_data(template, holdout)
     base = DRNProblem(template)
     if criterion == "guarded":

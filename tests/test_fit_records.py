@@ -141,12 +141,25 @@ def test_linear_start_is_never_lost():
     # best iterate by the guarded criterion, which epoch 0 (the ARX itself) enters: what comes
     # back is never worse than the ARX on that criterion, and on this nonlinear plant better.
     # The shapes and settings of the guarded case above, so the compiled programs are shared.
+    import jaxdrn._fit_records as F
     from jaxdrn._identify import _guarded_score
 
     train, hold = _plant(300, 0, -2.0), _plant(100, 1, 2.5)
     start, stacked = _linear_ensemble(train)
-    res = fit_records(stacked, train, hold, epochs=20, warm_start_epochs=10, criterion="guarded",
-                      skip_warm_start=np.array([True, False]))  # fmt: skip
+    lanes, engine = [], F.train_ensemble
+
+    def counted(problem, xs, *a, **kw):  # records how many members each phase trains
+        lanes.append((type(problem).__name__, xs.shape[0]))
+        return engine(problem, xs, *a, **kw)
+
+    F.train_ensemble = counted
+    try:
+        res = fit_records(stacked, train, hold, epochs=20, warm_start_epochs=10,
+                          criterion="guarded", skip_warm_start=np.array([True, False]))  # fmt: skip
+    finally:
+        F.train_ensemble = engine
+    # the skipped member never enters the warm start: it runs on the other member alone
+    assert lanes == [("OneStepProblem", 1), ("Guarded", 2)], lanes
     assert res.warm_start_epochs[0] == 0 and res.warm_start_epochs[1] > 0
     before = _guarded_score(start[0], [train], [hold])
     after = _guarded_score(jax.tree_util.tree_map(lambda a: a[0], res.models), [train], [hold])
