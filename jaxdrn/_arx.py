@@ -221,6 +221,17 @@ def fit_arx(u, y, *, na: int, nb: int, nk: int = 1, intercept: bool = False) -> 
     )
 
 
+def fit_arx_or_none(u, y, *, na: int, nb: int, nk: int, intercept: bool) -> ARX | None:
+    """`fit_arx`, or None where the records hold too few samples for these orders: the one
+    failure a search over orders expects (any other bad input still raises)."""
+    try:
+        return fit_arx(u, y, na=na, nb=nb, nk=nk, intercept=intercept)
+    except ValueError as err:
+        if "too few samples" not in str(err):
+            raise
+        return None
+
+
 def _simulate_host(model: ARX, u: np.ndarray) -> np.ndarray:
     """`ARX.simulate` from zero initial conditions in NumPy float64 (no compile per candidate)."""
     A, B, c = (np.asarray(x, np.float64) for x in (model.A, model.B, model.c))
@@ -269,11 +280,8 @@ def choose_arx(
     y_sel2 = _as_2d("y_sel", y_sel)
     best, best_fit, scores = None, -np.inf, {}
     for a, b, k in itertools.product(na, nb, nk):
-        try:
-            model = fit_arx(u, y, na=a, nb=b, nk=k, intercept=intercept)
-        except ValueError as err:
-            if "too few samples" not in str(err):
-                raise
+        model = fit_arx_or_none(u, y, na=a, nb=b, nk=k, intercept=intercept)
+        if model is None:
             scores[(a, b, k)] = -np.inf
             continue
         sim = _simulate_host(model, _as_2d("u_sel", u_sel, model.n_u))

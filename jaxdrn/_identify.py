@@ -30,6 +30,7 @@ The procedure is meant for data nobody tuned it on:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import sys
 import time
@@ -135,9 +136,9 @@ class Identification:
       gamma with Bayesian regularisation and its decay lam, diverged members, seconds).
     - `chosen`: index of the winning candidate in `candidates`.
     - `metrics`: {"train", "holdout", and "validation" when given} -> {"free_run", "one_step"} ->
-      {"rmse", "nrmse", "fit"} lists per output; and, where `jaxdrn.choose_arx` exists,
-      "linear_baseline": the best ARX model's orders and free-run scores on the validation
-      records (else the hold-out ones).
+      {"rmse", "nrmse", "fit"} lists per output; and "linear_baseline": the best ARX model's
+      orders and free-run scores on the validation records (else the hold-out ones),
+      `linear_baseline`.
     - `settings`: everything that decided the result (JSON-able).
     - `seconds`: wall time of the whole run.
     - `stages`: {"search", "continued", "refined", "scoring"} -> {"wall", "cpu"} seconds of
@@ -261,34 +262,52 @@ def _arx_free_run(arx, record: IOData) -> tuple[np.ndarray, np.ndarray]:
     return record.y[h:], sim.reshape(record.y[h:].shape)
 
 
-def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
-    """The best ARX model with a constant term (orders chosen on the hold-out part) scored in
-    free run on `scored`.
+ARX_ORDERS = tuple(itertools.product((1, 2, 3, 4), (1, 2, 3, 4), (0, 1)))
+"""The (na, nb, nk) the linear baseline chooses among (`choose_arx`'s default grid)."""
 
-    Uses `jaxdrn.choose_arx` where this installation has it; otherwise returns None.
+
+def _best_arx(fit_parts, hold_parts, orders, cache: dict):
+    """The ARX with a constant, among `orders`, with the lowest hold-out score
+    (`_arx_holdout_score`), each fitted once by least squares on `fit_parts` (`cache`:
+    {(na, nb, nk): (model or None, score)}). Returns `(arx, score)`; `(None, inf)` if none runs
+    finite."""
+    from ._arx import fit_arx_or_none
+
+    best, best_score = None, math.inf
+    for na, nb, nk in orders:
+        if (na, nb, nk) not in cache:
+            arx = fit_arx_or_none([r.u for r in fit_parts], [r.y for r in fit_parts],
+                                  na=na, nb=nb, nk=nk, intercept=True)  # fmt: skip
+            score = math.inf if arx is None else _arx_holdout_score(arx, hold_parts)
+            cache[(na, nb, nk)] = (arx, score)
+        arx, score = cache[(na, nb, nk)]
+        if score < best_score:
+            best, best_score = arx, score
+    return best, best_score
+
+
+def linear_baseline(fit_parts, hold_parts, scored, cache: dict | None = None) -> dict | None:
+    """The best ARX model with a constant term scored in free run on `scored`.
+
+    Its orders are chosen among `ARX_ORDERS` by the same hold-out score as the linear starts
+    (`linear_start`): the mean over outputs of the free-run NRMSE on all hold-out records, each
+    run from its own measured initial window (measured levels rarely start at zero, and a
+    linear model judged from a zero start is judged on its transient).
 
     **Arguments:**
 
-    - `fit_parts`, `hold_parts`: the training and hold-out records (the first hold-out record
-      chooses the orders).
+    - `fit_parts`, `hold_parts`: the training and hold-out records.
     - `scored`: the records to score (the validation records, else the hold-out ones).
+    - `cache`: optional dict shared with `linear_start` ({(na, nb, nk): (model, score)}).
 
-    **Returns:** {"orders": [na, nb, nk], "free_run": {"rmse", "nrmse", "fit"} lists} or None.
+    **Returns:** {"orders": [na, nb, nk], "free_run": {"rmse", "nrmse", "fit"} lists}, or None
+    when no ARX of those orders runs finite.
     """
-    try:
-        from ._arx import choose_arx
-    except ImportError:  # the linear-model module is optional in this tree
-        return None
     from ._metrics import metrics
 
-    # with a constant term: measured levels have offsets (the DRN's normalisation removes them)
-    arx, _ = choose_arx(
-        [r.u for r in fit_parts],
-        [r.y for r in fit_parts],
-        hold_parts[0].u,
-        hold_parts[0].y,
-        intercept=True,
-    )
+    arx, _ = _best_arx(fit_parts, hold_parts, ARX_ORDERS, {} if cache is None else cache)
+    if arx is None:
+        return None
     pairs = [_arx_free_run(arx, r) for r in scored]
     m = metrics(np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]))
     return {
@@ -299,9 +318,12 @@ def linear_baseline(fit_parts, hold_parts, scored) -> dict | None:
 
 def _arx_holdout_score(arx, hold_parts) -> float:
     """An ARX model's mean free-run NRMSE over outputs on the hold-out records (inf if not
-    finite), each record run from its own initial window."""
+    finite, or if a record is too short for its orders), each record run from its own initial
+    window."""
     from ._metrics import metrics
 
+    if any(r.n_samples <= max(arx.na, arx.nk + arx.nb - 1, 1) for r in hold_parts):
+        return math.inf
     with np.errstate(all="ignore"):
         pairs = [_arx_free_run(arx, r) for r in hold_parts]
     meas = np.concatenate([p[0] for p in pairs])
@@ -318,7 +340,8 @@ def linear_start(fit_parts, hold_parts, cand: Candidate, cache: dict | None = No
 
     Every ARX with na <= the candidate's output order and nk + nb <= its input order is fitted
     by least squares on `fit_parts` and scored in free run on `hold_parts` (each record from
-    its own initial window); the best wins. Never sees test data.
+    its own initial window; the score `linear_baseline` chooses by); the best wins. Never sees
+    test data.
 
     **Arguments:**
 
@@ -328,26 +351,13 @@ def linear_start(fit_parts, hold_parts, cand: Candidate, cache: dict | None = No
 
     **Returns:** `(arx, hold-out NRMSE)`, or `(None, inf)` when no ARX runs finite.
     """
-    from ._arx import fit_arx
-
-    cache = {} if cache is None else cache
-    best, best_score = None, math.inf
-    for na in range(1, cand.output_order + 1):
-        for nk in range(cand.input_order):
-            for nb in range(1, cand.input_order - nk + 1):
-                key = (na, nb, nk)
-                if key not in cache:
-                    try:
-                        arx = fit_arx([r.u for r in fit_parts], [r.y for r in fit_parts],
-                                      na=na, nb=nb, nk=nk, intercept=True)  # fmt: skip
-                    except ValueError:  # too few samples for these orders
-                        cache[key] = (None, math.inf)
-                        continue
-                    cache[key] = (arx, _arx_holdout_score(arx, hold_parts))
-                arx, score = cache[key]
-                if score < best_score:
-                    best, best_score = arx, score
-    return best, best_score
+    orders = [
+        (na, nb, nk)
+        for na in range(1, cand.output_order + 1)
+        for nk in range(cand.input_order)
+        for nb in range(1, cand.input_order - nk + 1)
+    ]
+    return _best_arx(fit_parts, hold_parts, orders, {} if cache is None else cache)
 
 
 def _linear_members(models: DRN, arx, n: int) -> DRN:
@@ -661,7 +671,8 @@ def identify(
         "output_names": list(records[0].output_names),
     }
     metrics = _all_metrics(model, parts)
-    baseline = linear_baseline(fit_parts, hold_parts, tests if tests is not None else hold_parts)
+    scored = tests if tests is not None else hold_parts
+    baseline = linear_baseline(fit_parts, hold_parts, scored, arx_cache)
     if baseline is not None:
         metrics["linear_baseline"] = baseline
     return Identification(

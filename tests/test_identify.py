@@ -211,3 +211,32 @@ def test_initialisation_family_by_median():
     # one family only: no choice to make
     assert _initialisation_family([(None, [0.1, 0.2], np.array([False, False]))]) is None
     assert _initialisation_family([(None, [0.1, 0.2], np.array([True, True]))]) is None
+
+
+def test_linear_baseline_chooses_as_the_linear_starts_do():
+    # the reported best ARX is chosen by the linear starts' hold-out score (free run from each
+    # hold-out record's own initial window), over the whole grid, and reuses their fits
+    from jaxdrn._identify import ARX_ORDERS, Candidate, linear_baseline, linear_start
+
+    fit_part, hold = _plant(400, 0, y0=2.0).split(0.8)
+    cache = {}
+    linear_start([fit_part], [hold], Candidate(3, 2, 2), cache)
+    shared = {key: value[0] for key, value in cache.items()}
+    base = linear_baseline([fit_part], [hold], [hold], cache)
+    assert set(cache) == set(ARX_ORDERS)
+    assert all(cache[key][0] is model for key, model in shared.items())  # not refitted
+    best = min(cache, key=lambda key: cache[key][1])
+    assert tuple(base["orders"]) == best
+
+
+def test_linear_start_skips_only_too_short_records():
+    # "too few samples for these orders" skips an order; any other bad input raises
+    from jaxdrn._arx import fit_arx_or_none
+    from jaxdrn._identify import Candidate, linear_start
+
+    fit_part, hold = _plant(200, 0).split(0.8)
+    _, score = linear_start([fit_part.segment(0, 3)], [hold], Candidate(3, 3, 3))
+    assert score == math.inf  # every order needs more rows than 3 samples give
+    assert fit_arx_or_none(fit_part.u[:3], fit_part.y[:3], na=2, nb=2, nk=0, intercept=True) is None
+    with pytest.raises(ValueError, match="experiments"):
+        fit_arx_or_none([fit_part.u, fit_part.u], [fit_part.y], na=1, nb=1, nk=0, intercept=True)
