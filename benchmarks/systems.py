@@ -33,7 +33,10 @@ run on the REAL DaISy flexible robot arm record (1,024 samples of torque u and a
 not in this repository; columns u, y; no split is defined, so the first 75 % trains and the last
 25 % tests). ``--exchanger-csv PATH``: also run on the REAL DaISy liquid-saturated steam heat
 exchanger record (columns ts, q = liquid flow rate, th = outlet temperature; sampled every
-second; first 75 % trains, last 25 % tests).
+second; first 75 % trains, last 25 % tests). ``--buck-csv PATH``: also run on a measured DC-DC
+buck converter record (SysIdentPy's ``buck_id.csv`` with ``buck_valid.csv`` beside it, reduced
+to columns u, y; 10 us sampling; not in this repository): train on the identification file, test
+on the validation file, as its authors split it.
 """
 
 from __future__ import annotations
@@ -151,6 +154,18 @@ def exchanger_csv(path) -> tuple:
     return jaxdrn.read_csv(path, input="q", output="th", time="ts").split(0.75)
 
 
+def buck_csv(path, valid_path=None) -> tuple:
+    """A measured DC-DC buck converter record (SysIdentPy's ``buck_id.csv`` and ``buck_valid.csv``,
+    columns u = input, y = output voltage, sampled every 10 us; reduced here to the columns u, y):
+    `(train, test)` = the identification file and the validation file, as they are split.
+    `valid_path` defaults to ``buck_valid.csv`` beside `path`."""
+    from pathlib import Path
+
+    valid_path = valid_path or Path(path).with_name("buck_valid.csv")
+    read = lambda p: jaxdrn.read_csv(p, input="u", output="y", dt=1e-5)
+    return read(path), read(valid_path)
+
+
 def run_one(name: str, quick: bool, overrides: dict | None = None, records=None) -> dict:
     """Identify one system with the defaults (or `overrides` of them) and score it on its test
     record; `records` = (train, test) in place of the simulated ones."""
@@ -212,6 +227,9 @@ def main(argv=None):
     extra.add_argument(
         "--exchanger-csv", default=None, help="the real DaISy heat exchanger file (ts, q, th)"
     )
+    extra.add_argument(
+        "--buck-csv", default=None, help="a buck converter file (u, y), buck_valid.csv beside it"
+    )
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     names = known.only.split(",") if known.only else list(SYSTEMS)
@@ -228,6 +246,8 @@ def main(argv=None):
         jobs.append(("robot_arm_real", robot_arm_csv(known.robot_arm_csv)))
     if known.exchanger_csv:
         jobs.append(("exchanger_real", exchanger_csv(known.exchanger_csv)))
+    if known.buck_csv:
+        jobs.append(("buck_real", buck_csv(known.buck_csv)))
     runs = []
     for name, records in jobs:
         runs.append(run_one(name, args.quick, overrides, records))
