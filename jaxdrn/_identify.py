@@ -373,25 +373,61 @@ def _size(models: DRN) -> int:
     return int(models.w1.shape[0])
 
 
-def _initialisation_family(trained) -> dict | None:
+FAMILY_MARGIN = 2.0
+"""Standard errors by which the random family's median score must beat the linear one's."""
+
+
+def _median_se(scores: np.ndarray) -> float:
+    """Standard error of the median of `scores` (finite ones): 1.2533 sigma / sqrt(n), sigma
+    from the median absolute deviation (robust to the few far-off members an ensemble has)."""
+    finite = scores[np.isfinite(scores)]
+    if finite.size == 0:
+        return math.inf
+    sigma = 1.4826 * float(np.median(np.abs(finite - np.median(finite))))
+    return 1.2533 * sigma / math.sqrt(finite.size)
+
+
+def _initialisation_family(trained, margin: float = FAMILY_MARGIN) -> dict | None:
     """Which initialisation the choice keeps, where candidates have linear and random members.
 
-    The family whose members' scores (pooled over all candidates) have the lower median wins:
-    which initialisation suits the data is a setting like the structure, and the median of a
-    couple of dozen members is a far steadier estimate of it than the one luckiest member,
-    which is what the best score is. (On the real Cascaded Tanks record a random member won
-    the hold-out part by luck while the linear-initialised members, better on median,
-    extrapolated far better.)
+    Which start suits the data is a setting like the structure, so it is decided from all the
+    members' scores pooled over the candidates, by their medians (far steadier than the one
+    luckiest member). The two families are not on an equal footing: a linear-initialised
+    member starts at the best linear model and its best iterate is kept along a path from it,
+    so it departs from the linear model only as far as the data asked; a random start explores.
+    As in the one-standard-error rule of model selection, the simpler, anchored family is kept
+    unless the random family's median is lower by more than `margin` standard errors of the
+    difference of the two medians (`_median_se`): a hold-out part of a few hundred samples
+    tells the families apart only that well, and where it cannot, extrapolation beyond it is
+    what matters and favours the anchored start. (With the plain lower median, random members
+    won the real Cascaded Tanks hold-out part by 0.04-0.05 NRMSE, about 1.5 standard errors,
+    and extrapolated to the test record far worse than the linear ones.)
+
+    **Returns:** {"chosen": "linear" | "random", "linear_median", "random_median",
+    "difference_se", "margin"}, or None where no candidate holds both kinds.
     """
     mixed = [(sc, lin) for _, sc, lin in trained if lin.any()]
     if not mixed or all(lin.all() for _, lin in mixed):
         return None
-    pool = lambda want: [
-        s for _, sc, lin in trained for s, f in zip(sc, lin, strict=True) if f == want
-    ]
-    lin_med, rand_med = float(np.median(pool(True))), float(np.median(pool(False)))
-    pick = "linear" if lin_med <= rand_med and math.isfinite(lin_med) else "random"
-    return {"chosen": pick, "linear_median": lin_med, "random_median": rand_med}
+    pool = lambda want: np.asarray(
+        [s for _, sc, lin in trained for s, f in zip(sc, lin, strict=True) if f == want], float
+    )
+    lin_scores, rand_scores = pool(True), pool(False)
+    lin_med, rand_med = float(np.median(lin_scores)), float(np.median(rand_scores))
+    se = math.hypot(_median_se(lin_scores), _median_se(rand_scores))
+    if not math.isfinite(lin_med):
+        pick = "random" if math.isfinite(rand_med) else "linear"
+    elif not math.isfinite(rand_med):
+        pick = "linear"
+    else:
+        pick = "random" if rand_med < lin_med - margin * se else "linear"
+    return {
+        "chosen": pick,
+        "linear_median": lin_med,
+        "random_median": rand_med,
+        "difference_se": se,
+        "margin": margin,
+    }
 
 
 def _restricted(scores, linear, family) -> list[float]:
@@ -574,9 +610,10 @@ def identify(
                             diverged=int(np.sum(~np.isfinite(np.asarray(sc)[keep]))))  # fmt: skip
             table[i]["best_linear"] = bool(lin[int(np.argmin(sub))])
         trained = [(r, _restricted(sc, lin, family), lin) for r, sc, lin in trained]
-        _say(progress, f"  {family['chosen']}-initialised members win (median score "
+        _say(progress, f"  {family['chosen']}-initialised members kept (median score "
                        f"{family['linear_median']:.4g} linear, {family['random_median']:.4g} "
-                       "random); choosing among them")  # fmt: skip
+                       f"random, standard error of the difference {family['difference_se']:.2g}"
+                       "); choosing among them")  # fmt: skip
     chosen = int(np.argmin([row["score"] for row in table]))
     if not math.isfinite(table[chosen]["score"]):
         raise RuntimeError("every member of every candidate diverged; check the data scaling.")

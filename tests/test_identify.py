@@ -195,7 +195,7 @@ def test_linear_baseline_when_arx_is_available():
     assert 0.0 < base["free_run"]["fit"][0] < 100.0
 
 
-def test_initialisation_family_by_median():
+def test_initialisation_family_by_median_and_margin():
     from jaxdrn._identify import _initialisation_family, _restricted
 
     lin = np.array([True, True, False, False])
@@ -208,6 +208,19 @@ def test_initialisation_family_by_median():
     # diverged linear members (inf) lose to finite random ones
     fam2 = _initialisation_family([(None, [math.inf, math.inf, 0.5, 0.6], lin)])
     assert fam2["chosen"] == "random"
+    # a lower random median within two standard errors of the difference keeps the linear
+    # family; one lower by far more picks the random family
+    lin6 = np.array([True] * 6 + [False] * 6)
+    spread = [0.30, 0.35, 0.40, 0.45, 0.50, 0.55]
+    close = _initialisation_family([(None, spread + [s - 0.05 for s in spread], lin6)])
+    assert close["random_median"] < close["linear_median"] and close["chosen"] == "linear"
+    assert close["linear_median"] - close["random_median"] < 2 * close["difference_se"]
+    far = _initialisation_family([(None, spread + [s - 0.25 for s in spread], lin6)])
+    assert far["chosen"] == "random"
+    assert far["linear_median"] - far["random_median"] > 2 * far["difference_se"] > 0
+    # the margin is a parameter: at zero it is the plain lower median
+    assert _initialisation_family([(None, spread + [s - 0.05 for s in spread], lin6)],
+                                  margin=0.0)["chosen"] == "random"  # fmt: skip
     # one family only: no choice to make
     assert _initialisation_family([(None, [0.1, 0.2], np.array([False, False]))]) is None
     assert _initialisation_family([(None, [0.1, 0.2], np.array([True, True]))]) is None
