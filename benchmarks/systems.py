@@ -36,7 +36,9 @@ exchanger record (columns ts, q = liquid flow rate, th = outlet temperature; sam
 second; first 75 % trains, last 25 % tests). ``--buck-csv PATH``: also run on a measured DC-DC
 buck converter record (SysIdentPy's ``buck_id.csv`` with ``buck_valid.csv`` beside it, reduced
 to columns u, y; 10 us sampling; not in this repository): train on the identification file, test
-on the validation file, as its authors split it.
+on the validation file, as its authors split it. ``--heating-csv PATH``: also run on the REAL
+DaISy heating system record (801 samples every 2 s, heater voltage u and temperature y as
+columns u, y; first 75 % trains, last 25 % tests).
 """
 
 from __future__ import annotations
@@ -166,6 +168,12 @@ def buck_csv(path, valid_path=None) -> tuple:
     return read(path), read(valid_path)
 
 
+def heating_csv(path) -> tuple:
+    """The real DaISy heating system record (heater drive voltage u, temperature y; 801 samples
+    every 2 s, columns u, y): `(train, test)` = its first 75 % and its last 25 %."""
+    return jaxdrn.read_csv(path, input="u", output="y", dt=2.0).split(0.75)
+
+
 def run_one(name: str, quick: bool, overrides: dict | None = None, records=None) -> dict:
     """Identify one system with the defaults (or `overrides` of them) and score it on its test
     record; `records` = (train, test) in place of the simulated ones."""
@@ -230,6 +238,9 @@ def main(argv=None):
     extra.add_argument(
         "--buck-csv", default=None, help="a buck converter file (u, y), buck_valid.csv beside it"
     )
+    extra.add_argument(
+        "--heating-csv", default=None, help="the real DaISy heating system file (columns u, y)"
+    )
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     names = known.only.split(",") if known.only else list(SYSTEMS)
@@ -248,6 +259,8 @@ def main(argv=None):
         jobs.append(("exchanger_real", exchanger_csv(known.exchanger_csv)))
     if known.buck_csv:
         jobs.append(("buck_real", buck_csv(known.buck_csv)))
+    if known.heating_csv:
+        jobs.append(("heating_real", heating_csv(known.heating_csv)))
     runs = []
     for name, records in jobs:
         runs.append(run_one(name, args.quick, overrides, records))

@@ -155,7 +155,9 @@ def _initialisation(s: dict) -> str:
     if fam is not None:
         text += (
             f"; {fam['chosen']}-initialised members kept (median score {fam['linear_median']:.4g}"
-            f" linear, {fam['random_median']:.4g} random)"
+            f" linear, {fam['random_median']:.4g} random; random kept only if lower by more than"
+            f" {fam.get('margin', 0):g} standard errors of the difference,"
+            f" {fam.get('difference_se', float('nan')):.2g})"
         )
     return text + ("; the chosen network started linear" if s.get("chosen_from_linear") else "")
 
