@@ -15,8 +15,9 @@ The procedure is meant for data nobody tuned it on:
    record) to bound its cost. A share `linear_init` of every ensemble starts from the best ARX
    model the candidate's delays can hold (`linear_start`, `drn_from_arx`), free-running as that
    ARX does, and skips the warm start; the rest starts from random weights.
-4. Where ensembles hold both, the initialisation (linear or random) whose members' scores have
-   the lower median over all candidates is kept, and the choice below is among its members.
+4. Where ensembles hold both, the linear-initialised members are kept unless the random
+   members' median score over all candidates is lower by more than 2 standard errors of the
+   difference (`_initialisation_family`), and the choice below is among the kept members.
    The candidate with the smallest score of any member wins: the hold-out free-run NRMSE (each
    hold-out record started from its own initial window), or the member's free-run NRMSE on the
    records it trained on where that is larger (`criterion="guarded"`, the default; the same rule
@@ -491,7 +492,8 @@ def identify(
     - `linear_init`: the share of every candidate's members that start from the best ARX model
       its delays can hold (`linear_start`, `drn_from_arx`: the network's free run starts at the
       ARX's, and the best iterate is kept from there), skipping the warm start; the others
-      start from random weights. 0: all random.
+      start from random weights. 0: all random. Where both kinds are present, which kind the
+      choice keeps is decided as in step 4 of the module notes (`settings["initialisation"]`).
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
