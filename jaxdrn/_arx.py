@@ -232,16 +232,21 @@ def fit_arx_or_none(u, y, *, na: int, nb: int, nk: int, intercept: bool) -> ARX 
         return None
 
 
-def _simulate_host(model: ARX, u: np.ndarray) -> np.ndarray:
-    """`ARX.simulate` from zero initial conditions in NumPy float64 (no compile per candidate)."""
+def _simulate_host(model: ARX, u: np.ndarray, y_init=None, u_init=None) -> np.ndarray:
+    """`ARX.simulate` in NumPy float64 (no compile per candidate order): from zero initial
+    conditions, or from `y_init` (na, n_y) and `u_init` (nk + nb - 1, n_u), most recent first,
+    as `simulate` takes them."""
     A, B, c = (np.asarray(x, np.float64) for x in (model.A, model.B, model.c))
     hist = model.nk + model.nb - 1
-    padded = np.concatenate([np.zeros((hist, model.n_u)), u])
+    pre = np.zeros((hist, model.n_u)) if u_init is None else np.asarray(u_init, np.float64)
+    padded = np.concatenate([pre.reshape(hist, model.n_u)[::-1], u])  # padded[hist + t] = u(t)
     q = u.shape[0]
     forced = c + sum(
         padded[hist - model.nk - k : hist - model.nk - k + q] @ B[k].T for k in range(model.nb)
     )
-    y = np.zeros((q + model.na, model.n_y))  # y[na + t] = y(t); rows before are the zero past
+    y = np.zeros((q + model.na, model.n_y))  # y[na + t] = y(t); the rows before are the past
+    if y_init is not None and model.na:
+        y[: model.na] = np.asarray(y_init, np.float64).reshape(model.na, model.n_y)[::-1]
     with np.errstate(all="ignore"):  # an unstable candidate may overflow: it then scores -inf
         for t in range(q):
             past = y[t : t + model.na][::-1]  # y(t-1), ..., y(t-na)

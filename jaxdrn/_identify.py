@@ -257,9 +257,11 @@ def _arx_free_run(arx, record: IOData) -> tuple[np.ndarray, np.ndarray]:
     h = max(hy, hu, 1)
     if record.n_samples <= h:
         raise ValueError(f"record {record.name!r} is too short for ARX orders {arx.na, arx.nb}.")
+    from ._arx import _simulate_host  # NumPy: no compilation per candidate order
+
     y_init = record.y[h - hy : h][::-1] if hy else None
     u_init = record.u[h - hu : h][::-1] if hu else None
-    sim = np.asarray(arx.simulate(record.u[h:], y_init=y_init, u_init=u_init))
+    sim = _simulate_host(arx, np.asarray(record.u[h:], np.float64), y_init, u_init)
     return record.y[h:], sim.reshape(record.y[h:].shape)
 
 

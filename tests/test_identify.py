@@ -242,6 +242,22 @@ def test_linear_baseline_chooses_as_the_linear_starts_do():
     assert tuple(base["orders"]) == best
 
 
+def test_arx_free_run_matches_simulate_from_the_window():
+    # the host (NumPy) free run the ARX scores use is ARX.simulate from the record's own window
+    from jaxdrn._identify import _arx_free_run
+
+    record = _plant(120, 3, y0=1.5)
+    for na, nb, nk in ((2, 2, 0), (1, 3, 1), (3, 1, 1)):
+        arx = jaxdrn.fit_arx(record.u, record.y, na=na, nb=nb, nk=nk, intercept=True)
+        h = max(na, nk + nb - 1, 1)
+        y_init = record.y[h - na : h][::-1]
+        u_init = record.u[h - (nk + nb - 1) : h][::-1] if nk + nb > 1 else None
+        want = np.asarray(arx.simulate(record.u[h:], y_init=y_init, u_init=u_init))
+        measured, sim = _arx_free_run(arx, record)
+        np.testing.assert_array_equal(measured, record.y[h:])
+        np.testing.assert_allclose(sim, want.reshape(sim.shape), rtol=1e-5, atol=1e-6)
+
+
 def test_linear_start_skips_only_too_short_records():
     # "too few samples for these orders" skips an order; any other bad input raises
     from jaxdrn._arx import fit_arx_or_none
