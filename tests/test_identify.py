@@ -195,7 +195,7 @@ def test_linear_baseline_when_arx_is_available():
     assert 0.0 < base["free_run"]["fit"][0] < 100.0
 
 
-def test_initialisation_family_by_median():
+def test_initialisation_family_by_median_and_margin():
     from jaxdrn._identify import _initialisation_family, _restricted
 
     lin = np.array([True, True, False, False])
@@ -208,6 +208,64 @@ def test_initialisation_family_by_median():
     # diverged linear members (inf) lose to finite random ones
     fam2 = _initialisation_family([(None, [math.inf, math.inf, 0.5, 0.6], lin)])
     assert fam2["chosen"] == "random"
+    # a lower random median within two standard errors of the difference keeps the linear
+    # family; one lower by far more picks the random family
+    lin6 = np.array([True] * 6 + [False] * 6)
+    spread = [0.30, 0.35, 0.40, 0.45, 0.50, 0.55]
+    close = _initialisation_family([(None, spread + [s - 0.05 for s in spread], lin6)])
+    assert close["random_median"] < close["linear_median"] and close["chosen"] == "linear"
+    assert close["linear_median"] - close["random_median"] < 2 * close["difference_se"]
+    far = _initialisation_family([(None, spread + [s - 0.25 for s in spread], lin6)])
+    assert far["chosen"] == "random"
+    assert far["linear_median"] - far["random_median"] > 2 * far["difference_se"] > 0
+    # the margin is a parameter: at zero it is the plain lower median
+    assert _initialisation_family([(None, spread + [s - 0.05 for s in spread], lin6)],
+                                  margin=0.0)["chosen"] == "random"  # fmt: skip
     # one family only: no choice to make
     assert _initialisation_family([(None, [0.1, 0.2], np.array([False, False]))]) is None
     assert _initialisation_family([(None, [0.1, 0.2], np.array([True, True]))]) is None
+
+
+def test_linear_baseline_chooses_as_the_linear_starts_do():
+    # the reported best ARX is chosen by the linear starts' hold-out score (free run from each
+    # hold-out record's own initial window), over the whole grid, and reuses their fits
+    from jaxdrn._identify import ARX_ORDERS, Candidate, linear_baseline, linear_start
+
+    fit_part, hold = _plant(400, 0, y0=2.0).split(0.8)
+    cache = {}
+    linear_start([fit_part], [hold], Candidate(3, 2, 2), cache)
+    shared = {key: value[0] for key, value in cache.items()}
+    base = linear_baseline([fit_part], [hold], [hold], cache)
+    assert set(cache) == set(ARX_ORDERS)
+    assert all(cache[key][0] is model for key, model in shared.items())  # not refitted
+    best = min(cache, key=lambda key: cache[key][1])
+    assert tuple(base["orders"]) == best
+
+
+def test_arx_free_run_matches_simulate_from_the_window():
+    # the host (NumPy) free run the ARX scores use is ARX.simulate from the record's own window
+    from jaxdrn._identify import _arx_free_run
+
+    record = _plant(120, 3, y0=1.5)
+    for na, nb, nk in ((2, 2, 0), (1, 3, 1), (3, 1, 1)):
+        arx = jaxdrn.fit_arx(record.u, record.y, na=na, nb=nb, nk=nk, intercept=True)
+        h = max(na, nk + nb - 1, 1)
+        y_init = record.y[h - na : h][::-1]
+        u_init = record.u[h - (nk + nb - 1) : h][::-1] if nk + nb > 1 else None
+        want = np.asarray(arx.simulate(record.u[h:], y_init=y_init, u_init=u_init))
+        measured, sim = _arx_free_run(arx, record)
+        np.testing.assert_array_equal(measured, record.y[h:])
+        np.testing.assert_allclose(sim, want.reshape(sim.shape), rtol=1e-5, atol=1e-6)
+
+
+def test_linear_start_skips_only_too_short_records():
+    # "too few samples for these orders" skips an order; any other bad input raises
+    from jaxdrn._arx import fit_arx_or_none
+    from jaxdrn._identify import Candidate, linear_start
+
+    fit_part, hold = _plant(200, 0).split(0.8)
+    _, score = linear_start([fit_part.segment(0, 3)], [hold], Candidate(3, 3, 3))
+    assert score == math.inf  # every order needs more rows than 3 samples give
+    assert fit_arx_or_none(fit_part.u[:3], fit_part.y[:3], na=2, nb=2, nk=0, intercept=True) is None
+    with pytest.raises(ValueError, match="experiments"):
+        fit_arx_or_none([fit_part.u, fit_part.u], [fit_part.y], na=1, nb=1, nk=0, intercept=True)
