@@ -180,7 +180,15 @@ def bayes_epoch(s: TrainState, problem, data, val, n_residuals, hp) -> TrainStat
         )  # fmt: skip
         e_w_new = x_new @ x_new
         e_d_new = problem.loss(x_new, data)
-        na, nb, ng = mackay_update(jtj, e_d_new, e_w_new, n_residuals, a, b)
+        # XLA:CPU runs independent operations at once, and jaxlib's batched Cholesky (LAPACK
+        # potrf under vmap) splits its batch over the same intra-op thread pool and blocks
+        # until its parts finish: with the step's and MacKay's factorisations independent, two
+        # ran at once and waited for each other (seen: 3 of ~15 fits of 32 members hung, every
+        # pool thread in CholeskyFactorizationKernel; jax 0.10.2, 2 cores). Tying MacKay's to
+        # the step's result runs them one after the other: 0 * E_D is 0 for a finite E_D,
+        # and a step with a non-finite E_D is not kept (`ok`).
+        jtj_after = jtj + jnp.zeros((), jtj.dtype) * e_d_new
+        na, nb, ng = mackay_update(jtj_after, e_d_new, e_w_new, n_residuals, a, b)
         keep = lambda new, old: jnp.where(ok, new, old)
         return x_new, mu_new, Hyperparameters(keep(na, a), keep(nb, b), keep(ng, g))
 
