@@ -178,3 +178,33 @@ def test_trainbr_epochs_match_a_hand_computed_update():
             np.testing.assert_allclose(np.asarray(g), w, rtol=1e-10)
         assert 0 < float(hyper.gamma[i]) < p
         assert int(out.epoch[i]) == 3 and stop_reason(out.stop[i]) == "epochs"
+
+
+# An ensemble trainbr fit in a fresh process, under a timeout: the LM step's and MacKay's batched
+# Cholesky factorisations, left independent, ran at once on XLA:CPU's intra-op pool and
+# deadlocked (jax 0.10.2, 2 cores: 2 of 2 such fits hung before the dependency in bayes_epoch).
+TRAINBR_CHILD = """
+import jax, numpy as np, jaxdrn
+jax.config.update("jax_enable_x64", True)
+data = jaxdrn.make_dataset()
+keys = jax.random.split(jax.random.key(1), 32)
+models = jaxdrn.init_ensemble(keys, 8, n_in=1, n_out=1, input_scaling=(0.0, 10.0),
+                              output_scaling=(0.0, 1.57))
+rec = lambda u, y: jaxdrn.IOData(u[:, 0], y[:, 0], data.dt)
+res = jaxdrn.fit_records(models, rec(data.u_train, data.y_train), [rec(data.u_val, data.y_val)],
+                         training="open-closed", regularisation="bayes", epochs=100,
+                         warm_start_epochs=100, max_fail=6)
+assert np.all(np.isfinite(np.asarray(res.decay)))
+print("OK")
+"""
+
+
+@pytest.mark.slow
+def test_trainbr_ensemble_does_not_hang():
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", TRAINBR_CHILD], capture_output=True, text=True, timeout=240
+    )
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stderr[-3000:]
