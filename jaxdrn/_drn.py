@@ -198,9 +198,15 @@ class DRN(eqx.Module):
             pre = self.normalise_input(
                 as_history("u_init", u_init, hist, self.n_in, u.dtype).astype(u.dtype)
             )
-        # padded[hist + t] = p(t); u_init[k - 1] = p(-k), so reverse it in front.
-        padded = jnp.concatenate([pre[::-1], u], axis=0)
-        q = u.shape[0]
+        return self.delayed_inputs(u, pre)
+
+    def delayed_inputs(self, p, p_init):
+        """z_in(t) of every t, (Q, di), from normalised inputs p (Q, n_in) and their history
+        p_init (max input delay, n_in), most recent first (p_init[k - 1] = p(-k))."""
+        hist = self.max_input_delay
+        # padded[hist + t] = p(t), so the history goes in front reversed
+        padded = jnp.concatenate([p_init[::-1].astype(p.dtype), p], axis=0)
+        q = p.shape[0]
         cols = [jax.lax.dynamic_slice_in_dim(padded, hist - d, q, 0) for d in self.input_delays]
         return jnp.concatenate(cols, axis=1)
 

@@ -179,8 +179,7 @@ def _reader(template: DRN, seq: RawSeq | SeqData, dtype):
     if isinstance(seq, SeqData):
         read = lambda phist, xs: ((), xs[0].astype(dtype), xs[1][0], xs[2][0])
         return (), (seq.z_in, seq.yn.astype(dtype), seq.w.astype(dtype)), read
-    out_sc = template.output_scaling
-    wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
+    wgt = _target_weight(template)
 
     def read(phist, xs):
         pt = template._scale_in(xs[0].astype(dtype))  # (n_in,), shared by all members
@@ -223,16 +222,15 @@ def _streams(template: DRN, seq: RawSeq | SeqData, dtype):
     """
     if isinstance(seq, SeqData):
         return seq.z_in.astype(dtype), seq.yn[:, 0], seq.w[:, 0], seq.c0[:, 0]
-    pt = template._scale_in(seq.u.astype(dtype))  # (Q, n_in)
-    hi, q = seq.p0.shape[0], pt.shape[0]
-    full = jnp.concatenate(
-        [seq.p0[::-1].astype(dtype), pt]
-    )  # full[hi + t] = pt(t), p0[k] = pt(-1-k)
-    z_in = jnp.concatenate([full[hi - d : hi - d + q] for d in template.input_delays], axis=1)
+    z_in = template.delayed_inputs(template.normalise_input(seq.u.astype(dtype)), seq.p0)
+    yn = template.normalise_output(seq.y.astype(dtype))[:, 0]
+    return z_in, yn, jnp.full((z_in.shape[0],), _target_weight(template), dtype), seq.c0[:, 0]
+
+
+def _target_weight(template: DRN) -> float:
+    """The weight of a squared normalised error: eq. (12) counts it in physical units."""
     out_sc = template.output_scaling
-    wgt = 1.0 if out_sc is None else float(out_sc[1][0]) ** 2  # eq. (12) in physical units
-    yn = template._unscale_out(seq.y.astype(dtype))[:, 0]
-    return z_in, yn, jnp.full((q,), wgt, dtype), seq.c0[:, 0]
+    return 1.0 if out_sc is None else float(out_sc[1][0]) ** 2
 
 
 def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
