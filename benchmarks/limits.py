@@ -4,11 +4,14 @@ Measured in one run, m = 10 (the paper's SISO DRN, P = 61), float64 unless state
 - the machine's peaks: a matmul (FLOP/s, float64 and float32, all cores) and an in-loop
   streaming update `y += a x` on cache-sized arrays (the bandwidth the lane kernel's per-step
   loops can get), both compiled by XLA in this process;
-- `ensemble_loss_and_grad` at K = 4096, Q = 1000 (float64 and float32): the members in one
-  compiled call (`workers=1`, the baseline) and split into one part per core, each dispatched
-  from its own host thread (the default); network-steps/s by wall time and per CPU-second, the
-  CPU/wall ratio, and the CPU seconds of each OS thread that worked (two threads with equal
-  shares: the parts ran on two cores; on a loaded machine the wall speed-up is not shown);
+- `ensemble_loss_and_grad` at K = 4096, Q = 1000 (float64 and float32), in the same run: the
+  default (the native kernel, one call whose member blocks its own threads split over the
+  cores), the host-thread split it replaced (one part per core, each dispatched from its own
+  host thread, one kernel thread each), one call on one thread (the baseline of both), and
+  the XLA lane pass (one call; one part per core, its default); network-steps/s by wall time
+  (median and best) and per CPU-second, the CPU/wall ratio, and the CPU seconds of each OS
+  thread that worked (equal shares: the work ran on two cores; on a loaded machine the wall
+  speed-up is not shown);
 - where the lane gradient's time goes (`kernel_parts`): the rollout alone, eq. (14)'s update
   (the difference), the tanh alone, the loop's kernels per iteration and their fixed cost;
 - the ensemble gradient by reverse mode over the lanes (written out: a forward scan storing the
@@ -45,10 +48,19 @@ import jaxdrn
 from jaxdrn import DRN, _native
 from jaxdrn._loss import as_dataset, raw_sequences
 from jaxdrn._rtrl import gauss_newton, rtrl_loss_and_flat_grad
-from jaxdrn._rtrl_lanes import default_workers, lanes_pass, member_fn, native_choice
+from jaxdrn._rtrl_lanes import (
+    default_workers,
+    lanes_pass,
+    member_fn,
+    native_choice,
+    native_threads,
+)
 
 NAME = "limits"
 M = 10
+# variants of the ensemble gradient (keys of results["ensemble_gradient"][dtype])
+ONE_THREAD = "workers=1, native_threads=1"
+HOST_THREADS = "host threads (before): workers=cores, native_threads=1"
 LM_ROUNDS = 5  # side-by-side LM rounds against pyrenn behind the verdict (median)
 
 
@@ -202,27 +214,17 @@ def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
     u, y = _signals(q, dt)
     # called eagerly, as a user calls it: inside jit the members run as one call
     api = jaxdrn.ensemble_loss_and_grad
+    parts = default_workers()
     fns = {
-        "workers=1": lambda: api(models, u, y, workers=1),
+        ONE_THREAD: lambda: api(models, u, y, workers=1, native_threads=1),
+        # one call, the kernel's threads over the cores (where the kernel runs)
         "default": lambda: api(models, u, y),
+        # what the default was before: host threads, one part per core, one kernel thread each
+        HOST_THREADS: lambda: api(models, u, y, workers=parts, native_threads=1),
         # the XLA lane pass, the baseline of the native kernel, in the same run
         "xla, workers=1": lambda: api(models, u, y, workers=1, native=False),
         "xla, default": lambda: api(models, u, y, native=False),
     }
-    template = jax.tree_util.tree_map(lambda a: a[0], models)
-    if native_choice(template, dt):
-        # the jitted lane pass alone (flat parameters, no API work around it), as one call on
-        # one thread and as one call whose kernel splits its member blocks over the cores (what
-        # paths without the host-thread split, e.g. fit_ensemble with validation data, could use)
-        xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)
-        seqs = raw_sequences(template, u, y)
-        for n in sorted({1, default_workers()}):
-            one_call = jax.jit(
-                lambda x, n=n: lanes_pass(
-                    template, x, seqs, want="grad", chunk=128, native=True, native_threads=n
-                )
-            )
-            fns[f"lanes_pass jitted, {n} kernel thread(s)"] = lambda f=one_call: f(xs)
     t = timed(fns, repeats)
     for v in t.values():
         v["msteps_per_s"] = k * q / v["wall_s"] / 1e6
@@ -233,7 +235,7 @@ def _gradient_case(k: int, q: int, dt, repeats: int) -> dict:
 
 def ensemble_gradient(k: int, q: int, repeats: int) -> dict:
     """ensemble_loss_and_grad at K, Q: one call (workers=1) against one part per core."""
-    out = {"K": k, "Q": q, "workers_default": default_workers()}
+    out = {"K": k, "Q": q, "workers_default": default_workers(), "native_threads": native_threads()}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         out[name] = _gradient_case(k, q, dt, repeats)
         template = DRN(M, key=jax.random.key(0), dtype=dt)
@@ -599,11 +601,15 @@ def summary(res: dict) -> dict:
     s = {}
     eg = res["ensemble_gradient"]
     for name in ("float64", "float32"):
+        one = eg[name].get(ONE_THREAD) or eg[name]["workers=1"]  # (the key of older runs)
         s[f"grad_{name}_msteps_per_s"] = eg[name]["default"]["msteps_per_s"]
-        s[f"grad_{name}_msteps_per_s_workers1"] = eg[name]["workers=1"]["msteps_per_s"]
-        s[f"grad_{name}_workers_speedup"] = (
-            eg[name]["workers=1"]["wall_s"] / eg[name]["default"]["wall_s"]
-        )
+        s[f"grad_{name}_msteps_per_s_best"] = eg[name]["default"].get("msteps_per_s_best")
+        s[f"grad_{name}_msteps_per_s_workers1"] = one["msteps_per_s"]
+        s[f"grad_{name}_workers_speedup"] = one["wall_s"] / eg[name]["default"]["wall_s"]
+        if HOST_THREADS in eg[name]:
+            s[f"grad_{name}_over_host_threads"] = (
+                eg[name][HOST_THREADS]["wall_s"] / eg[name]["default"]["wall_s"]
+            )
         s[f"grad_{name}_msteps_per_cpu_s"] = eg[name]["default"]["msteps_per_cpu_s"]
         if "xla, default" in eg[name]:
             s[f"grad_{name}_xla_msteps_per_s"] = eg[name]["xla, default"]["msteps_per_s"]
@@ -766,7 +772,15 @@ def headline(res: dict) -> list[dict]:
             "≥ 50 M network-steps/s float64, ≥ 100 M/s float32",
             "measured": f"{f64:.1f} / {f32:.1f} M/s "
             f"({s['grad_float64_workers_speedup']:.2f}× / "
-            f"{s['grad_float32_workers_speedup']:.2f}× over one thread)",
+            f"{s['grad_float32_workers_speedup']:.2f}× over one thread"
+            + (
+                f"; {s['grad_float64_over_host_threads']:.2f}× / "
+                f"{s['grad_float32_over_host_threads']:.2f}× over the host-thread split of "
+                "before"
+                if "grad_float64_over_host_threads" in s
+                else ""
+            )
+            + ")",
             "verdict": f64 >= 50 and f32 >= 100,
         },
         {
@@ -845,6 +859,21 @@ def _lm_bound_text(res: dict) -> str:
         "only its symmetric half): no LM that forms J^T J each epoch (as trainlm does) reaches "
         "that target here, and the batched small matrix products run far below the peak."
     )
+
+
+def _threads_ratio_text(eg: dict) -> str:
+    """The default against the host-thread split and the XLA pass, same run (wall medians)."""
+    parts = []
+    for name in ("float64", "float32"):
+        v = eg.get(name, {})
+        if HOST_THREADS not in v or "xla, default" not in v or not eg.get(f"native_{name}"):
+            continue
+        d = v["default"]["wall_s"]
+        parts.append(
+            f"{name} {v[HOST_THREADS]['wall_s'] / d:.2f}x the host-thread split and "
+            f"{v['xla, default']['wall_s'] / d:.2f}x the XLA pass"
+        )
+    return (" The default, same run: " + "; ".join(parts) + ".") if parts else ""
 
 
 def _parts_table(res: dict) -> list[str]:
@@ -930,7 +959,7 @@ def _native_table(res: dict) -> list[str]:
         "three loads, two stores and four FMA: as many store as FMA cycles; the same "
         f"{ps['bytes_grad_float64']} B a step in float64 as the XLA pass's streams, here from "
         "L1), and nothing of the state leaves the cache. Ensemble gradient, native over the XLA "
-        "lane pass, both on the default host threads, same run: "
+        "lane pass, each on its default (the kernel's threads; host threads), same run: "
         + ("; ".join(ratio) if ratio else "—")
         + ".",
     ]
@@ -958,8 +987,9 @@ def markdown(res: dict) -> str:
         ),
         "",
         "Per CPU-second (one core's work, robust to the other processes; the default gradient "
-        "runs one part of the members per core, so on a quiet machine its wall throughput is up "
-        f"to {res['ensemble_gradient'].get('workers_default', 1)}x this):",
+        "splits its members over the cores (the native kernel's threads; host threads for the "
+        "XLA pass), so on a quiet machine its wall throughput is up to "
+        f"{res['ensemble_gradient'].get('workers_default', 1)}x this):",
         "",
         "| kernel | M network-steps | GFLOP | % of matmul | GB | % of stream | bound |",
         "|---|---|---|---|---|---|---|",
@@ -973,21 +1003,26 @@ def markdown(res: dict) -> str:
     eg = res["ensemble_gradient"]
     out += [
         "",
-        f"Ensemble gradient (K = {eg['K']}, Q = {eg['Q']}): one compiled call (`workers=1`) "
-        "against the default, one part per core dispatched from host threads (the busy OS "
-        "threads' CPU seconds in the last call show whether the parts ran on two cores)",
+        f"Ensemble gradient (K = {eg['K']}, Q = {eg['Q']}), medians of the same interleaved "
+        "calls: one call on one thread (`workers=1, native_threads=1`); the default, one call "
+        f"whose native kernel splits its member blocks over {eg.get('native_threads', '?')} "
+        "threads of its own; the host-thread split it replaced (one part per core, each "
+        "dispatched from its own host thread, one kernel thread each); the XLA lane pass in one "
+        "call and split over host threads (its default). The busy OS threads' CPU seconds in "
+        "the last call show whether the work ran on two cores." + _threads_ratio_text(eg),
         "",
     ]
     out += [
-        "| dtype | variant | M steps/s (wall) | M steps/CPU-s | CPU/wall | CPU s per busy thread |",
-        "|---|---|---|---|---|---|",
+        "| dtype | variant | M steps/s (wall) | best | M steps/CPU-s | CPU/wall | "
+        "CPU s per busy thread |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in ("float64", "float32"):
         for g, v in eg[name].items():
             th = ", ".join(f"{c:.2f}" for c in v.get("thread_cpu_s", [])) or "—"
             out.append(
-                f"| {name} | {g} | {f(v['msteps_per_s'])} | {f(v['msteps_per_cpu_s'])} | "
-                f"{f(v['cpu_over_wall'], 2)} | {th} |"
+                f"| {name} | {g} | {f(v['msteps_per_s'])} | {f(v.get('msteps_per_s_best'))} | "
+                f"{f(v['msteps_per_cpu_s'])} | {f(v['cpu_over_wall'], 2)} | {th} |"
             )
     rm = res.get("reverse_mode")
     if rm:
@@ -1033,10 +1068,14 @@ def markdown(res: dict) -> str:
         "128), at the lane kernel's rate above. LM levels off already at small K: its "
         "per-member J^T J (2 P^2 FLOP a step) dominates. "
         + _lm_bound_text(res)
-        + " First-order `fit_ensemble` without "
-        "validation data splits its members over host threads, one part per core (parts of at "
-        "least two blocks, so from K = 1024 on two cores), as `ensemble_loss_and_grad` does; LM "
-        "runs on one core: split the same way it hung (see `jaxdrn._rtrl_lanes.in_workers`).",
+        + " Where the native kernel runs, every call of the lane pass in `fit_ensemble` (the "
+        "first-order gradient, LM's trial losses, validation losses) splits its member blocks "
+        "over the cores itself, so a block of 256 members uses both cores (16 blocks of 16 "
+        "float64 lanes); LM's Gauss-Newton terms (per member, XLA) run on one core. Where the "
+        "XLA lane pass runs instead, first-order epochs without validation data split the "
+        "members over host threads, one part per core (parts of at least two blocks, so from "
+        "K = 1024 on two cores); LM is never split that way: it hung (see "
+        "`jaxdrn._rtrl_lanes.in_workers`).",
     ]
     lm = res["lm_vs_pyrenn"]
     out += ["", f"Single network (Q = {lm['Q']}): one LM iteration and the first fit call", ""]

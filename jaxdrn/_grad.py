@@ -18,6 +18,7 @@ from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._rtrl_lanes import (
     default_workers,
     in_workers,
+    kernel_split,
     lanes_loss_and_flat_grad,
     native_choice,
     supported,
@@ -123,8 +124,11 @@ def blocked_vmap(fn, k: int, block: int):
 
 
 @eqx.filter_jit
-def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=None, native=False):
-    # `inits`: per experiment (u_init, y_init) (records' initial windows), else zeros
+def _ensemble_loss_and_grad(
+    models, u, y, method, block, lanes, unroll, inits=None, native=False, threads=1
+):  # fmt: skip
+    # `inits`: per experiment (u_init, y_init) (records' initial windows), else zeros;
+    # `threads`: the native kernel's (static: a new count compiles anew)
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     if lanes:
         if inits is None:
@@ -132,7 +136,9 @@ def _ensemble_loss_and_grad(models, u, y, method, block, lanes, unroll, inits=No
         else:
             seqs = [s for (ui, yi), a, b in zip(inits, u, y, strict=True)
                     for s in raw_sequences(template, a, b, u_init=ui, y_init=yi)]  # fmt: skip
-        f, g = lanes_loss_and_flat_grad(models, seqs, chunk=lanes, unroll=unroll, native=native)
+        f, g = lanes_loss_and_flat_grad(
+            models, seqs, chunk=lanes, unroll=unroll, native=native, native_threads=threads
+        )
         return f, jax.vmap(ravel_pytree(template)[1])(g)
     if inits is None:
         data = as_dataset(template, u, y)
@@ -180,6 +186,7 @@ def ensemble_loss_and_grad(
     unroll: int = LANE_UNROLL,
     workers: int | None = None,
     native: bool | None = None,
+    native_threads: int | None = None,
 ):
     """F and its gradient for K networks on the same data, blocked for speed (see `blocked_vmap`).
 
@@ -199,13 +206,18 @@ def ensemble_loss_and_grad(
     - `chunk`: members per chunk of the lane layout (any K; the last chunk is padded).
     - `unroll`: rings of h = max feedback delay time steps per loop iteration (lane layout).
     - `workers`: lane layout only: parts of the members computed at once, each dispatched from
-        its own host thread (default: one per CPU core on a CPU, 1 on a GPU; 1 turns it off).
+        its own host thread. Default: for the native kernel 1 (one call, split over the
+        kernel's own threads); for the XLA lane pass one per CPU core on a CPU, 1 on a GPU.
         Inside `jit`, or with parts of fewer than about 1e6 network-steps, the members run as
         one call.
     - `native`: lane layout only: run it in the native CPU kernel (`jaxdrn._native`: C++ built
         on first use, the same F and gradient to rounding, faster). None (default): where it
         works, unless the environment variable `JAXDRN_NATIVE=0`; False: the XLA lane pass;
         True: the kernel or an error.
+    - `native_threads`: native kernel only: threads one call splits its member blocks over.
+        Default: the cores the process may use (`JAXDRN_NATIVE_THREADS` overrides), divided
+        by `workers` when that is given. Host parts times kernel threads may not exceed the
+        cores when both are above 1 (ValueError): that would oversubscribe them.
 
     **Returns:**
 
@@ -216,11 +228,18 @@ def ensemble_loss_and_grad(
     check_positive_int("chunk", chunk)
     check_positive_int("unroll", unroll)
     check_drn(models, batched=True, name="models")
-    workers = default_workers() if workers is None else check_positive_int("workers", workers)
+    if workers is not None:
+        workers = check_positive_int("workers", workers)
+    if native_threads is not None:
+        native_threads = check_positive_int("native_threads", native_threads)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     # chosen here, not in the jitted pass, so that JAXDRN_NATIVE counts at every call
     native = bool(fast) and native_choice(template, template.w1.dtype, native)
+    if native:
+        workers, threads = kernel_split(workers, native_threads)
+    else:
+        workers, threads = default_workers() if workers is None else workers, 1
     records = model_records(template, u, y)
     inits = None
     if records is not None:
@@ -232,7 +251,9 @@ def ensemble_loss_and_grad(
             raise TypeError("`y` is missing: give `u` and `y` arrays, or an IOData as `u`.")
         u, y = _convert_data(models, u, y)
         check_data(u, y)
-    run = lambda mm: _ensemble_loss_and_grad(mm, u, y, method, block, fast, unroll, inits, native)
+    run = lambda mm: _ensemble_loss_and_grad(
+        mm, u, y, method, block, fast, unroll, inits, native, threads
+    )
     if not fast:  # only the lane pass is split: see in_workers on programs with parallel ops
         return run(models)
     # a part worth a thread: a full lane chunk and ~1e6 network-steps (tens of ms), against

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _io
+from . import _io, _native
 from ._engine import TrainOutcome, TrainState, init_state, run_chunk
 from ._grad import blocked_vmap
 from ._loop import (
@@ -32,7 +32,7 @@ from ._loop import (
 from ._options import Checkpoint, Stopping
 from ._plan import Plan, make_plan, settings
 from ._problem import AbstractProblem, check_problem
-from ._rtrl_lanes import default_workers, in_workers
+from ._rtrl_lanes import default_workers, in_workers, kernel_threads, native_threads
 from ._sharding import (
     constrain_members,
     gather_members,
@@ -47,21 +47,25 @@ from ._stop import StopReason, stop_reason
 from ._validate import check_positive_int
 
 
-def _ensemble_chunk(state, problem, data, val, plan, hp, n, n_variants, block):
+def _ensemble_chunk(state, problem, data, val, plan, hp, n, n_variants, block, threads=1):
+    # `threads`: the native lane kernel's, static (a new count traces anew)
     split = lambda a: a.reshape((n_variants, -1) + a.shape[1:])
     s = jax.tree_util.tree_map(split, state)
     one = lambda st, d, v: run_chunk(st, problem, d, v, plan, hp, n)
     # K initial points share a dataset; large K runs block by block (see blocked_vmap)
     inner = lambda st, d, v: blocked_vmap(lambda m: one(m, d, v), st.x.shape[0], block)(st)
     outer = jax.vmap(inner, in_axes=(0, 0, 0 if val is not None else None))
-    s = outer(s, data, val)
+    with kernel_threads(threads):
+        s = outer(s, data, val)
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
 
 
 _run_ensemble_chunk = eqx.filter_jit(_ensemble_chunk)
 
 
-def _sharded_chunk(state, variant, problem, data, val, plan, hp, n, mesh, block, n_variants):
+def _sharded_chunk(
+    state, variant, problem, data, val, plan, hp, n, mesh, block, n_variants, threads=1
+):  # fmt: skip
     # Members of every variant lie mixed on the devices, so each member picks its dataset by its
     # variant index (a local gather: the data is replicated). Without variants nothing is picked
     # and the data stays shared, as in `_ensemble_chunk`.
@@ -79,14 +83,15 @@ def _sharded_chunk(state, variant, problem, data, val, plan, hp, n, mesh, block,
     # check_vma=False: the body is ordinary single-device code (its scans start from replicated
     # zeros), and nothing in it communicates, so there is no varying/invariant typing to check.
     shard = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
-    s = shard(state, variant)
+    with kernel_threads(threads):  # each device's share: its own native kernel threads
+        s = shard(state, variant)
     return constrain_members(s, mesh)
 
 
 _run_sharded_chunk = eqx.filter_jit(_sharded_chunk)
 
 
-def _sharded_runner(state, problem, data, val, plan, hp, n_var, mesh, block):
+def _sharded_runner(state, problem, data, val, plan, hp, n_var, mesh, block, threads=1):
     """Shard the state (padded with copies of the last member) and bind the sharded runner.
 
     **Returns:**
@@ -99,7 +104,7 @@ def _sharded_runner(state, problem, data, val, plan, hp, n_var, mesh, block):
     # Everything else replicated and global, as jit over a multi-process mesh wants its inputs.
     problem, data, val = put((problem, data, val), replicated(mesh))
     run = lambda s, n: _run_sharded_chunk(
-        s, variant, problem, data, val, plan, hp, np.asarray(n), mesh, block, n_var
+        s, variant, problem, data, val, plan, hp, np.asarray(n), mesh, block, n_var, threads
     )
     return state, run, lambda s: gather_members(s, m, mesh)
 
@@ -238,12 +243,18 @@ def train_ensemble(
     k = x0s.shape[0]
     members = state.done.shape[0]
     if mesh is None:
+        # The native lane kernel splits each call over the cores itself; the XLA lane pass runs
+        # one call on one core, so first-order epochs without validation data run one part of
+        # the members per core, each from its own host thread (parts of at least two blocks).
+        # Never both: host parts run the kernel on one thread each.
+        threads = native_threads()
+        split = plan.kind != "lm" and not has_val and n_var == 1 and problem.parallel_members()
+        split = split and not _native.usable(x0s.dtype)
+        threads = 1 if split else threads
         whole = lambda s, n: _run_ensemble_chunk(s, problem, data, validation, plan, hp, n,
-                                                 n_var, block)  # fmt: skip
+                                                 n_var, block, threads)  # fmt: skip
         run, full = whole, lambda s: s
-        if plan.kind != "lm" and not has_val and n_var == 1 and problem.parallel_members():
-            # one part of the members per CPU core, each from its own host thread (one
-            # compiled call runs on one core); parts of at least two blocks
+        if split:
             run = lambda s, n: in_workers(lambda p: whole(p, n), s, default_workers(),
                                           min_part=2 * block)  # fmt: skip
     else:
@@ -253,8 +264,10 @@ def train_ensemble(
             # chunk with one member per lax.map step runs; so on CPU meshes LM members run one
             # after another within each device's share (the devices still run in parallel).
             block = 1
+        # the devices run at once: the cores shared among their kernels
+        threads = max(1, native_threads() // mesh.devices.size)
         state, run, full = _sharded_runner(
-            state, problem, data, validation, plan, hp, n_var, mesh, block
+            state, problem, data, validation, plan, hp, n_var, mesh, block, threads
         )
     n_rec = lambda s: int(np.max(np.asarray(s.epoch) + np.asarray(s.done)))
 

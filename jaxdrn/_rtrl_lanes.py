@@ -33,9 +33,9 @@ combination of the slots handed in and the explicit terms; but XLA:CPU recompute
 recursions per row, then ran three times as many small kernels: 0.3x); two or more rings per
 loop iteration (`unroll`: 0.7x); chunks of 32, 64 or 256 lanes.
 
-One compiled call runs on one core: to use several, `in_workers` splits the members into parts
-dispatched from host threads, one per core. `groups` > 1 (independent loops in one program) is
-kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
+One compiled call of the XLA pass runs on one core: to use several, `in_workers` splits the
+members into parts dispatched from host threads, one per core. `groups` > 1 (independent loops
+in one program) is kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
 
 On a CPU, `want="grad"` and `"loss"` run by default in a native kernel instead
 (`jaxdrn._native`, lanes.cc: an XLA FFI custom call built on first use), the XLA pass being
@@ -55,10 +55,19 @@ tanh (2x slower as compiled), the coefficients copied to local arrays (kept on t
 chain), a float32 reciprocal estimate and Newton step instead of the division (rollout
 10.5-11.3 against 8.8-9.2 ns), two steps per pass over the rows for delays (1, 2) (40.0
 against 40.1 ns: the update is not bound by its loads and stores).
+
+The kernel uses the cores itself: one call splits its member blocks over `native_threads()`
+threads (default one per core the process may use), so the callers (`ensemble_loss_and_grad`,
+`fit_ensemble`) make one call where the XLA pass needs `in_workers`' host threads, and never
+both at once. The count is an attribute of the compiled custom call, so every compiled function
+that runs the kernel takes it as a static argument (`kernel_threads` hands it to the lane hooks
+while they are traced).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -71,11 +80,16 @@ from jax.flatten_util import ravel_pytree
 from . import _native
 from ._drn import DRN
 from ._loss import RawSeq, SeqData
+from ._validate import check_positive_int
 
 WANTS = ("grad", "gn", "loss")
-# Threads the native kernel splits one call's member blocks over (in_workers already runs one
-# call per core from host threads).
-NATIVE_THREADS = 1
+# Threads the native kernel splits one call's member blocks over; None: `JAXDRN_NATIVE_THREADS`
+# if set, else one per core the process may use (see `native_threads`).
+NATIVE_THREADS: int | None = None
+# The thread count a compiled function that is being traced hands to the lane passes in it
+# (`kernel_threads`); None outside such a function.
+_TRACE_THREADS: contextvars.ContextVar = contextvars.ContextVar("jaxdrn_kernel_threads",
+                                                                default=None)  # fmt: skip
 
 
 def supported(models: DRN) -> bool:
@@ -91,8 +105,76 @@ def default_groups() -> int:
     return max(1, int(cores or 1))
 
 
+def native_threads(threads: int | None = None) -> int:
+    """The threads one native kernel call splits its member blocks over.
+
+    **Arguments:**
+
+    - `threads`: an explicit count; None: `NATIVE_THREADS` if set, else the environment
+        variable `JAXDRN_NATIVE_THREADS` if set, else one per CPU core the process may use
+        (`len(os.sched_getaffinity(0))`, `default_groups`).
+
+    **Returns:**
+
+    A positive int; an error naming its source for anything else.
+    """
+    name = "native_threads"
+    if threads is None and NATIVE_THREADS is not None:
+        threads, name = NATIVE_THREADS, "NATIVE_THREADS"
+    if threads is None:
+        text = os.environ.get("JAXDRN_NATIVE_THREADS", "").strip()
+        if not text:
+            return default_groups()
+        if not text.isdigit():
+            raise ValueError(f"JAXDRN_NATIVE_THREADS must be a positive integer; got {text!r}.")
+        threads, name = int(text), "JAXDRN_NATIVE_THREADS"
+    return check_positive_int(name, threads)
+
+
+def kernel_split(workers: int | None, threads: int | None) -> tuple[int, int]:
+    """(host parts, native kernel threads per part) for the native lane kernel.
+
+    **Arguments:**
+
+    - `workers`: host parts asked for (None: one part).
+    - `threads`: kernel threads asked for (None: `native_threads()`, divided by the parts).
+
+    **Returns:**
+
+    The two counts; ValueError where more than one part with more than one kernel thread each
+    would run more threads than the process has cores.
+    """
+    parts = 1 if workers is None else workers
+    if threads is None:
+        threads = max(1, native_threads() // parts) if parts > 1 else native_threads()
+    cores = default_groups()
+    if parts > 1 and threads > 1 and parts * threads > cores:
+        raise ValueError(
+            f"`workers` = {parts} host parts with `native_threads` = {threads} kernel threads "
+            f"each would run {parts * threads} threads on {cores} cores; give one of them."
+        )
+    return parts, threads
+
+
+@contextlib.contextmanager
+def kernel_threads(threads: int):
+    """While a compiled function is traced: the lane passes in it call the kernel with `threads`.
+
+    The function must take `threads` as a static argument (so a new count compiles anew rather
+    than reusing a trace made with the old one), and enter this context in its body.
+    """
+    token = _TRACE_THREADS.set(int(threads))
+    try:
+        yield
+    finally:
+        _TRACE_THREADS.reset(token)
+
+
 def default_workers() -> int:
     """Host threads that dispatch parts of an ensemble at once: one per CPU core on a CPU, else 1.
+
+    For the XLA lane pass; the native kernel splits one call over its own threads instead
+    (`native_threads`).
 
     XLA:CPU runs one compiled call's loop on one thread, and it did not run independent loops of
     one program on different cores (measured with jax 0.10.2: `groups` > 1 kept to one thread),
@@ -366,8 +448,9 @@ def lanes_pass(
       instead of the XLA pass. None (default): where it is usable (`JAXDRN_NATIVE` decides,
       see `jaxdrn._native`); False: the XLA pass; True: the kernel or an error. `chunk`,
       `unroll` and `groups` apply to the XLA pass only.
-    - `native_threads`: threads the kernel splits its member blocks over (default
-      `NATIVE_THREADS`, 1: `in_workers` runs one call per core).
+    - `native_threads`: threads the kernel splits its member blocks over (default: the count
+      of the enclosing `kernel_threads`, else `native_threads()`: one per core). Fixed when the
+      pass is traced.
 
     **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
     """
@@ -377,7 +460,7 @@ def lanes_pass(
         streams = [_streams(template, s, xs.dtype) for s in seqs]
         return _native.lanes_call(
             xs, streams, hidden=template.hidden, delays=template.feedback_delays, want=want,
-            threads=NATIVE_THREADS if native_threads is None else int(native_threads),
+            threads=_kernel_thread_count(native_threads),
         )  # fmt: skip
     k, p = xs.shape
     b = min(chunk, k)
@@ -400,16 +483,24 @@ def lanes_pass(
     return f, out[1].reshape(n * b, p, p)[:k], out[2].transpose(0, 2, 1).reshape(n * b, p)[:k]
 
 
+def _kernel_thread_count(threads: int | None) -> int:
+    if threads is not None:
+        return native_threads(threads)
+    traced = _TRACE_THREADS.get()
+    return native_threads() if traced is None else traced
+
+
 def lanes_loss_and_flat_grad(
-    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1, native=None
-):
+    models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1, native=None,
+    native_threads: int | None = None,
+):  # fmt: skip
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
     **Arguments:**
 
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`, `unroll`, `groups`, `native`: as for `lanes_pass`.
+    - `chunk`, `unroll`, `groups`, `native`, `native_threads`: as for `lanes_pass`.
 
     **Returns:**
 
@@ -418,8 +509,9 @@ def lanes_loss_and_flat_grad(
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)
     return lanes_pass(
-        template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups, native=native
-    )
+        template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups, native=native,
+        native_threads=native_threads,
+    )  # fmt: skip
 
 
 def _experiments(data: SeqData) -> list[SeqData]:

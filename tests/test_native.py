@@ -189,3 +189,102 @@ def test_fallback_when_the_build_fails(monkeypatch, caplog):
     monkeypatch.setenv("JAXDRN_NATIVE", "yes")
     with pytest.raises(ValueError, match="JAXDRN_NATIVE"):
         _native.mode()
+
+
+def _thread_spy(monkeypatch):
+    """Record the kernel thread count of every traced native call (the call itself runs)."""
+    seen = []
+    call = _native.lanes_call
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["threads"])
+        return call(*args, **kwargs)
+
+    monkeypatch.setattr(_native, "lanes_call", spy)
+    return seen
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype, ks", [(jnp.float64, (1, 16, 17, 50)), (jnp.float32, (1, 33))])
+def test_native_threads_give_the_one_thread_results(dtype, ks):
+    # blocks of 16 (float64) / 32 (float32) members: one block, a full one, one more member;
+    # the blocks taken by 1 or 3 threads give the same numbers bit for bit
+    for k in ks:
+        template, xs, us, ys = _case(CONFIGS[0], k=k, dtype=dtype)
+        seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+        run = lambda n, t=template, s=seqs, x=xs: jax.jit(
+            lambda x: lanes_pass(t, x, s, want="grad", chunk=4, native=True, native_threads=n)
+        )(x)
+        one, three = run(1), run(3)
+        for a, b in zip(one, three, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert one[1].shape == (k, xs.shape[1]) and bool(jnp.all(jnp.isfinite(one[1])))
+
+
+@needs_kernel
+def test_ensemble_loss_and_grad_kernel_threads_static_and_not_oversubscribed(monkeypatch):
+    from jaxdrn import _grad
+    from jaxdrn import _rtrl_lanes as rl
+
+    keys = jax.random.split(jax.random.PRNGKey(4), 8)
+    models = jaxdrn.init_ensemble(keys, 3)
+    rng = np.random.default_rng(4)
+    u, y = rng.normal(size=(40, 1)), np.sin(np.arange(40) * 0.3)
+    seen = _thread_spy(monkeypatch)
+    parts = []
+    split = rl._parts
+    monkeypatch.setattr(rl, "_parts", lambda *a: parts.append(a[1:]) or split(*a))
+    monkeypatch.setattr(_grad, "MIN_PART_STEPS", 1)  # parts of 4 members are worth a thread
+    monkeypatch.setattr(rl, "default_groups", lambda: 2)
+    monkeypatch.delenv("JAXDRN_NATIVE_THREADS", raising=False)
+    kw = dict(chunk=4, block=4)
+    ref = jaxdrn.ensemble_loss_and_grad(models, u, y, native_threads=1, **kw)
+    out = jaxdrn.ensemble_loss_and_grad(models, u, y, **kw)  # the default: one call, 2 threads
+    assert seen == [1, 2] and not parts
+    # a thread count given by the environment compiles anew (no trace made for another count)
+    monkeypatch.setenv("JAXDRN_NATIVE_THREADS", "3")
+    jaxdrn.ensemble_loss_and_grad(models, u, y, **kw)
+    assert seen == [1, 2, 3] and not parts
+    # host parts: one kernel thread each; the XLA pass keeps the host parts by default
+    jaxdrn.ensemble_loss_and_grad(models, u, y, workers=2, **kw)
+    assert seen[-1] == 1 and parts == [(2, 4)]
+    jaxdrn.ensemble_loss_and_grad(models, u, y, native=False, **kw)
+    assert parts == [(2, 4), (2, 4)]
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="workers.*native_threads"):
+        jaxdrn.ensemble_loss_and_grad(models, u, y, workers=2, native_threads=2, **kw)
+    with pytest.raises(TypeError, match="native_threads"):
+        jaxdrn.ensemble_loss_and_grad(models, u, y, native_threads=1.5, **kw)
+    monkeypatch.setenv("JAXDRN_NATIVE_THREADS", "two")
+    with pytest.raises(ValueError, match="JAXDRN_NATIVE_THREADS"):
+        jaxdrn.ensemble_loss_and_grad(models, u, y, **kw)
+
+
+@needs_kernel
+@pytest.mark.parametrize("method", ["adam", "lm"])
+def test_fit_ensemble_kernel_threads(monkeypatch, method):
+    # first-order and LM epochs call the kernel with the thread count asked for (a new count
+    # traces anew), with no host parts on top; 1 and 2 threads train to the same numbers
+    from jaxdrn import _rtrl_lanes as rl
+
+    seen = _thread_spy(monkeypatch)
+    parts = []
+    split = rl._parts
+    monkeypatch.setattr(rl, "_parts", lambda *a: parts.append(a[1:]) or split(*a))
+    rng = np.random.default_rng(5)
+    u, y = rng.normal(size=(30, 1)), rng.normal(size=(30, 1))
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.PRNGKey(6), 34), 3)
+    kw = dict(method=method, epochs=2, block=17)
+    kw.update(learning_rate=1e-2) if method == "adam" else None
+    results = {}
+    for n in (1, 2):
+        monkeypatch.setattr(rl, "NATIVE_THREADS", n)
+        results[n] = jaxdrn.fit_ensemble(models, u, y, **kw)
+        assert seen and set(seen) == {n}
+        seen.clear()
+    assert not parts
+    leaves = lambda r: jax.tree_util.tree_leaves(r.models)
+    for a, b in zip(leaves(results[1]), leaves(results[2]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(results[1].best_val, results[2].best_val)

@@ -204,9 +204,12 @@ def test_gauss_newton_under_vmap_runs_per_member_scan():
 
 @pytest.mark.slow
 def test_fit_ensemble_first_order_parts_equal_one_call(monkeypatch):
-    # Adam, K = 8 in blocks of 2: two host threads with 4 members each give the members'
+    # Adam, K = 8 in blocks of 2, the XLA lane pass (the native kernel splits its calls over
+    # its own threads instead): two host threads with 4 members each give the members'
     # results of one call bit for bit; LM never splits
-    from jaxdrn import _rtrl_lanes, fit_ensemble, init_ensemble
+    from jaxdrn import _members, _rtrl_lanes, fit_ensemble, init_ensemble
+
+    monkeypatch.setenv("JAXDRN_NATIVE", "0")
 
     parts = []
     split = _rtrl_lanes._parts
@@ -217,7 +220,7 @@ def test_fit_ensemble_first_order_parts_equal_one_call(monkeypatch):
     kw = dict(method="adam", epochs=2, learning_rate=1e-2, block=2)
     results = {}
     for w in (2, 1):
-        monkeypatch.setattr(_rtrl_lanes, "default_workers", lambda w=w: w)
+        monkeypatch.setattr(_members, "default_workers", lambda w=w: w)
         results[w] = fit_ensemble(models, u, y, **kw)
     assert parts and all(p == (2, 4) for p in parts)
     for a, b in zip(*(jax.tree_util.tree_leaves(r.models) for r in results.values()), strict=True):

@@ -9,6 +9,7 @@
 // order (only fused multiply-adds and tanh round differently), so both give F and the gradient to
 // rounding. Built by jaxdrn._native on first use (see build flags there: no -ffast-math).
 
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -306,18 +307,28 @@ struct Stepwise {
   static void run(const Problem<T>& pr, int64_t k0) { run_block<T, DF>(pr, k0); }
 };
 
+// The member blocks split over `threads` threads (the calling one included), each taking the
+// next block not yet taken: on a shared machine a core that is slowed down takes fewer blocks,
+// instead of the whole call waiting for a fixed share. Blocks are independent and each is
+// computed the same way by whichever thread takes it, so the results do not depend on the
+// thread count.
 template <typename T, typename Block>
 void run_all(const Problem<T>& pr, int64_t threads) {
   constexpr int L = block_lanes<T>();
   const int64_t blocks = (pr.k + L - 1) / L;
   threads = std::max<int64_t>(1, std::min(threads, blocks));
-  auto part = [&](int64_t i) {
-    for (int64_t b = i; b < blocks; b += threads) Block::run(pr, b * L);
+  if (threads == 1) {
+    for (int64_t b = 0; b < blocks; ++b) Block::run(pr, b * L);
+    return;
+  }
+  std::atomic<int64_t> next{0};
+  auto part = [&]() {
+    for (int64_t b; (b = next.fetch_add(1, std::memory_order_relaxed)) < blocks;)
+      Block::run(pr, b * L);
   };
-  if (threads == 1) return part(0);
   std::vector<std::thread> pool;
-  for (int64_t i = 1; i < threads; ++i) pool.emplace_back(part, i);
-  part(0);
+  for (int64_t i = 1; i < threads; ++i) pool.emplace_back(part);
+  part();
   for (auto& th : pool) th.join();
 }
 
