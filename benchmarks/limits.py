@@ -908,9 +908,9 @@ def _parts_table(res: dict) -> list[str]:
     return out
 
 
-# FLOP of the native kernel's tanh (float64: clamp, reduction, Estrin degree 12, 2^n, one
-# division; float32: degree 6), counted from jaxdrn/_native/lanes.cc
-NATIVE_TANH_FLOP = {"float64": 41, "float32": 31}
+# FLOP of the native kernel's tanh (float64: clamp, reduction, Estrin degree 11, 2^n, one
+# division; float32: degree 5), counted from jaxdrn/_native/lanes.cc
+NATIVE_TANH_FLOP = {"float64": 39, "float32": 29}
 
 
 def _native_table(res: dict) -> list[str]:

@@ -38,23 +38,29 @@ members into parts dispatched from host threads, one per core. `groups` > 1 (ind
 in one program) is kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
 
 On a CPU, `want="grad"` and `"loss"` run by default in a native kernel instead
-(`jaxdrn._native`, lanes.cc: an XLA FFI custom call built on first use), the XLA pass being
-its reference and fallback. There a block of 16 members (float64; 32 in float32: four AVX2
-registers) runs all Q steps with its whole state (outputs, the h x P ring, the gradient) in
-L1, so eq. (14)'s update no longer streams through memory: it costs its loads, stores and
-FMAs, and the rollout its tanh (the kernel's own, an expm1 by Taylor series and one division,
-within 5 ulp; XLA's is within 7). F and the gradient agree with this pass to rounding (about
-1e-15 relative in float64, tests/test_native.py). Measured side by side on the shared 2-core
-machine (one core, K = 256-1024, Q = 1000, CPU ns per network-step, under load): 45-50
-against 58-83 in float64, 19-21 against 27-41 in float32. Not kept there: a tile of 8 steps
-per pass over the sensitivity rows (each row's recursion in registers: 52 against 48 ns,
-compiled 4x longer), one register per block (latency-bound rollout: 32 against 26 ns),
-blocks as 512-bit GCC vectors on AVX2 (partly scalarised: 4.4x slower), one division for two
-tanh (2x slower as compiled), the coefficients copied to local arrays (kept on the stack:
-63 against 41 ns), Horner's rule for tanh's polynomial (43-45 against 41-44 ns: its longer
-chain), a float32 reciprocal estimate and Newton step instead of the division (rollout
-10.5-11.3 against 8.8-9.2 ns), two steps per pass over the rows for delays (1, 2) (40.0
-against 40.1 ns: the update is not bound by its loads and stores).
+(`jaxdrn._native`, lanes.cc: an XLA FFI custom call built on first use), the XLA pass being its
+reference and fallback. There a block of 16 members (float64; 32 in float32: four AVX2
+registers) runs all Q steps with its whole state (outputs, the h x P ring, the gradient) in L1,
+so eq. (14)'s update no longer streams through memory: it costs its loads, stores and FMAs, and
+the rollout its tanh (the kernel's own, an expm1 by an economised Taylor series and one
+division, within 5 ulp; XLA's is within 7). F and the gradient agree with this pass to rounding
+(about 1e-15 relative in float64, tests/test_native.py). Measured side by side on the shared
+2-core machine (one core, K = 256-1024, Q = 1000, CPU ns per network-step, under load): 45-50
+against 58-83 in float64, 19-21 against 27-41 in float32. Not kept there: a tile of 8 steps per
+pass over the sensitivity rows (each row's recursion in registers: 52 against 48 ns, compiled 4x
+longer), one register per block (latency-bound rollout: 32 against 26 ns), blocks as 512-bit GCC
+vectors on AVX2 (partly scalarised: 4.4x slower), one division for two tanh (2x slower as
+compiled), the coefficients copied to local arrays (kept on the stack: 63 against 41 ns),
+Horner's rule for tanh's polynomial (43-45 against 41-44 ns: its longer chain), a float32
+reciprocal estimate and Newton step instead of the division (rollout 10.5-11.3 against 8.8-9.2
+ns), two steps per pass over the rows for delays (1, 2) (40.0 against 40.1 ns: the update is not
+bound by its loads and stores). Counted by callgrind (instructions of `run_block`, K = 16, Q =
+400, m = 10): 331 a network-step in float64 (rollout alone 167), 155 in float32 (72); the ring
+slots by phase counters instead of a modulo per delay and step (integer divisions), the input
+copied before its rows (no reload per register) and one polynomial term fewer in tanh
+(Chebyshev-economised) made it 324 (165) and 154 (73), timed within the noise of the shared
+machine (115 against 116 CPU ns a step, float64, under load 9). Also not kept: 6 or 8 registers
+a block (float64 127-131 against 115-117 ns: the state no longer fits L1).
 
 The kernel uses the cores itself: one call splits its member blocks over `native_threads()`
 threads (default one per core the process may use), so the callers (`ensemble_loss_and_grad`,
