@@ -1009,7 +1009,8 @@ def markdown(res: dict) -> str:
         "threads of its own; the host-thread split it replaced (one part per core, each "
         "dispatched from its own host thread, one kernel thread each); the XLA lane pass in one "
         "call and split over host threads (its default). The busy OS threads' CPU seconds in "
-        "the last call show whether the work ran on two cores." + _threads_ratio_text(eg),
+        "the last call show whether host parts ran on two cores; the kernel's own threads end "
+        "with its call and are not listed (CPU/wall shows them)." + _threads_ratio_text(eg),
         "",
     ]
     out += [
