@@ -67,7 +67,7 @@ OUTPUT_SCALING = (0.0, 1.57)
 # The validation input classes (metrics.json names) and the signal each one is.
 CLASSES = {"aprbs": "aprbs", "steps": "random_steps", "multisine": "multisine", "chirp": "chirp"}
 # A training-block class only: APRBS with stratified levels (see `stratified_aprbs`).
-DESIGN_CLASSES = (*CLASSES, "saprbs", "swing", "slowswing")
+DESIGN_CLASSES = (*CLASSES, "saprbs", "swing", "slowswing", "slowswing1")
 # Selection records may also be `swing` blocks (full-range jumps; never a validation class).
 SELECTION_CLASSES = (*CLASSES, "swing")
 # Which record holds each class: "validation" is the APRBS record (the paper's kind of input).
@@ -418,13 +418,29 @@ def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
     return jnp.asarray(u)
 
 
+def slow_joint1_swing(key, n: int):
+    """A swing block whose joint 1 channel has the slow swing's hold times (`slowswing1`).
+
+    Joint 1's channel is `slowswing`'s for `key`, joint 2's is `swing`'s: the slow, gravity-
+    loaded joint 1 needs the longer holds to finish its full-range slews and reach the extreme
+    angles, while joint 2 (fast, and where the longer holds cost accuracy) keeps the short ones.
+    """
+    slow = stratified_aprbs(key, n, swing=True, hold_scale=2)
+    fast = stratified_aprbs(key, n, swing=True)
+    return jnp.concatenate([slow[:, :1], fast[:, 1:]], axis=1)
+
+
 def design_signal(design, key, n: int):
     """A command block of n samples: the design's segments, in order, of their shares of n."""
     keys = jax.random.split(key, len(design))
     cuts = np.round(n * np.cumsum([0.0] + [w for _, w in design])).astype(int)
     spans = zip(design, keys, cuts[:-1], cuts[1:], strict=True)
     part = lambda c, k, m: (
-        stratified_aprbs(k, m, swing=c in ("swing", "slowswing"), hold_scale=1 + (c == "slowswing"))
+        slow_joint1_swing(k, m)
+        if c == "slowswing1"
+        else stratified_aprbs(
+            k, m, swing=c in ("swing", "slowswing"), hold_scale=1 + (c == "slowswing")
+        )
         if c in ("saprbs", "swing", "slowswing")
         else _signal(c, k, m)
     )

@@ -231,6 +231,23 @@ def test_stratified_aprbs_puts_one_level_in_each_bin():
         assert np.all(np.diff(np.flatnonzero(starts)) >= 2 * mod.HOLD_MIN)
 
 
+def test_slow_joint1_swing_is_slowswing_on_joint_1_and_swing_on_joint_2():
+    import jax
+
+    mod = _load()
+    key = jax.random.key(7)
+    both = np.asarray(mod.design_signal((("slowswing1", 1.0),), key, 300))
+    slow = np.asarray(mod.design_signal((("slowswing", 1.0),), key, 300))
+    fast = np.asarray(mod.design_signal((("swing", 1.0),), key, 300))
+    assert both.shape == (300, 2) and np.all(np.abs(both) <= mod.AMPLITUDE)
+    np.testing.assert_array_equal(both[:, 0], slow[:, 0])
+    np.testing.assert_array_equal(both[:, 1], fast[:, 1])
+    # the two channels really differ in their hold times (joint 1 holds at least 2 * HOLD_MIN)
+    starts = [np.flatnonzero(np.r_[True, np.diff(both[:, ch]) != 0]) for ch in range(2)]
+    assert np.all(np.diff(starts[0]) >= 2 * mod.HOLD_MIN) and len(starts[0]) < len(starts[1])
+    assert mod.parse_design("saprbs:2+slowswing1:1+chirp:1")[1] == ("slowswing1", 0.25)
+
+
 def test_worst_gap_ranks_by_the_record_a_member_does_worst_on():
     import jax
 
