@@ -154,7 +154,8 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # the full-range jumps (saturated slews) that an APRBS block rarely holds (a swing with hold
 # times twice as long, `slowswing`, reaches the extreme angles more often and helped joint 1,
 # but over twelve design sets it met the targets no more often and had more seed-cells below
-# -3: docs/reproducing.md, round 5); selection records of
+# -3: docs/reproducing.md, round 5; on joint 1's channel only, `slowswing1`, it met both targets
+# on 4 of 7 fresh sets, as this block did: round 6); selection records of
 # all four classes stop the training and rank the members by their mean gap to each record's
 # reference FIT; the model per joint is the single best member (one DRN per joint, as in the
 # paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
