@@ -67,7 +67,7 @@ OUTPUT_SCALING = (0.0, 1.57)
 # The validation input classes (metrics.json names) and the signal each one is.
 CLASSES = {"aprbs": "aprbs", "steps": "random_steps", "multisine": "multisine", "chirp": "chirp"}
 # A training-block class only: APRBS with stratified levels (see `stratified_aprbs`).
-DESIGN_CLASSES = (*CLASSES, "saprbs", "swing", "slowswing")
+DESIGN_CLASSES = (*CLASSES, "saprbs", "swing", "slowswing", "slowswing1")
 # Selection records may also be `swing` blocks (full-range jumps; never a validation class).
 SELECTION_CLASSES = (*CLASSES, "swing")
 # Which record holds each class: "validation" is the APRBS record (the paper's kind of input).
@@ -154,7 +154,8 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # the full-range jumps (saturated slews) that an APRBS block rarely holds (a swing with hold
 # times twice as long, `slowswing`, reaches the extreme angles more often and helped joint 1,
 # but over twelve design sets it met the targets no more often and had more seed-cells below
-# -3: docs/reproducing.md, round 5); selection records of
+# -3: docs/reproducing.md, round 5; on joint 1's channel only, `slowswing1`, it met both targets
+# on 4 of 7 fresh sets, as this block did: round 6); selection records of
 # all four classes stop the training and rank the members by their mean gap to each record's
 # reference FIT; the model per joint is the single best member (one DRN per joint, as in the
 # paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
@@ -418,13 +419,29 @@ def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
     return jnp.asarray(u)
 
 
+def slow_joint1_swing(key, n: int):
+    """A swing block whose joint 1 channel has the slow swing's hold times (`slowswing1`).
+
+    Joint 1's channel is `slowswing`'s for `key`, joint 2's is `swing`'s: the slow, gravity-
+    loaded joint 1 needs the longer holds to finish its full-range slews and reach the extreme
+    angles, while joint 2 (fast, and where the longer holds cost accuracy) keeps the short ones.
+    """
+    slow = stratified_aprbs(key, n, swing=True, hold_scale=2)
+    fast = stratified_aprbs(key, n, swing=True)
+    return jnp.concatenate([slow[:, :1], fast[:, 1:]], axis=1)
+
+
 def design_signal(design, key, n: int):
     """A command block of n samples: the design's segments, in order, of their shares of n."""
     keys = jax.random.split(key, len(design))
     cuts = np.round(n * np.cumsum([0.0] + [w for _, w in design])).astype(int)
     spans = zip(design, keys, cuts[:-1], cuts[1:], strict=True)
     part = lambda c, k, m: (
-        stratified_aprbs(k, m, swing=c in ("swing", "slowswing"), hold_scale=1 + (c == "slowswing"))
+        slow_joint1_swing(k, m)
+        if c == "slowswing1"
+        else stratified_aprbs(
+            k, m, swing=c in ("swing", "slowswing"), hold_scale=1 + (c == "slowswing")
+        )
         if c in ("saprbs", "swing", "slowswing")
         else _signal(c, k, m)
     )
