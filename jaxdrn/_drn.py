@@ -9,6 +9,7 @@ omega1_2j)` multiplies `[p(t), p(t-1)]` and `w3[j] = (omega3_1j, omega3_2j)` mul
 (n_out,).
 """
 
+import copy
 import functools
 import math
 
@@ -40,20 +41,38 @@ def _as_delays(name: str, delays, minimum: int) -> tuple[int, ...]:
     return tuple(sorted(out))
 
 
+def _channel_pair(name: str, pair, n: int, parts: str):
+    """Two length-n float64 arrays from a pair of scalars or length-n sequences."""
+    try:
+        first, second = (np.broadcast_to(np.asarray(p, dtype=np.float64), (n,)) for p in pair)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`{name}` must be a pair ({parts}) of scalars or length-{n} sequences; got {pair!r}."
+        ) from None
+    return first, second
+
+
 def _as_scaling(name: str, scaling, n: int) -> Scaling | None:
     if scaling is None:
         return None
-    try:
-        offset, scale = (np.broadcast_to(np.asarray(s, dtype=np.float64), (n,)) for s in scaling)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"`{name}` must be a pair (offset, scale) of scalars or length-{n} sequences; "
-            f"got {scaling!r}."
-        ) from None
+    offset, scale = _channel_pair(name, scaling, n, "offset, scale")
     check_finite(f"{name}[0]", offset)
     if np.any(scale <= 0) or not np.all(np.isfinite(scale)):
         raise ValueError(f"`{name}[1]` (the scale) must be finite and positive; got {scale}.")
     return tuple(float(v) for v in offset), tuple(float(v) for v in scale)
+
+
+def _as_bounds(name: str, bounds, n: int) -> Scaling | None:
+    if bounds is None:
+        return None
+    low, high = _channel_pair(name, bounds, n, "lower, upper")
+    check_finite(f"{name}[0]", low)
+    check_finite(f"{name}[1]", high)
+    if np.any(low >= high):
+        raise ValueError(
+            f"`{name}`: every lower bound must be below its upper bound; got {bounds!r}."
+        )
+    return tuple(float(v) for v in low), tuple(float(v) for v in high)
 
 
 class DRN(eqx.Module):
@@ -74,6 +93,9 @@ class DRN(eqx.Module):
     feedback_delays: tuple[int, ...] = eqx.field(static=True)
     input_scaling: Scaling | None = eqx.field(static=True)
     output_scaling: Scaling | None = eqx.field(static=True)
+    # Saturation of the simulated outputs (physical units), a property of an identified model:
+    # see `with_output_bounds`. Not a parameter; training ignores it.
+    output_bounds: Scaling | None = eqx.field(static=True, default=None)
 
     def __init__(
         self,
@@ -86,6 +108,7 @@ class DRN(eqx.Module):
         feedback_delays=(1, 2),
         input_scaling=None,
         output_scaling=None,
+        output_bounds=None,
         dtype=None,
     ):
         """Build a DRN with weights drawn uniformly in +-1/sqrt(fan-in) (as `eqx.nn.Linear`).
@@ -100,6 +123,9 @@ class DRN(eqx.Module):
         - `feedback_delays`: delays d >= 1 of the fed-back outputs c(t - d) (paper: (1, 2)).
         - `input_scaling`, `output_scaling`: optional `(offset, scale)` per channel, not trained:
             the network sees `(u - offset) / scale` and emits `offset + scale * c_net`. `None`: off.
+        - `output_bounds`: optional `(lower, upper)` per output channel (physical units): the
+            simulated outputs, and so the fed-back ones, are saturated there (see
+            `with_output_bounds`). `None`: off.
         - `dtype`: floating dtype of the weights (default: JAX's default float).
 
         **Returns:**
@@ -114,6 +140,7 @@ class DRN(eqx.Module):
         self.feedback_delays = _as_delays("feedback_delays", feedback_delays, 1)
         self.input_scaling = _as_scaling("input_scaling", input_scaling, self.n_in)
         self.output_scaling = _as_scaling("output_scaling", output_scaling, self.n_out)
+        self.output_bounds = _as_bounds("output_bounds", output_bounds, self.n_out)
         try:
             dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
         except TypeError:
@@ -178,6 +205,36 @@ class DRN(eqx.Module):
             return y
         off, sc = (jnp.asarray(s, y.dtype) for s in self.output_scaling)
         return (y - off) / sc
+
+    def with_output_bounds(self, bounds) -> "DRN":
+        """A copy whose simulated outputs saturate at `bounds` (the weights are shared).
+
+        A recurrent model fed back its own outputs can leave the range it was trained on and
+        then run away (an unstable or far-off branch of the network that no training sample
+        visited). Saturating the simulated output, and so the fed-back one, at bounds around
+        the training range keeps a free run where the model has evidence, as a physical output
+        stays within its limits. Inside the bounds nothing changes. `DRN.__call__` (both modes)
+        and `jaxdrn.predict` saturate; training's loss and RTRL derivatives see the network's
+        own outputs (`rollout`), so training is unchanged by the bounds.
+
+        **Arguments:**
+
+        - `bounds`: `(lower, upper)`, scalars or one value per output channel in physical
+          units, lower < upper; or None to remove them.
+
+        **Returns:** the bounded `DRN` (works on a stacked ensemble too).
+        """
+        new = copy.copy(self)
+        # a static field: the copy shares the weights and only its configuration differs
+        object.__setattr__(new, "output_bounds", _as_bounds("bounds", bounds, self.n_out))
+        return new
+
+    def saturate(self, c):
+        """Normalised outputs c clipped to `output_bounds` (unchanged without bounds)."""
+        if self.output_bounds is None:
+            return c
+        low, high = (self.normalise_output(jnp.asarray(b, c.dtype)) for b in self.output_bounds)
+        return jnp.clip(c, low, high)
 
     def output_weights(self):
         """`w2` as an (n_out, m) matrix, whatever the number of outputs."""
@@ -285,19 +342,22 @@ class DRN(eqx.Module):
             cols = [
                 jax.lax.dynamic_slice_in_dim(padded, hist - d, q, 0) for d in self.feedback_delays
             ]
-            c = jax.vmap(self.cell)(z_in, jnp.concatenate(cols, axis=1))
+            c = self.saturate(jax.vmap(self.cell)(z_in, jnp.concatenate(cols, axis=1)))
         else:
-            c = self.rollout(z_in, c0)
+            c = self.rollout(z_in, c0, bounded=True)
         c = self.physical_output(c)
         return c[:, 0] if self.n_out == 1 else c
 
-    def rollout(self, z_in, c0):
+    def rollout(self, z_in, c0, *, bounded: bool = False):
         """Closed-loop rollout in normalised units from prepared regressors.
 
         **Arguments:**
 
         - `z_in`: delayed-input regressors, (Q, n_in * len(input_delays)).
         - `c0`: normalised output history, (max feedback delay, n_out), row k-1 = c(-k).
+        - `bounded`: saturate every output at `output_bounds` before it is fed back (the
+            simulation `__call__` runs); False (training's forward pass, whose RTRL derivatives
+            follow the unsaturated network) ignores them.
 
         **Returns:**
 
@@ -308,11 +368,12 @@ class DRN(eqx.Module):
         a = z_in @ self.w1.T + self.b1
         w3, w2, b2 = self.w3, self.output_weights(), self.output_biases()
         delays = self.feedback_delays
+        clip = self.saturate if bounded else (lambda c: c)
 
         def step(chist, a_t):
             # chist is a tuple (row k-1 = c(t-k)), so the shift below copies nothing
             z_fb = jnp.concatenate([chist[d - 1] for d in delays])
-            c = w2 @ jnp.tanh(a_t + w3 @ z_fb) + b2
+            c = clip(w2 @ jnp.tanh(a_t + w3 @ z_fb) + b2)
             return (c,) + chist[:-1], c
 
         _, c = jax.lax.scan(step, tuple(c0[k] for k in range(c0.shape[0])), a)
@@ -441,7 +502,7 @@ def paper_drn(which: int, *, dtype=None) -> DRN:
 
 
 _CONFIG_FIELDS = ("hidden", "n_in", "n_out", "input_delays", "feedback_delays", "input_scaling",
-                  "output_scaling")  # fmt: skip
+                  "output_scaling", "output_bounds")  # fmt: skip
 
 
 def stack_drns(models, *, name: str = "models") -> DRN:

@@ -137,7 +137,7 @@ def model_config(model: DRN) -> dict:
 
     A dict that `DRN(**config, key=...)` accepts (plus "dtype").
     """
-    return {
+    cfg = {
         "hidden": model.hidden,
         "n_in": model.n_in,
         "n_out": model.n_out,
@@ -147,6 +147,10 @@ def model_config(model: DRN) -> dict:
         "output_scaling": None if model.output_scaling is None else list(model.output_scaling),
         "dtype": str(model.w1.dtype),
     }
+    if model.output_bounds is not None:
+        # written only when set, so a model without bounds saves exactly as before
+        cfg["output_bounds"] = [list(b) for b in model.output_bounds]
+    return cfg
 
 
 def _is_int(x) -> bool:
@@ -162,8 +166,9 @@ def _check_drn_config(cfg) -> dict:
         raise TypeError(f"the configuration must be a JSON object; got {type(cfg).__name__}")
     keys = {"hidden", "n_in", "n_out", "input_delays", "feedback_delays", "input_scaling",
             "output_scaling", "dtype"}  # fmt: skip
-    if set(cfg) != keys:
-        missing, extra = sorted(keys - set(cfg)), sorted(set(cfg) - keys)
+    optional = {"output_bounds"}  # absent in files written before it existed
+    if not keys <= set(cfg) <= keys | optional:
+        missing, extra = sorted(keys - set(cfg)), sorted(set(cfg) - keys - optional)
         raise ValueError(f"the DRN configuration lacks {missing} / has unknown fields {extra}")
     for k in ("hidden", "n_in", "n_out"):
         if not _is_int(cfg[k]) or cfg[k] < 1:
@@ -182,6 +187,18 @@ def _check_drn_config(cfg) -> dict:
             raise ValueError(
                 f"{k!r} must be null or [offsets, scales] of {n} finite numbers each (scales "
                 f"> 0); got {sc!r}"
+            )
+    bounds = cfg.get("output_bounds")
+    if bounds is not None:
+        n = cfg["n_out"]
+        ok = isinstance(bounds, list) and len(bounds) == 2
+        ok = ok and all(
+            isinstance(p, list) and len(p) == n and all(map(_is_num, p)) for p in bounds
+        )
+        if not ok or any(lo >= hi for lo, hi in zip(*bounds, strict=True)):
+            raise ValueError(
+                f"'output_bounds' must be null or [lower, upper] of {n} finite numbers each "
+                f"(lower < upper); got {bounds!r}"
             )
     if cfg["dtype"] not in _FLOAT_DTYPES:
         raise ValueError(f"'dtype' must be one of {_FLOAT_DTYPES}; got {cfg['dtype']!r}")

@@ -79,7 +79,8 @@ def _k_step(model: DRN, u, y, u_init, y_init, k: int):
     def step(chist, j):
         a_j = jax.lax.dynamic_slice_in_dim(a, j, q, 0)
         z_fb = jnp.concatenate([chist[d - 1] for d in delays], axis=1)
-        c = jnp.tanh(a_j + z_fb @ w3.T) @ w2.T + b2  # eqs. (9)-(11), every start at once
+        # eqs. (9)-(11), every start at once; saturated as the free run is (`output_bounds`)
+        c = model.saturate(jnp.tanh(a_j + z_fb @ w3.T) @ w2.T + b2)
         return (c,) + chist[:-1], c[0]
 
     chist, first = jax.lax.scan(step, hist, jnp.arange(k))

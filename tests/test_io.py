@@ -59,3 +59,27 @@ def test_errors(tmp_path):
     (tmp_path / "mismatch").write_bytes(_io._pack(header, {"model": payload}))
     with pytest.raises(ValueError, match="does not match"):
         load_model(tmp_path / "mismatch")
+
+
+def test_output_bounds_round_trip_and_old_files(tmp_path):
+    # identify's output bounds are part of the model: saved, loaded, and simulated with
+    model = DRN(3, key=jax.random.PRNGKey(1), n_out=2, output_scaling=([1.0, -1.0], [2.0, 0.5]))
+    bounded = model.with_output_bounds(([-0.5, -1.2], [0.4, -0.8]))
+    path = tmp_path / "bounded.jaxdrn"
+    save_model(path, bounded)
+    back = load_model(path)
+    assert back.output_bounds == ((-0.5, -1.2), (0.4, -0.8))
+    u = np.linspace(-3.0, 3.0, 40)
+    np.testing.assert_array_equal(back(u), bounded(u))
+    # a model without bounds is written exactly as before the field existed, so files written
+    # by earlier versions (no "output_bounds" key) load, unbounded
+    assert "output_bounds" not in _io.model_config(model)
+    save_model(path, model)
+    assert load_model(path).output_bounds is None
+    header = {
+        "kind": "model",
+        "model": {**_io.model_config(model), "output_bounds": [[1.0], [0.0]]},
+    }
+    (tmp_path / "bad").write_bytes(_io._pack(header, {"model": _io._serialise(model)}))
+    with pytest.raises(ValueError, match="output_bounds"):
+        load_model(tmp_path / "bad")
