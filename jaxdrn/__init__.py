@@ -104,6 +104,7 @@ from ._resid import ResidualAnalysis as ResidualAnalysis
 from ._identify import Identification as Identification
 from ._identify import identify as identify
 from ._identify import normalisation as normalisation
+from ._identify import output_bounds as output_bounds
 from ._fit_records import fit_records as fit_records
 from ._fit_records import RecordsFit as RecordsFit
 

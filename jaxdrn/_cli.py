@@ -56,18 +56,43 @@ def _horizon(text: str):
     return k
 
 
-def _regularisation(text: str):
-    if text == "bayes":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected 'bayes' or a decay >= 0; got {text!r}"
-        ) from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected 'bayes' or a decay >= 0; got {text!r}")
-    return value
+def _word_or_number(word: str, what: str):
+    """An argparse type: `word` itself, or a finite number >= 0 (`what` names it)."""
+
+    def parse(text: str):
+        if text == word:
+            return text
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (value >= 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"expected {word!r} or {what} >= 0; got {text!r}")
+        return value
+
+    return parse
+
+
+_regularisation = _word_or_number("bayes", "a decay")  # `--regularisation`
+_margin = _word_or_number("none", "a share")  # `--output-margin`: 'none' = no bounds
+
+
+def _bounds_line(result) -> str:
+    """The report's line on the output bounds and the members the stress run excluded."""
+    s = result.settings
+    if s.get("output_bounds") is None:
+        return "- output bounds: none (`--output-margin none`)"
+    low, high = s["output_bounds"]
+    excluded = sum(row.get("stress_excluded", 0) for row in result.candidates)
+    text = (
+        f"- output bounds: the simulated outputs saturate at {low} to {high} (the training "
+        f"range widened by {s['output_margin']:.0%} of it each side); {excluded} member(s) "
+        "left them on the stress run (the training inputs twice, and held at their extremes) "
+        "and were not chosen"
+    )
+    if s.get("stress_fallback"):
+        text += " (every member did, so the choice was among them all)"
+    return text
 
 
 def _data_args(p: argparse.ArgumentParser) -> None:
@@ -194,6 +219,7 @@ def _report(result, train, test, resid) -> str:
         f"{s['regularisation'] or 'none'}"
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip
         f"- initialisation: {_initialisation(s)}",
+        _bounds_line(result),
         f"- wall time {result.seconds:.1f} s",
         "",
         "## Metrics",
@@ -250,6 +276,8 @@ def _identify(args) -> int:
                  "regularisation", "linear_init"):  # fmt: skip
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
+    if args.output_margin is not None:
+        kw["output_margin"] = None if args.output_margin == "none" else args.output_margin
     try:
         result = identify(train, validation=test, progress=not args.quiet, **kw)
     except (ValueError, TypeError) as err:
@@ -340,6 +368,11 @@ def parser() -> argparse.ArgumentParser:
     pi.add_argument(
         "--linear-init", type=float, default=None,
         help="share of members started from the best ARX model (default 0.5; 0: all random)",
+    )  # fmt: skip
+    pi.add_argument(
+        "--output-margin", type=_margin, default=None,
+        help="outputs saturate at the training range widened by this share each side, and "
+        "members that leave it on the stress run are not chosen (default 0.5; 'none': off)",
     )  # fmt: skip
     pi.add_argument("--quiet", action="store_true", help="no progress lines")
     pe = sub.add_parser("evaluate", help="score a saved model on a CSV log")

@@ -26,6 +26,12 @@ The procedure is meant for data nobody tuned it on:
    is luck; ranking by the hold-out part alone picked such networks. Only the better half of the
    winner's ensemble trains on, to `epochs`, and its best member is refined on the whole
    training part (when the search used a window of it).
+5. Every member is scored, and the delivered network simulates, with its outputs saturated at
+   the training range widened by `output_margin` of it each side (`output_bounds`), and a
+   member whose unsaturated free run leaves that band on the stress run (`_stress_records`:
+   the training inputs twice in a row, and holds of the inputs at their extremes from the
+   extreme outputs) is not chosen: a network stable along the training records can still
+   hold an unstable equilibrium inside their range, which a new record may visit.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from ._data import IOData, as_records
 from ._drn import DRN
 from ._ensemble import init_ensemble
 from ._fit_records import CRITERIA, TRAINING, fit_records
-from ._predict import prediction_metrics, window_length
+from ._predict import predict, prediction_metrics, window_length
 from ._validate import check_positive_int
 
 REPORTED = ("rmse", "nrmse", "fit")
@@ -134,7 +140,8 @@ class Identification:
     - `model`: the chosen DRN (normalisation included).
     - `candidates`: the candidate table, a list of dicts (structure, parameters, hold-out scores
       of the best and the median member, the best member's effective number of parameters
-      gamma with Bayesian regularisation and its decay lam, diverged members, seconds).
+      gamma with Bayesian regularisation and its decay lam, diverged members, the members the
+      stress run excluded, seconds).
     - `chosen`: index of the winning candidate in `candidates`.
     - `metrics`: {"train", "holdout", and "validation" when given} -> {"free_run", "one_step"} ->
       {"rmse", "nrmse", "fit"} lists per output; and "linear_baseline": the best ARX model's
@@ -212,12 +219,101 @@ def _search_window(records: list[IOData], n: int) -> list[IOData]:
     return [r if r.n_samples <= n else r.segment(r.n_samples - n) for r in records]
 
 
+OUTPUT_MARGIN = 0.5
+"""Share of the training output range by which `identify`'s output bounds extend it each side."""
+
+
+def output_bounds(data, margin: float = OUTPUT_MARGIN) -> tuple[tuple, tuple]:
+    """Bounds around the outputs of records: their range, widened by `margin` of it each side.
+
+    A measured output that the training records never took is evidence the model does not
+    have; half the range beyond either end (the default) leaves room to extrapolate while
+    keeping a free run from wandering off to levels the system never reached.
+
+    **Arguments:**
+
+    - `data`: an `IOData` or a list of them (the training records).
+    - `margin`: the widening, a share of the range, >= 0.
+
+    **Returns:** `(lower, upper)` per output channel, as `DRN.with_output_bounds` takes. A
+    constant channel gets a width of 1 (in its units) to widen by.
+    """
+    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.floating)):
+        raise TypeError(f"`output_margin` must be a number >= 0 or None; got {margin!r}.")
+    if not (math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"`output_margin` must be a finite number >= 0 or None; got {margin!r}.")
+    y = np.concatenate([r.y for r in as_records(data)])
+    low, high = y.min(axis=0), y.max(axis=0)
+    width = np.where(high > low, high - low, 1.0)
+    return tuple((low - margin * width).tolist()), tuple((high + margin * width).tolist())
+
+
+def _bounded(models: DRN, bounds) -> DRN:
+    return models if bounds is None else models.with_output_bounds(bounds)
+
+
+HOLD_LEVELS = (0.0, 0.5, 1.0)
+"""Quantiles of the training inputs and outputs the hold stress runs combine (`_stress_records`)."""
+
+
+def _stress_records(records: list[IOData]) -> list[IOData]:
+    """The free runs a member must keep within its output bounds to be chosen.
+
+    - Each training record's inputs played twice in a row, from its own initial window: a run
+      twice as long as any the training saw, restarted by the jump at the seam.
+    - Holds: every input channel held at one quantile of its training values (0, 1/2, 1), from
+      an initial window with every output at one quantile of its own (0, 1/2, 1), for as long
+      as the longest record. A network can be stable along the training trajectories and still
+      have an unstable equilibrium inside the region they span: a new record of the same kind
+      that lingers there then sends the free run away (a measured buck converter: a member
+      with 57 % FIT on its hold-out part drifted from 15 V to 149 V at a constant input seen in
+      training). Holding the inputs at their extremes from the extreme outputs visits those
+      corners of the operating region.
+    """
+    doubled = [r._like(np.concatenate([r.u, r.u]), np.concatenate([r.y, r.y]), name=f"{r.name} x2")
+               for r in records]  # fmt: skip
+    u = np.concatenate([r.u for r in records])
+    y = np.concatenate([r.y for r in records])
+    n = max(r.n_samples for r in records)
+    holds = []
+    for qu in HOLD_LEVELS:
+        for qy in HOLD_LEVELS:
+            level_u, level_y = np.quantile(u, qu, axis=0), np.quantile(y, qy, axis=0)
+            holds.append(records[0]._like(np.tile(level_u, (n, 1)), np.tile(level_y, (n, 1)),
+                                          name=f"hold u q{qu} y q{qy}"))  # fmt: skip
+    return doubled + holds
+
+
+def _leaves_bounds(model: DRN, stress) -> bool:
+    """Whether the unsaturated free run of `model` over the stress records leaves its bounds."""
+    free = model.with_output_bounds(None)
+    low, high = (np.asarray(b) for b in model.output_bounds)
+    try:
+        sims = [p.y.reshape(p.n_samples, -1) for p in predict(free, stress, math.inf)]
+    except ValueError:  # non-finite outputs
+        return True
+    return any(np.any(~np.isfinite(y) | (y < low) | (y > high)) for y in sims)
+
+
 def _member_scores(models, k: int, hold, trained=None) -> list[float]:
     """Each member's selection score: hold-out NRMSE, guarded by `trained` records when given."""
     pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
     if trained is None:
         return [_score(pick(i), hold) for i in range(k)]
     return [_guarded_score(pick(i), trained, hold) for i in range(k)]
+
+
+def _stress_flags(models, k: int, stress) -> np.ndarray:
+    """(k,) bools: the members whose free run over the `stress` records leaves their bounds."""
+    if stress is None:
+        return np.zeros(k, bool)
+    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
+    return np.array([_leaves_bounds(pick(i), stress) for i in range(k)])
+
+
+def _excluded(scores, flags) -> list[float]:
+    """Scores with the flagged members' set to inf (they are not chosen)."""
+    return [math.inf if f else s for s, f in zip(scores, flags, strict=True)]
 
 
 def _row(cand: Candidate, res, scores, seconds: float, hold, trained) -> dict:
@@ -459,6 +555,7 @@ def identify(
     regularisation=None,
     criterion: str = "guarded",
     linear_init: float = 0.5,
+    output_margin: float | None = OUTPUT_MARGIN,
     seed: int = 0,
     dtype=None,
     progress: bool = False,
@@ -496,6 +593,11 @@ def identify(
       ARX's, and the best iterate is kept from there), skipping the warm start; the others
       start from random weights. 0: all random. Where both kinds are present, which kind the
       choice keeps is decided as in step 4 of the module notes (`settings["initialisation"]`).
+    - `output_margin`: the delivered network, and every member while it is scored, saturates
+      its simulated output at the training records' output range widened by this share of it
+      each side (`output_bounds`, `DRN.with_output_bounds`; saved with the model), and a member
+      whose unsaturated free run leaves those bounds when the training inputs are played twice
+      in a row is not chosen (unless every member does). None: neither.
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
@@ -528,6 +630,8 @@ def identify(
         raise TypeError(f"`linear_init` must be a number in [0, 1]; got {linear_init!r}.")
     if not 0.0 <= float(linear_init) <= 1.0:
         raise ValueError(f"`linear_init` must be in [0, 1]; got {linear_init!r}.")
+    if output_margin is not None:
+        output_bounds(records, output_margin)  # checks the argument before any training
     guarded = criterion == "guarded"
     train_kw = dict(regularisation=regularisation, max_fail=max_fail, criterion=criterion)
     h_max = max(max(c.input_order - 1, c.output_order) for c in grid)
@@ -555,7 +659,11 @@ def identify(
     first = min(search_epochs, epochs)
     n_linear = int(round(linear_init * k))
     arx_cache: dict = {}
-    table, trained = [], []
+    table, trained, unexcluded = [], [], []
+    # saturation of every member's simulated output around the training range, and the stress
+    # run that excludes members whose unsaturated free run leaves it (step 4 of the notes)
+    bounds = None if output_margin is None else output_bounds(records, output_margin)
+    stress = None if bounds is None else _stress_records(search)
     for i, cand in enumerate(grid):
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.fold_in(key, i), k)
@@ -574,14 +682,19 @@ def identify(
         res = fit_records(models, search, hold_parts, training=training, epochs=first,
                           warm_start_epochs=warm_start_epochs, skip_warm_start=linear,
                           **train_kw)  # fmt: skip
-        scores = _member_scores(res.models, k, hold_parts, search if guarded else None)
+        res = dataclasses.replace(res, models=_bounded(res.models, bounds))
+        raw = _member_scores(res.models, k, hold_parts, search if guarded else None)
+        flags = _stress_flags(res.models, k, stress)
+        scores = _excluded(raw, flags)
         row = _row(cand, res, scores, time.perf_counter() - t0, hold_parts, search)
         row["linear_members"] = int(linear.sum())
         row["linear_orders"] = None if not linear.any() else [arx.na, arx.nb, arx.nk]
         row["linear_holdout_nrmse"] = arx_score if linear.any() else None
         row["best_linear"] = bool(linear[int(np.argmin(scores))])
+        row["stress_excluded"] = int(flags.sum())
         table.append(row)
         trained.append((res, scores, linear))
+        unexcluded.append(raw)
         _say(
             progress,
             f"  candidate {i + 1}/{len(grid)}: hidden {cand.hidden}, input delays "
@@ -595,8 +708,23 @@ def identify(
                 if row["linear_members"]
                 else ""
             )
+            + (f"; {row['stress_excluded']} left the output bounds" if stress is not None else "")
             + f" ({row['seconds']:.1f} s)",
         )
+    stress_fallback = all(math.isinf(row["score"]) for row in table) and any(
+        math.isfinite(v) for raw in unexcluded for v in raw
+    )
+    if stress_fallback:
+        # every member left the bounds on the stress run: then they say nothing to choose by
+        _say(progress, "  every member left the output bounds on the stress run; choosing "
+                       "among them all")  # fmt: skip
+        trained = [(r, raw, lin) for (r, _, lin), raw in zip(trained, unexcluded, strict=True)]
+        for i, (r, raw, lin) in enumerate(trained):
+            keep = {key: table[i][key] for key in ("linear_members", "linear_orders",
+                                                   "linear_holdout_nrmse", "seconds",
+                                                   "stress_excluded")}  # fmt: skip
+            table[i] = _row(grid[i], r, raw, keep["seconds"], hold_parts, search)
+            table[i].update(keep, best_linear=bool(lin[int(np.argmin(raw))]))
     clock.mark("search")
     family = _initialisation_family(trained)
     if family is not None:
@@ -608,7 +736,8 @@ def identify(
                 table[i].update(score=math.inf, score_median=math.inf)
                 continue
             extra = {key: table[i][key] for key in ("linear_members", "linear_orders",
-                                                    "linear_holdout_nrmse", "seconds")}  # fmt: skip
+                                                    "linear_holdout_nrmse", "seconds",
+                                                    "stress_excluded")}  # fmt: skip
             table[i] = _row(grid[i], r, sub, extra["seconds"], hold_parts, search)
             table[i].update(extra, score_median=float(np.median(np.asarray(sc)[keep])),
                             diverged=int(np.sum(~np.isfinite(np.asarray(sc)[keep]))))  # fmt: skip
@@ -634,7 +763,10 @@ def identify(
         sub = jax.tree_util.tree_map(lambda a: a[keep], res.models)
         more = fit_records(sub, search, hold_parts, training="closed", epochs=epochs - first,
                            **train_kw, progress=progress)  # fmt: skip
+        more = dataclasses.replace(more, models=_bounded(more.models, bounds))
         new_scores = _member_scores(more.models, keep.size, hold_parts, search if guarded else None)
+        if not stress_fallback:
+            new_scores = _excluded(new_scores, _stress_flags(more.models, keep.size, stress))
         # a member keeps its searched iterate where training on did not lower its hold-out error
         old_scores = [scores[i] for i in keep]
         better = np.asarray(new_scores) <= np.asarray(old_scores)
@@ -663,11 +795,15 @@ def identify(
         stacked = jax.tree_util.tree_map(lambda a: a[None], model)
         res = fit_records(stacked, fit_parts, hold_parts, training="closed",
                           epochs=refine_epochs, **train_kw, progress=progress)  # fmt: skip
-        cand_model = jax.tree_util.tree_map(lambda a: a[0], res.models)
+        cand_model = _bounded(jax.tree_util.tree_map(lambda a: a[0], res.models), bounds)
         # judged by the hold-out error alone: the guard would weigh the chosen model's error
         # on training samples outside its search window, which it never saw, and it accepted
         # a refinement that raised the hold-out error (Silverbox-like stand-in: 0.22 -> 0.38)
-        if _score(cand_model, hold_parts) <= _score(model, hold_parts):  # kept where it helped
+        better = _score(cand_model, hold_parts) <= _score(model, hold_parts)
+        if better and not stress_fallback and stress is not None:
+            # the refined network must pass the stress run on the whole training part too
+            better = not _leaves_bounds(cand_model, _stress_records(fit_parts))
+        if better:  # kept where it helped
             model, refined = cand_model, True
     clock.mark("refined")
     parts = {"train": fit_parts, "holdout": hold_parts}
@@ -699,6 +835,9 @@ def identify(
         "linear_init": linear_init,
         "initialisation": family,
         "chosen_from_linear": from_linear,
+        "output_margin": output_margin,
+        "output_bounds": None if bounds is None else [list(b) for b in bounds],
+        "stress_fallback": stress_fallback,
         "selection": (
             "smallest score of any member: the hold-out free-run NRMSE (mean over outputs), or "
             "the NRMSE on the records it trained on where that is larger"

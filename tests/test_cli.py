@@ -47,8 +47,11 @@ def test_identify_then_evaluate(tmp_path, capsys):
     assert m["validation"]["fit"][0] == pytest.approx(float(want), rel=1e-6)
     report = (out / "report.md").read_text()
     for part in ("## Candidates", "initial window", "## Residual analysis", "FIT",
-                 "initialisation: 50% of the members from the best ARX"):  # fmt: skip
+                 "initialisation: 50% of the members from the best ARX",
+                 "output bounds: the simulated outputs saturate at"):  # fmt: skip
         assert part in report, part
+    # the saved model keeps identify's output bounds (training range widened by 50 % each side)
+    assert model.output_bounds == tuple(tuple(b) for b in m["settings"]["output_bounds"])
     err = capsys.readouterr().err
     assert "candidate 1/1" in err  # progress on the terminal
 
@@ -93,7 +96,17 @@ def test_option_parsers():
     assert args.regularisation == "bayes" and args.training == "closed"
     assert parser().parse_args(["identify", "a", "--input", "u", "--output", "y",
                                 "--regularisation", "0.01"]).regularisation == 0.01  # fmt: skip
-    for bad in (["--orders", "2"], ["--regularisation", "-1"], ["--training", "open"]):
+    margin = lambda *a: parser().parse_args(["identify", "a", "--input", "u", "--output", "y",
+                                             *a]).output_margin  # fmt: skip
+    assert margin() is None and margin("--output-margin", "0.25") == 0.25
+    assert margin("--output-margin", "none") == "none"
+    for bad in (
+        ["--orders", "2"],
+        ["--regularisation", "-1"],
+        ["--training", "open"],
+        ["--output-margin", "-0.5"],
+        ["--output-margin", "wide"],
+    ):
         with pytest.raises(SystemExit):
             parser().parse_args(["identify", "a", "--input", "u", "--output", "y", *bad])
     k = parser().parse_args(["evaluate", "m", "d", "--input", "u", "--output", "y", "--k", "inf"]).k

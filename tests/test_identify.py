@@ -177,6 +177,11 @@ def test_search_then_continue(example_run):
     # the guarded score: the hold-out error, or the training error where that is larger
     assert final["score"] == pytest.approx(max(nrmse(hold), nrmse(fit_part)), rel=1e-6)
     assert res.settings["criterion"] == "guarded" and res.settings["continued"] == final
+    # the delivered network saturates at the training records' range widened by half of it,
+    # as the settings say; the stress run excluded no member of this well-behaved plant
+    assert res.model.output_bounds == jaxdrn.output_bounds(train, res.settings["output_margin"])
+    assert res.settings["output_bounds"] == [list(b) for b in res.model.output_bounds]
+    assert not res.settings["stress_fallback"] and row["stress_excluded"] == 0
     # the linear initialisation: the example's one member starts from the best ARX model
     k = res.settings["ensemble"]
     assert row["linear_members"] == round(res.settings["linear_init"] * k)
@@ -269,3 +274,93 @@ def test_linear_start_skips_only_too_short_records():
     assert fit_arx_or_none(fit_part.u[:3], fit_part.y[:3], na=2, nb=2, nk=0, intercept=True) is None
     with pytest.raises(ValueError, match="experiments"):
         fit_arx_or_none([fit_part.u, fit_part.u], [fit_part.y], na=1, nb=1, nk=0, intercept=True)
+
+
+# --------------------------------------------------------------------------------------------------
+# output bounds and the stress run: a free run must not leave the region the training data spans
+
+
+def _corner_network(offset: float) -> jaxdrn.DRN:
+    """A one-input DRN c(t) = u(t) + 0.9 c(t-1) + 2 (1 + tanh(c(t-1) - offset)): near-linear and
+    stable for c well below `offset`, with a second, far equilibrium (c ~ 40) beyond it (the
+    runaway seen on a measured buck converter: stable along the training records, drifting off
+    where a new record of the same kind lingered)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    net = jaxdrn.DRN(2, key=jax.random.PRNGKey(0), input_delays=(0,), feedback_delays=(1,))
+    eps = 1e-3  # neuron 0 stays in tanh's linear range: 1/eps tanh(eps (u + 0.9 c)) ~ u + 0.9 c
+    return eqx.tree_at(
+        lambda d: (d.w1, d.w3, d.b1, d.w2, d.b2),
+        net,
+        (
+            jnp.array([[eps], [0.0]]),
+            jnp.array([[0.9 * eps], [1.0]]),
+            jnp.array([0.0, -offset]),
+            jnp.array([1.0 / eps, 2.0]),
+            jnp.array(2.0),
+        ),
+    )
+
+
+def _records_for_the_corner_network():
+    rng = np.random.default_rng(0)
+    net = _corner_network(4.0)
+    u_train = np.repeat(rng.uniform(-0.1, 0.1, 30), 20)  # levels that keep c within about +-1
+    # the test record steps the input to 0.35: its equilibrium (c ~ 3.8) lies past the corner
+    u_test = np.concatenate([np.repeat(rng.uniform(-0.1, 0.1, 10), 20), np.full(200, 0.35)])
+    y_train = np.asarray(net(u_train))
+    return net, jaxdrn.IOData(u_train, y_train, 1.0), jaxdrn.IOData(u_test, np.zeros(400), 1.0)
+
+
+def test_output_bounds_stop_a_runaway_on_new_input():
+    net, train, test = _records_for_the_corner_network()
+    bounds = jaxdrn.output_bounds(train)
+    low, high = train.y.min(), train.y.max()
+    assert bounds == ((low - 0.5 * (high - low),), (high + 0.5 * (high - low),))
+    free = np.asarray(net(test.u))
+    assert free.max() > 30.0  # without bounds the free run runs off to the far equilibrium
+    bounded = net.with_output_bounds(bounds)
+    sim = np.asarray(bounded(test.u))
+    assert sim.max() <= bounds[1][0] + 1e-12 and sim.min() >= bounds[0][0] - 1e-12
+    # where the bounds do not bind, the bounded network is the network
+    np.testing.assert_array_equal(np.asarray(bounded(train.u)), np.asarray(net(train.u)))
+    for k in (1, 5, math.inf):  # k-step and one-step predictions saturate as the free run does
+        pred = jaxdrn.predict(bounded, jaxdrn.IOData(test.u, free, 1.0), k).y
+        assert pred.max() <= bounds[1][0] + 1e-12, k
+    assert net.output_bounds is None and bounded.w1 is net.w1  # a copy sharing the weights
+
+
+def test_stress_run_flags_an_unstable_corner():
+    from jaxdrn._identify import _leaves_bounds, _stress_records
+
+    _, train, _ = _records_for_the_corner_network()
+    bounds = jaxdrn.output_bounds(train)
+    stress = _stress_records([train])
+    # the record played twice, then the 3 x 3 holds of input and output quantiles
+    assert len(stress) == 1 + 9 and stress[0].n_samples == 2 * train.n_samples
+    assert not _leaves_bounds(_corner_network(4.0).with_output_bounds(bounds), stress)
+    # the corner moved inside the training range: holding the largest input from the largest
+    # output runs away, though the network never left the range on the training record itself
+    inside = _corner_network(3.5)
+    on_train = np.asarray(inside(train.u))
+    assert bounds[0][0] < on_train.min() and on_train.max() < bounds[1][0]
+    assert _leaves_bounds(inside.with_output_bounds(bounds), stress)
+
+
+def test_output_bounds_bad_input():
+    net = _corner_network(4.0)
+    with pytest.raises(ValueError, match="output_bounds"):
+        jaxdrn.DRN(2, key=np.zeros(2, np.uint32), output_bounds=(1.0, 0.0))
+    with pytest.raises(ValueError, match="bounds"):
+        net.with_output_bounds((np.nan, 1.0))
+    with pytest.raises(ValueError, match="bounds"):
+        net.with_output_bounds((0.0,))
+    r = _plant(100, 0)
+    with pytest.raises(ValueError, match="output_margin"):
+        jaxdrn.identify(r, output_margin=-0.1)
+    with pytest.raises(TypeError, match="output_margin"):
+        jaxdrn.identify(r, output_margin="0.5")
+    with pytest.raises(ValueError, match="output_margin"):
+        jaxdrn.output_bounds(r, math.inf)
