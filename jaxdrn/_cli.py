@@ -87,8 +87,8 @@ def _bounds_line(result) -> str:
     text = (
         f"- output bounds: the simulated outputs saturate at {low} to {high} (the training "
         f"range widened by {s['output_margin']:.0%} of it each side); {excluded} member(s) "
-        "left them on the stress run (the training inputs twice, and held at their extremes) "
-        "and were not chosen"
+        "left the wider stress band on the stress run (the training inputs twice, and held at "
+        "their quantiles) and were not chosen"
     )
     if s.get("stress_fallback"):
         text += " (every member did, so the choice was among them all)"

@@ -28,7 +28,8 @@ The procedure is meant for data nobody tuned it on:
    training part (when the search used a window of it).
 5. Every member is scored, and the delivered network simulates, with its outputs saturated at
    the training range widened by `output_margin` of it each side (`output_bounds`), and a
-   member whose unsaturated free run leaves that band on the stress run (`_stress_records`:
+   member whose unsaturated free run leaves a wider band (`STRESS_MARGIN`) on the stress run
+   (`_stress_records`:
    the training inputs twice in a row, and holds of the inputs at their extremes from the
    extreme outputs) is not chosen: a network stable along the training records can still
    hold an unstable equilibrium inside their range, which a new record may visit.
@@ -248,6 +249,16 @@ def output_bounds(data, margin: float = OUTPUT_MARGIN) -> tuple[tuple, tuple]:
     return tuple((low - margin * width).tolist()), tuple((high + margin * width).tolist())
 
 
+STRESS_MARGIN = 1.5
+"""The stress run's band: the training output range widened by this share of it each side.
+
+Wider than the saturation bounds: the stress run looks for runaways, not for steady states a
+little beyond the data. A linear-initialised member of the tanks-like stand-in held at its
+largest input settles 1.1 ranges above the training range (the multisine never dwelt there, and
+the tanks saturate); the seven runaways of the buck converter's seed-0 search left it by 2.3 to
+141 ranges. Chosen between those two design observations."""
+
+
 def _bounded(models: DRN, bounds) -> DRN:
     return models if bounds is None else models.with_output_bounds(bounds)
 
@@ -284,10 +295,11 @@ def _stress_records(records: list[IOData]) -> list[IOData]:
     return doubled + holds
 
 
-def _leaves_bounds(model: DRN, stress) -> bool:
-    """Whether the unsaturated free run of `model` over the stress records leaves its bounds."""
+def _leaves_bounds(model: DRN, stress, band=None) -> bool:
+    """Whether the unsaturated free run of `model` over the stress records leaves `band`
+    (`(lower, upper)`; default the model's own output bounds)."""
     free = model.with_output_bounds(None)
-    low, high = (np.asarray(b) for b in model.output_bounds)
+    low, high = (np.asarray(b) for b in (model.output_bounds if band is None else band))
     try:
         sims = [p.y.reshape(p.n_samples, -1) for p in predict(free, stress, math.inf)]
     except ValueError:  # non-finite outputs
@@ -304,11 +316,12 @@ def _member_scores(models, k: int, hold, trained=None) -> list[float]:
 
 
 def _stress_flags(models, k: int, stress) -> np.ndarray:
-    """(k,) bools: the members whose free run over the `stress` records leaves their bounds."""
+    """(k,) bools: the members whose free run over the stress records leaves the stress band
+    (`stress` = (records, band), or None)."""
     if stress is None:
         return np.zeros(k, bool)
     pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
-    return np.array([_leaves_bounds(pick(i), stress) for i in range(k)])
+    return np.array([_leaves_bounds(pick(i), *stress) for i in range(k)])
 
 
 def _excluded(scores, flags) -> list[float]:
@@ -596,8 +609,9 @@ def identify(
     - `output_margin`: the delivered network, and every member while it is scored, saturates
       its simulated output at the training records' output range widened by this share of it
       each side (`output_bounds`, `DRN.with_output_bounds`; saved with the model), and a member
-      whose unsaturated free run leaves those bounds when the training inputs are played twice
-      in a row is not chosen (unless every member does). None: neither.
+      whose unsaturated free run leaves the range widened by `STRESS_MARGIN` (1.5) of it on the
+      stress run (the training inputs twice in a row; holds of the inputs at their quantiles)
+      is not chosen (unless every member does). None: neither.
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
@@ -663,7 +677,8 @@ def identify(
     # saturation of every member's simulated output around the training range, and the stress
     # run that excludes members whose unsaturated free run leaves it (step 4 of the notes)
     bounds = None if output_margin is None else output_bounds(records, output_margin)
-    stress = None if bounds is None else _stress_records(search)
+    band = None if bounds is None else output_bounds(records, max(output_margin, STRESS_MARGIN))
+    stress = None if bounds is None else (_stress_records(search), band)
     for i, cand in enumerate(grid):
         t0 = time.perf_counter()
         keys = jax.random.split(jax.random.fold_in(key, i), k)
@@ -708,15 +723,15 @@ def identify(
                 if row["linear_members"]
                 else ""
             )
-            + (f"; {row['stress_excluded']} left the output bounds" if stress is not None else "")
+            + (f"; {row['stress_excluded']} excluded by the stress run" if stress else "")
             + f" ({row['seconds']:.1f} s)",
         )
     stress_fallback = all(math.isinf(row["score"]) for row in table) and any(
         math.isfinite(v) for raw in unexcluded for v in raw
     )
     if stress_fallback:
-        # every member left the bounds on the stress run: then they say nothing to choose by
-        _say(progress, "  every member left the output bounds on the stress run; choosing "
+        # every member left the stress band: then the stress run says nothing to choose by
+        _say(progress, "  every member left the stress band on the stress run; choosing "
                        "among them all")  # fmt: skip
         trained = [(r, raw, lin) for (r, _, lin), raw in zip(trained, unexcluded, strict=True)]
         for i, (r, raw, lin) in enumerate(trained):
@@ -802,7 +817,7 @@ def identify(
         better = _score(cand_model, hold_parts) <= _score(model, hold_parts)
         if better and not stress_fallback and stress is not None:
             # the refined network must pass the stress run on the whole training part too
-            better = not _leaves_bounds(cand_model, _stress_records(fit_parts))
+            better = not _leaves_bounds(cand_model, _stress_records(fit_parts), band)
         if better:  # kept where it helped
             model, refined = cand_model, True
     clock.mark("refined")

@@ -333,20 +333,24 @@ def test_output_bounds_stop_a_runaway_on_new_input():
 
 
 def test_stress_run_flags_an_unstable_corner():
-    from jaxdrn._identify import _leaves_bounds, _stress_records
+    from jaxdrn._drn import stack_drns
+    from jaxdrn._identify import STRESS_MARGIN, _leaves_bounds, _stress_flags, _stress_records
 
     _, train, _ = _records_for_the_corner_network()
     bounds = jaxdrn.output_bounds(train)
+    band = jaxdrn.output_bounds(train, STRESS_MARGIN)  # identify's stress band, wider
     stress = _stress_records([train])
     # the record played twice, then the 3 x 3 holds of input and output quantiles
     assert len(stress) == 1 + 9 and stress[0].n_samples == 2 * train.n_samples
-    assert not _leaves_bounds(_corner_network(4.0).with_output_bounds(bounds), stress)
+    assert not _leaves_bounds(_corner_network(4.0).with_output_bounds(bounds), stress, band)
     # the corner moved inside the training range: holding the largest input from the largest
     # output runs away, though the network never left the range on the training record itself
     inside = _corner_network(3.5)
     on_train = np.asarray(inside(train.u))
     assert bounds[0][0] < on_train.min() and on_train.max() < bounds[1][0]
-    assert _leaves_bounds(inside.with_output_bounds(bounds), stress)
+    assert _leaves_bounds(inside.with_output_bounds(bounds), stress, band)
+    both = stack_drns([_corner_network(4.0), inside]).with_output_bounds(bounds)
+    assert _stress_flags(both, 2, (stress, band)).tolist() == [False, True]
 
 
 def test_output_bounds_bad_input():
