@@ -644,8 +644,9 @@ def identify(
         raise TypeError(f"`linear_init` must be a number in [0, 1]; got {linear_init!r}.")
     if not 0.0 <= float(linear_init) <= 1.0:
         raise ValueError(f"`linear_init` must be in [0, 1]; got {linear_init!r}.")
-    if output_margin is not None:
-        output_bounds(records, output_margin)  # checks the argument before any training
+    # saturation of every member's simulated output around the training range (computed here,
+    # so a bad `output_margin` fails before any training)
+    bounds = None if output_margin is None else output_bounds(records, output_margin)
     guarded = criterion == "guarded"
     train_kw = dict(regularisation=regularisation, max_fail=max_fail, criterion=criterion)
     h_max = max(max(c.input_order - 1, c.output_order) for c in grid)
@@ -674,9 +675,8 @@ def identify(
     n_linear = int(round(linear_init * k))
     arx_cache: dict = {}
     table, trained, unexcluded = [], [], []
-    # saturation of every member's simulated output around the training range, and the stress
-    # run that excludes members whose unsaturated free run leaves it (step 4 of the notes)
-    bounds = None if output_margin is None else output_bounds(records, output_margin)
+    # the stress run excludes members whose unsaturated free run leaves a wider band around
+    # the training range (step 4 of the notes)
     band = None if bounds is None else output_bounds(records, max(output_margin, STRESS_MARGIN))
     stress = None if bounds is None else (_stress_records(search), band)
     for i, cand in enumerate(grid):
