@@ -187,6 +187,7 @@ def fit_ensemble(
     chunk: int | None = None,
     block: int = 256,
     mesh=None,
+    native_threads: int | None = None,
     method: str | None = None,
     epochs: int | None = None,
     learning_rate: float | None = None,
@@ -225,6 +226,10 @@ def fit_ensemble(
         results. The returned arrays are gathered (replicated); `sharded_state` holds the final
         state as it lay on the mesh. A mesh's axis types do not matter (jaxdrn uses only its
         devices).
+    - `native_threads`: threads over which each call of the native lane kernel splits its
+        member blocks (a positive int; static: a new count compiles anew, the results are the
+        same bit for bit). None: `JAXDRN_NATIVE_THREADS` if set, else one per core the process
+        may use (on a mesh, shared among its devices). Unused where the kernel does not run.
     - `optimiser`, `gradient`, `stopping`, `checkpoint`, `progress`, `chunk` and the shorthands
         `method`, `epochs`, ..., `resume`: as for `fit` (a progress callable receives "epoch",
         "epochs", "best", "running", "members", "time" and "text").
@@ -248,7 +253,7 @@ def fit_ensemble(
     out = train_ensemble(
         DRNProblem(template, gradient), _ravel_members(models), data, optimiser=optimiser,
         stopping=stopping, validation=val, checkpoint=checkpoint, progress=progress, chunk=chunk,
-        variants=bool(variants), block=block, mesh=mesh,
+        variants=bool(variants), block=block, mesh=mesh, native_threads=native_threads,
     )  # fmt: skip
     best_models, final_models = _unravel_members(template, out.x_best, out.x_final)
     return EnsembleResult(

@@ -32,7 +32,8 @@ from ._loop import (
 from ._options import Checkpoint, Stopping
 from ._plan import Plan, make_plan, settings
 from ._problem import AbstractProblem, check_problem
-from ._rtrl_lanes import default_workers, in_workers, kernel_threads, native_threads
+from ._rtrl_lanes import default_workers, in_workers, kernel_threads
+from ._rtrl_lanes import native_threads as thread_count
 from ._sharding import (
     constrain_members,
     gather_members,
@@ -201,6 +202,7 @@ def train_ensemble(
     variants: bool = False,
     block: int = 256,
     mesh=None,
+    native_threads: int | None = None,
 ) -> EnsembleOutcome:
     """Train K initial points (x V data variants) at once; each member as `train` would.
 
@@ -214,6 +216,7 @@ def train_ensemble(
     - `variants`: whether `data` and `validation` hold V variants on their leading axis.
     - `block`: members vmapped together; larger ensembles run block after block.
     - `mesh`: None, `"auto"` or a `jax.sharding.Mesh` (see `jaxdrn.fit_ensemble`).
+    - `native_threads`: threads of each native lane kernel call (see `jaxdrn.fit_ensemble`).
     - the other options: as for `train`.
 
     **Returns:**
@@ -225,6 +228,7 @@ def train_ensemble(
     check_progress(progress)
     path, every, resume, chunk = prepare_checkpoint(checkpoint, chunk)
     block = check_positive_int("block", block)
+    chosen = None if native_threads is None else thread_count(native_threads)  # names it
     n_var = _n_variants(data, variants, "data")
     if not variants:  # one shared variant: the same code path as V variants
         data = jax.tree_util.tree_map(lambda a: a[None], data)
@@ -247,7 +251,7 @@ def train_ensemble(
         # one call on one core, so first-order epochs without validation data run one part of
         # the members per core, each from its own host thread (parts of at least two blocks).
         # Never both: host parts run the kernel on one thread each.
-        threads = native_threads()
+        threads = thread_count() if chosen is None else chosen
         split = plan.kind != "lm" and not has_val and n_var == 1 and problem.parallel_members()
         split = split and not _native.usable(x0s.dtype)
         threads = 1 if split else threads
@@ -265,7 +269,7 @@ def train_ensemble(
             # after another within each device's share (the devices still run in parallel).
             block = 1
         # the devices run at once: the cores shared among their kernels
-        threads = max(1, native_threads() // mesh.devices.size)
+        threads = max(1, thread_count() // mesh.devices.size) if chosen is None else chosen
         state, run, full = _sharded_runner(
             state, problem, data, validation, plan, hp, n_var, mesh, block, threads
         )

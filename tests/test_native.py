@@ -288,3 +288,37 @@ def test_fit_ensemble_kernel_threads(monkeypatch, method):
     for a, b in zip(leaves(results[1]), leaves(results[2]), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(results[1].best_val, results[2].best_val)
+
+
+@needs_kernel
+def test_fit_ensemble_native_threads_keyword(monkeypatch):
+    # fit_ensemble(native_threads=n): the kernel is traced with exactly n threads (a new count
+    # traces anew, the environment's default is not consulted), and 1 and 2 threads give the
+    # same models bit for bit
+    from jaxdrn import _rtrl_lanes as rl
+
+    seen = _thread_spy(monkeypatch)
+    monkeypatch.setattr(rl, "NATIVE_THREADS", 3)  # what None would take; the keyword wins
+    rng = np.random.default_rng(8)
+    # shapes of their own: compiled chunks of other tests are not traced again
+    u, y = rng.normal(size=(31, 1)), rng.normal(size=(31, 1))
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.PRNGKey(9), 34), 4)
+    kw = dict(method="adam", learning_rate=1e-2, epochs=2, block=17)
+    results = {}
+    for n in (1, 2):
+        results[n] = jaxdrn.fit_ensemble(models, u, y, native_threads=n, **kw)
+        assert seen and set(seen) == {n}
+        seen.clear()
+    leaves = lambda r: jax.tree_util.tree_leaves(r.models)
+    for a, b in zip(leaves(results[1]), leaves(results[2]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(results[1].best_val, results[2].best_val)
+
+
+@pytest.mark.parametrize("bad, error", [(0, ValueError), (-2, ValueError), (1.5, TypeError),
+                                        (True, TypeError), ("2", TypeError)])  # fmt: skip
+def test_fit_ensemble_native_threads_checked(bad, error):
+    models = jaxdrn.init_ensemble(jax.random.split(jax.random.PRNGKey(1), 2), 2)
+    u = np.zeros((10, 1))
+    with pytest.raises(error, match="native_threads"):
+        jaxdrn.fit_ensemble(models, u, u, method="adam", epochs=1, native_threads=bad)
