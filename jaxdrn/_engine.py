@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import optax
 
 from . import _io
+from ._compile import quick_jit
 from ._lm import lm_step
 from ._loop import (
     check_progress,
@@ -211,8 +212,9 @@ def run_chunk(
 
 # Counted, so tests can check that changing numbers does not recompile (eqx.debug.get_num_traces).
 traced_chunk = eqx.debug.assert_max_traces(run_chunk, max_traces=None)
-_run_chunk = eqx.filter_jit(traced_chunk)
-_init_state = eqx.filter_jit(init_state)
+# compiled with XLA:CPU's faster-compiling emitters: most of a first `fit` call (jaxdrn._compile)
+_run_chunk = quick_jit(traced_chunk)
+_init_state = quick_jit(init_state)
 
 
 @dataclasses.dataclass

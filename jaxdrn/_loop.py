@@ -78,7 +78,7 @@ def drive(
         # one is written at every `every` epochs.
         n = chunk + 1 if save is None and epochs is not None and reach == epochs else chunk
         state = grow_history(state, (reach if epochs is None else min(reach, epochs)) + 1)
-        state = run(state, jnp.asarray(n, jnp.int32))
+        state = run(state, np.int32(n))  # a host scalar: no compiled conversion
         jax.block_until_ready(state)
         spread_times(times, n_recorded(state), t_start, time.perf_counter() - t0)
         if progress is True:

@@ -14,6 +14,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._bptt import total_sse, total_sse_and_outputs
+from ._compile import quick_jit
 from ._convert import as_experiments
 from ._drn import DRN
 from ._engine import train
@@ -129,11 +130,32 @@ class FitResult:
     best_epoch: int
 
 
-# Host-side helpers compiled once per configuration: a `fit` call then costs a few dispatches
-# beyond its epochs, instead of dozens of small eager operations.
-_as_dataset = eqx.filter_jit(as_dataset)
-_ravel = eqx.filter_jit(lambda model: ravel_pytree(model)[0])
-_unravel = eqx.filter_jit(lambda template, *xs: tuple(ravel_pytree(template)[1](x) for x in xs))
+# The data compiled once per configuration: a `fit` call then costs a dispatch instead of dozens
+# of small eager operations. The flat parameters are joined and cut on the host instead (NumPy
+# copies, the same numbers): each compiled helper was one more compilation in a first call.
+_as_dataset = quick_jit(as_dataset)
+
+
+def _ravel(model):
+    """`ravel_pytree(model)[0]`, joined on the host (no compiled function, no eager operations)."""
+    leaves = [np.asarray(a).ravel() for a in jax.tree_util.tree_leaves(model)]
+    dtype = np.result_type(*leaves)
+    # device_put, not jnp.asarray: that compiles a small staging function per new shape
+    return jax.device_put(np.concatenate(leaves).astype(dtype, copy=False))
+
+
+def _unravel(template, *xs):
+    """`ravel_pytree(template)[1](x)` for each x, cut on the host: models whose leaves are arrays
+    of the template's shapes and dtypes."""
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    ends = np.cumsum([np.size(a) for a in leaves])[:-1]
+    out = []
+    for x in xs:
+        parts = np.split(np.asarray(x), ends)
+        cut = zip(parts, leaves, strict=True)
+        new = [jax.device_put(p.reshape(np.shape(a)).astype(a.dtype)) for p, a in cut]
+        out.append(jax.tree_util.tree_unflatten(treedef, new))
+    return tuple(out)
 
 
 def prepare_data(model: DRN, u, y, validation):

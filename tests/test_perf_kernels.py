@@ -226,3 +226,41 @@ def test_fit_ensemble_first_order_parts_equal_one_call(monkeypatch):
     for a, b in zip(*(jax.tree_util.tree_leaves(r.models) for r in results.values()), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(results[2].best_val, results[1].best_val)
+
+
+@pytest.mark.parametrize("cfg", [{}, dict(n_in=2, n_out=2)])
+def test_quick_compile_keeps_lm_results(monkeypatch, cfg):
+    # fit's chunk compiled with XLA:CPU's LLVM IR emitters (jaxdrn._compile, half the compile
+    # time) trains float64 Levenberg-Marquardt to the numbers of XLA's default emitters, to
+    # rounding (SISO: 2.4e-12 relative in the loss after 6 epochs; bit for bit in the benchmark
+    # configuration); the hook really compiles with and without the option
+    import jaxdrn
+    from jaxdrn import _compile
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the option is an XLA:CPU one")
+    rng = np.random.default_rng(4)
+    model = DRN(4, key=jax.random.PRNGKey(2), **cfg)
+    u = rng.normal(size=(120, model.n_in))
+    y = np.tanh(np.cumsum(u, axis=0) * 0.1)[:, : model.n_out]
+    results = {}
+    for options in ({"xla_cpu_use_fusion_emitters": False}, None):
+        monkeypatch.setattr(_compile, "CPU_OPTIONS", options)
+        results[bool(options)] = jaxdrn.fit(model, u, y, method="lm", epochs=6)
+    assert results[True].epochs == results[False].epochs == 6
+    loss = {k: np.asarray(r.history["loss"]) for k, r in results.items()}
+    np.testing.assert_allclose(loss[True], loss[False], rtol=1e-10, atol=0)
+    for a, b in zip(*(jax.tree_util.tree_leaves(r.model) for r in results.values()), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12)
+
+
+def test_quick_jit_falls_back_on_an_unknown_option(monkeypatch):
+    # an XLA that does not know the option: the call compiles with the defaults instead
+    from jaxdrn import _compile
+
+    monkeypatch.setattr(_compile, "CPU_OPTIONS", {"xla_cpu_no_such_option_here": True})
+    monkeypatch.setattr(_compile, "_refused", set())
+    f = _compile.quick_jit(lambda a: a * 2.0 + 1.0)
+    np.testing.assert_array_equal(f(jnp.arange(3.0)), jnp.arange(3.0) * 2.0 + 1.0)
+    if jax.default_backend() == "cpu":
+        assert _compile._refused == {(("xla_cpu_no_such_option_here", True),)}
