@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -371,6 +372,34 @@ def _signal(cls: str, key, n: int):
     )
 
 
+# Drawn once per key at this length, whatever the level count (more levels than any block has).
+MAX_LEVELS = 1024
+
+
+@functools.partial(jax.jit, static_argnames="dtype")
+def _level_bits(k_perm, k_off, dtype):
+    sort_bits = jax.random.bits(jax.random.split(k_perm)[1], (MAX_LEVELS,), dtype=jnp.uint32)
+    return sort_bits, jax.random.uniform(k_off, (MAX_LEVELS,), dtype=dtype)
+
+
+def level_draws(k_perm, k_off, count: int, dtype):
+    """`jax.random.permutation(k_perm, count)` and `jax.random.uniform(k_off, (count,), dtype)`,
+    the same numbers, without a compile per count.
+
+    Called op by op, both compile anew for every new `count`, and every block has its own level
+    count: a few seconds per block on two cores, most of the records' time. For fewer than 1625
+    elements the permutation is one shuffle round, the stable argsort of 32 random bits per
+    element drawn from the second half of `split(k_perm)`; threefry's bits (partitionable, jax's
+    default) and the uniform draws are the same for index i whatever the length drawn, so one
+    compiled draw of MAX_LEVELS serves every count. Any other case falls back to jax.random.
+    """
+    if count > MAX_LEVELS or not jax.config.jax_threefry_partitionable:
+        perm = jax.random.permutation(k_perm, count)
+        return np.asarray(perm), np.asarray(jax.random.uniform(k_off, (count,), dtype=dtype))
+    sort_bits, offset = (np.asarray(a) for a in _level_bits(k_perm, k_off, jnp.dtype(dtype)))
+    return np.argsort(sort_bits[:count], kind="stable"), offset[:count]
+
+
 def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
     """An APRBS whose L levels per channel lie one in each of L equal bins of +-AMPLITUDE.
 
@@ -404,7 +433,7 @@ def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
         new = np.r_[True, np.diff(u[:, ch]) != 0]  # where a level starts
         count = int(np.sum(new))
         k_perm, k_off = jax.random.split(jax.random.fold_in(key, 1 + ch))
-        bins = np.asarray(jax.random.permutation(k_perm, count))
+        bins, offset = level_draws(k_perm, k_off, count, u.dtype)
         if swing:
             # bins 0..h-1 are the lower half: alternate a lower and an upper one, in their order
             h = count // 2
@@ -413,7 +442,6 @@ def stratified_aprbs(key, n: int, swing: bool = False, hold_scale: int = 1):
             first, second = (low, high) if len(low) == len(high) and bins[0] < h else (high, low)
             bins = np.empty(count, bins.dtype)
             bins[0::2], bins[1::2] = first, second
-        offset = np.asarray(jax.random.uniform(k_off, (count,), dtype=u.dtype))
         levels = (bins + offset) / count * 2.0 * AMPLITUDE - AMPLITUDE
         u[:, ch] = levels[np.cumsum(new) - 1]
     return jnp.asarray(u)

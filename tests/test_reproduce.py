@@ -231,6 +231,18 @@ def test_stratified_aprbs_puts_one_level_in_each_bin():
         assert np.all(np.diff(np.flatnonzero(starts)) >= 2 * mod.HOLD_MIN)
 
 
+def test_level_draws_are_jax_randoms_permutation_and_uniform():
+    import jax
+
+    mod = _load()
+    for count in (1, 37):
+        k_perm, k_off = jax.random.split(jax.random.key(count))
+        bins, offset = mod.level_draws(k_perm, k_off, count, np.float64)
+        np.testing.assert_array_equal(bins, np.asarray(jax.random.permutation(k_perm, count)))
+        uniform = jax.random.uniform(k_off, (count,), dtype=np.float64)
+        np.testing.assert_array_equal(offset, np.asarray(uniform))
+
+
 def test_slow_joint1_swing_is_slowswing_on_joint_1_and_swing_on_joint_2():
     import jax
 
