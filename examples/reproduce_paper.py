@@ -158,8 +158,9 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # -3: docs/reproducing.md, round 5; on joint 1's channel only, `slowswing1`, it met both targets
 # on 4 of 7 fresh sets, as this block did: round 6); selection records of
 # all four classes stop the training and rank the members by their mean gap to each record's
-# reference FIT; the model per joint is the single best member (one DRN per joint, as in the
-# paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
+# reference FIT (no other ranking rule, nor three times as many ranking records, did better on
+# fresh sets 130-154: round 7); the model per joint is the single best member (one DRN per joint,
+# as in the paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
 BEST = Config(
     8,
     (0, 1),
