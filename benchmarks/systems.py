@@ -39,6 +39,12 @@ to columns u, y; 10 us sampling; not in this repository): train on the identific
 on the validation file, as its authors split it. ``--heating-csv PATH``: also run on the REAL
 DaISy heating system record (801 samples every 2 s, heater voltage u and temperature y as
 columns u, y; first 75 % trains, last 25 % tests).
+
+Any other measured record runs without code: ``--csv PATH --input COL[,COL] --output COL[,COL]
+(--dt S | --time COL) [--split F] [--name NAME]`` reads one CSV file (columns by name or
+zero-based index, as `jaxdrn.read_csv` takes them), trains on its first F (default 0.75) and
+tests on the rest, and names the run NAME (default the file's stem). Example:
+``--only none --csv dryer.csv --input u --output y --dt 0.08``.
 """
 
 from __future__ import annotations
@@ -174,6 +180,15 @@ def heating_csv(path) -> tuple:
     return jaxdrn.read_csv(path, input="u", output="y", dt=2.0).split(0.75)
 
 
+def csv_record(path, *, input, output, dt=None, time=None, split=0.75) -> tuple:
+    """Any measured record in one CSV file: `(train, test)` = its first `split` and the rest."""
+    if not 0.0 < split < 1.0:
+        raise SystemExit(f"systems.py: --split must be in (0, 1); got {split}.")
+    if (dt is None) == (time is None):
+        raise SystemExit("systems.py: --csv needs exactly one of --dt S and --time COL.")
+    return jaxdrn.read_csv(path, input=input, output=output, dt=dt, time=time).split(split)
+
+
 def run_one(name: str, quick: bool, overrides: dict | None = None, records=None) -> dict:
     """Identify one system with the defaults (or `overrides` of them) and score it on its test
     record; `records` = (train, test) in place of the simulated ones."""
@@ -223,7 +238,7 @@ def markdown(result: dict) -> str:
 def main(argv=None):
     """Run the benchmark."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra = argparse.ArgumentParser(add_help=False)
+    extra = argparse.ArgumentParser(add_help=False, allow_abbrev=False)  # --out is not --output
     extra.add_argument("--only", default=None)
     extra.add_argument("--options", default=None, help="JSON dict of identify() overrides")
     extra.add_argument(
@@ -241,6 +256,13 @@ def main(argv=None):
     extra.add_argument(
         "--heating-csv", default=None, help="the real DaISy heating system file (columns u, y)"
     )
+    extra.add_argument("--csv", default=None, help="any measured record (see --input, --output)")
+    extra.add_argument("--input", default=None, help="--csv: input column(s), comma-separated")
+    extra.add_argument("--output", default=None, help="--csv: output column(s), comma-separated")
+    extra.add_argument("--dt", type=float, default=None, help="--csv: sample time in seconds")
+    extra.add_argument("--time", default=None, help="--csv: the time column (instead of --dt)")
+    extra.add_argument("--split", type=float, default=0.75, help="--csv: training share")
+    extra.add_argument("--name", default=None, help="--csv: the run's name (default: file stem)")
     known, rest = extra.parse_known_args(argv)
     args = C.parse_args(__doc__.splitlines()[0], rest)
     names = known.only.split(",") if known.only else list(SYSTEMS)
@@ -261,6 +283,14 @@ def main(argv=None):
         jobs.append(("buck_real", buck_csv(known.buck_csv)))
     if known.heating_csv:
         jobs.append(("heating_real", heating_csv(known.heating_csv)))
+    if known.csv:
+        from pathlib import Path
+
+        if not (known.input and known.output):
+            raise SystemExit("systems.py: --csv needs --input COL and --output COL.")
+        records = csv_record(known.csv, input=known.input, output=known.output, dt=known.dt,
+                             time=known.time, split=known.split)  # fmt: skip
+        jobs.append((known.name or Path(known.csv).stem, records))
     runs = []
     for name, records in jobs:
         runs.append(run_one(name, args.quick, overrides, records))

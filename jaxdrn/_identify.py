@@ -43,6 +43,7 @@ import math
 import sys
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -329,6 +330,68 @@ def _excluded(scores, flags) -> list[float]:
     return [math.inf if f else s for s, f in zip(scores, flags, strict=True)]
 
 
+def committee_network(members) -> DRN:
+    """One DRN whose output is the mean of several networks' outputs, fed back as the mean.
+
+    The networks must share their structure (delays, channels, normalisation, hidden size),
+    e.g. the members of one candidate. Their hidden layers are placed side by side and every
+    output weight is divided by their number, so at every step eqs. (9)-(11) give c(t) =
+    (1/M) sum_m [W2_m tanh(W1_m z_in(t) + W3_m z_fb(t) + b1_m) + b2_m], where z_fb holds the
+    committee's own past outputs: the average of the members' one-step maps, run in closed loop
+    (not the average of their separate free runs). Averaging networks that fit the data about
+    equally well cancels part of what each learned from its own initialisation and noise
+    (ensemble averaging); the committee has M times the hidden neurons.
+
+    **Arguments:**
+
+    - `members`: a non-empty list of single DRNs of one configuration (`stack_drns`' rule), or
+      a stacked DRN (every member of its leading axis).
+
+    **Returns:** a `DRN` with `M * hidden` neurons and the members' output bounds.
+    """
+    from ._drn import stack_drns
+
+    stacked = members if isinstance(members, DRN) else stack_drns(list(members), name="members")
+    if stacked.w1.ndim != 3:
+        raise TypeError("`members` must be a list of single DRNs or a stacked DRN.")
+    m, first = int(stacked.w1.shape[0]), jax.tree_util.tree_map(lambda a: a[0], stacked)
+    net = DRN(
+        m * first.hidden, key=jax.random.PRNGKey(0), n_in=first.n_in, n_out=first.n_out,
+        input_delays=first.input_delays, feedback_delays=first.feedback_delays,
+        input_scaling=first.input_scaling, output_scaling=first.output_scaling,
+        output_bounds=first.output_bounds, dtype=first.w1.dtype,
+    )  # fmt: skip
+    side = lambda a: a.reshape((-1,) + a.shape[2:])  # (M, h, ...) -> (M * h, ...)
+    w2 = jnp.moveaxis(stacked.w2, 0, -2).reshape(stacked.w2.shape[1:-1] + (-1,)) / m
+    return eqx.tree_at(
+        lambda n: (n.w1, n.w3, n.b1, n.w2, n.b2),
+        net,
+        (side(stacked.w1), side(stacked.w3), side(stacked.b1), w2, stacked.b2.mean(axis=0)),
+    )
+
+
+def _committee_choice(models, scores, score, stress=None) -> tuple:
+    """The delivered network among the best member and committees of the best 2, 3, ... members
+    (`committee_network`), by the selection score `score(network)`; a committee whose
+    unsaturated free run leaves the stress band (`stress` = (records, band)) is not chosen.
+
+    **Returns:** `(network, size, scores)`: the winner, its number of members (1: the single
+    best member) and the score of every size tried (1 first)."""
+    order = [int(i) for i in np.argsort(scores) if math.isfinite(scores[i])]
+    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
+    best, tried = pick(order[0]), [float(scores[order[0]])]
+    for size in range(2, len(order) + 1):
+        net = committee_network([pick(i) for i in order[:size]])
+        value = score(net)
+        if stress is not None and _leaves_bounds(net, *stress):
+            value = math.inf
+        tried.append(value)
+    size = 1 + int(np.argmin(tried))
+    if size == 1:
+        return best, 1, tried
+    return committee_network([pick(i) for i in order[:size]]), size, tried
+
+
 def _row(cand: Candidate, res, scores, seconds: float, hold, trained) -> dict:
     """One row of the candidate table from its `fit_records` outcome and member scores."""
     j = int(np.argmin(scores))
@@ -569,6 +632,7 @@ def identify(
     criterion: str = "guarded",
     linear_init: float = 0.5,
     output_margin: float | None = OUTPUT_MARGIN,
+    committee: int = 1,
     seed: int = 0,
     dtype=None,
     progress: bool = False,
@@ -612,6 +676,10 @@ def identify(
       whose unsaturated free run leaves the range widened by `STRESS_MARGIN` (1.5) of it on the
       stress run (the training inputs twice in a row; holds of the inputs at their quantiles)
       is not chosen (unless every member does). None: neither.
+    - `committee`: most members averaged into the delivered network (`committee_network`):
+      where the search trained on the whole training part, committees of the chosen
+      candidate's best 2, 3, ... (up to this many) members are scored like a member, and the
+      best of them and the best single member is delivered. 1 (the default): the best member.
     - `seed`: seed of the initialisations.
     - `dtype`: floating dtype of the networks (default JAX's default float).
     - `progress`: print progress lines to stderr.
@@ -636,6 +704,7 @@ def identify(
     check_positive_int("refine_epochs", refine_epochs, minimum=0)
     check_positive_int("search_samples", search_samples, minimum=10)
     check_positive_int("warm_start_epochs", warm_start_epochs, minimum=0)
+    check_positive_int("committee", committee)
     if training not in TRAINING:
         raise ValueError(f"`training` must be one of {TRAINING}; got {training!r}.")
     if criterion not in CRITERIA:
@@ -804,6 +873,21 @@ def identify(
     j = int(np.argmin(scores))
     model = jax.tree_util.tree_map(lambda a: a[j], res.models)
     from_linear = bool(linear[j])
+    chosen_committee = None
+    if committee > 1 and n_search == n_fit:
+        # scored exactly as the members were: guarded hold-out error, and the stress run
+        kept = np.asarray(scores)[np.isfinite(scores)]
+        width = min(committee, kept.size)
+        top = np.argsort(scores)[:width]
+        sub = jax.tree_util.tree_map(lambda a: a[top], res.models)
+        judge = (lambda net: _guarded_score(net, search, hold_parts)) if guarded else (
+            lambda net: _score(net, hold_parts))  # fmt: skip
+        model, size, tried = _committee_choice(sub, [scores[i] for i in top], judge,
+                                               None if stress_fallback else stress)  # fmt: skip
+        chosen_committee = {"size": size, "scores": tried}
+        from_linear = bool(linear[top[0]]) if size == 1 else bool(np.all(linear[top[:size]]))
+        _say(progress, f"  committee of the best {size} member(s) chosen (scores by size: "
+                       + ", ".join(f"{v:.4g}" for v in tried) + ")")  # fmt: skip
     refined = False
     if n_search < n_fit and refine_epochs > 0:
         _say(progress, f"  refining candidate {chosen + 1} on all {n_fit} training samples")
@@ -853,6 +937,8 @@ def identify(
         "output_margin": output_margin,
         "output_bounds": None if bounds is None else [list(b) for b in bounds],
         "stress_fallback": stress_fallback,
+        "committee": committee,
+        "chosen_committee": chosen_committee,
         "selection": (
             "smallest score of any member: the hold-out free-run NRMSE (mean over outputs), or "
             "the NRMSE on the records it trained on where that is larger"

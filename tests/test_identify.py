@@ -368,3 +368,94 @@ def test_output_bounds_bad_input():
         jaxdrn.identify(r, output_margin="0.5")
     with pytest.raises(ValueError, match="output_margin"):
         jaxdrn.output_bounds(r, math.inf)
+
+
+# committees: the delivered network as the average of the chosen candidate's best members
+
+
+def _members(k=3, n_in=2, n_out=2, seed=1):
+    import jax
+
+    from jaxdrn._ensemble import init_ensemble
+
+    scaling = lambda n, offset, scale: ((offset,) * n, (scale,) * n)
+    return init_ensemble(
+        jax.random.split(jax.random.PRNGKey(seed), k), 4, n_in=n_in, n_out=n_out,
+        input_scaling=scaling(n_in, 0.1, 1.5), output_scaling=scaling(n_out, 0.3, 2.0),
+    )  # fmt: skip
+
+
+def _member(models, i):
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: a[i], models)
+
+
+def test_committee_network_averages_the_members():
+    from jaxdrn._identify import committee_network
+
+    n_out = 2
+    models = _members(n_out=n_out)
+    rng = np.random.default_rng(0)
+    rec = jaxdrn.IOData(rng.normal(size=(60, 2)), rng.normal(size=(60, n_out)), 0.1)
+    net = committee_network([_member(models, i) for i in range(3)])
+    assert net.hidden == 12 and net.input_delays == (0, 1) and net.n_out == n_out
+    # one step ahead every member sees the measured past: the committee is their mean
+    one = np.mean([jaxdrn.predict(_member(models, i), rec, 1).y for i in range(3)], axis=0)
+    np.testing.assert_allclose(jaxdrn.predict(net, rec, 1).y, one, rtol=0, atol=1e-12)
+    # in free run it feeds back its own mean, not each member's own output
+    free = np.mean([jaxdrn.predict(_member(models, i), rec, math.inf).y for i in range(3)], axis=0)
+    assert np.max(np.abs(jaxdrn.predict(net, rec, math.inf).y - free)) > 1e-3
+    # a stacked ensemble is taken whole; a committee of one is that member
+    stacked = committee_network(models)
+    np.testing.assert_array_equal(np.asarray(stacked.w2), np.asarray(net.w2))
+    single = committee_network([_member(models, 1)])
+    np.testing.assert_array_equal(
+        jaxdrn.predict(single, rec).y, jaxdrn.predict(_member(models, 1), rec).y
+    )
+    # the members' output bounds are the committee's
+    box = ((-1.0,) * n_out, (1.0,) * n_out)
+    bounded = committee_network([_member(models, i).with_output_bounds(box) for i in range(2)])
+    assert bounded.output_bounds == box
+
+
+def test_committee_network_bad_input():
+    from jaxdrn._identify import committee_network
+
+    models = _members()
+    other = _member(_members(k=1, n_out=1), 0)
+    with pytest.raises(ValueError, match="members"):
+        committee_network([_member(models, 0), other])
+    with pytest.raises(TypeError, match="members"):
+        committee_network([])
+    with pytest.raises(ValueError, match="committee"):
+        jaxdrn.identify(_plant(100, 0), committee=0)
+
+
+def test_committee_choice_keeps_what_scores_lowest():
+    from jaxdrn._identify import _committee_choice
+
+    models = _members(k=4, n_in=1, n_out=1)  # one output: w2 is a vector, b2 a scalar
+    scores = [0.3, 0.1, math.inf, 0.2]  # member 2 diverged: never part of a committee
+    # a score that prefers larger networks: the committee of every finite member wins
+    net, size, tried = _committee_choice(models, scores, lambda n: 1.0 / n.hidden)
+    assert size == 3 and net.hidden == 12 and tried == [0.1, 1 / 8, 1 / 12]
+    # a score no committee beats: the best single member, unchanged
+    net, size, tried = _committee_choice(models, scores, lambda n: 0.5)
+    assert size == 1 and tried == [0.1, 0.5, 0.5]
+    np.testing.assert_array_equal(np.asarray(net.w1), np.asarray(_member(models, 1).w1))
+
+
+@pytest.mark.slow  # compiles a 4-member search and a 6-neuron committee
+def test_identify_committee_is_scored_like_a_member():
+    train = _plant(400, 0)
+    res = jaxdrn.identify(train, **{**SMALL, "ensemble": 4}, committee=2)
+    chosen = res.settings["chosen_committee"]
+    assert res.settings["committee"] == 2 and len(chosen["scores"]) == 2
+    size = chosen["size"]
+    assert chosen["scores"][size - 1] == min(chosen["scores"])
+    assert res.model.hidden == size * 3
+    fit_part, hold = train.split(0.8)
+    nrmse = lambda part: float(np.mean(jaxdrn.prediction_metrics(res.model, part)["nrmse"]))
+    assert min(chosen["scores"]) == pytest.approx(max(nrmse(hold), nrmse(fit_part)), rel=1e-6)
+    assert jaxdrn.identify(train, **SMALL).settings["chosen_committee"] is None  # default: off
