@@ -220,6 +220,16 @@ def _report(result, train, test, resid) -> str:
         + (", refined on all samples" if s["refined"] else ""),  # fmt: skip
         f"- initialisation: {_initialisation(s)}",
         _bounds_line(result),
+    ]
+    chosen = s.get("chosen_committee")
+    if chosen is not None:
+        scores = ", ".join(f"{v:.4g}" for v in chosen["scores"])
+        lines.append(
+            f"- committee (`--committee {s['committee']}`): the delivered network averages the "
+            f"best {chosen['size']} member(s) of the chosen candidate (selection scores of 1, "
+            f"2, ... members: {scores})"
+        )
+    lines += [
         f"- wall time {result.seconds:.1f} s",
         "",
         "## Metrics",
@@ -273,7 +283,7 @@ def _identify(args) -> int:
     print(f"jaxdrn identify: {_describe(train)}", file=sys.stderr, flush=True)
     kw = {}
     for name in ("hidden", "orders", "ensemble", "epochs", "holdout", "seed", "training",
-                 "regularisation", "linear_init"):  # fmt: skip
+                 "regularisation", "linear_init", "committee"):  # fmt: skip
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     if args.output_margin is not None:
@@ -373,6 +383,11 @@ def parser() -> argparse.ArgumentParser:
         "--output-margin", type=_margin, default=None,
         help="outputs saturate at the training range widened by this share each side, and "
         "members that leave it on the stress run are not chosen (default 0.5; 'none': off)",
+    )  # fmt: skip
+    pi.add_argument(
+        "--committee", type=int, default=None,
+        help="deliver the average of up to this many of the chosen candidate's best members "
+        "where that scores better on the hold-out part (default 1: the best member)",
     )  # fmt: skip
     pi.add_argument("--quiet", action="store_true", help="no progress lines")
     pe = sub.add_parser("evaluate", help="score a saved model on a CSV log")

@@ -72,6 +72,9 @@ def test_cli_errors(tmp_path):
     with pytest.raises(SystemExit, match="linear_init"):
         main(["identify", str(train), "--input", "cmd", "--output", "pos", "--out",
               str(tmp_path), "--linear-init", "2"])  # fmt: skip
+    with pytest.raises(SystemExit, match="committee"):
+        main(["identify", str(train), "--input", "cmd", "--output", "pos", "--out",
+              str(tmp_path), "--committee", "0"])  # fmt: skip
     with pytest.raises(SystemExit, match="no column 'nope'"):
         main(["identify", str(train), "--input", "nope", "--output", "pos", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="model"):
