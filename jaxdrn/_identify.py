@@ -321,6 +321,11 @@ def _stress_flags(models, k: int, stress) -> np.ndarray:
     (`stress` = (records, band), or None)."""
     if stress is None:
         return np.zeros(k, bool)
+    # A loop, not a vmap over members: every candidate is a new structure, so what it pays is
+    # the first call, and the loop's holds reuse the free run the member scores compiled for
+    # the (equally long) search window. Vmapped over members and records (measured on a
+    # loaded 2-core machine, 12 members, hidden 4 to 11) the first call took 5.0-8.6 s
+    # against the loop's 2.4-4.8 s; only repeated calls were faster (0.09 s against 0.8 s).
     pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
     return np.array([_leaves_bounds(pick(i), *stress) for i in range(k)])
 
