@@ -33,6 +33,10 @@ The procedure is meant for data nobody tuned it on:
    the training inputs twice in a row, and holds of the inputs at their extremes from the
    extreme outputs) is not chosen: a network stable along the training records can still
    hold an unstable equilibrium inside their range, which a new record may visit.
+6. Optionally (`committee` > 1, records searched whole): committees of the chosen candidate's
+   best 2, 3, ... members (`committee_network`: the mean of their one-step maps, run in closed
+   loop) are scored like a member, and the best of them and the best single member is
+   delivered.
 """
 
 from __future__ import annotations
