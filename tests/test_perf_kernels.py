@@ -233,7 +233,8 @@ def test_quick_compile_keeps_lm_results(monkeypatch, cfg):
     # fit's chunk compiled with XLA:CPU's LLVM IR emitters (jaxdrn._compile, half the compile
     # time) trains float64 Levenberg-Marquardt to the numbers of XLA's default emitters, to
     # rounding (SISO: 2.4e-12 relative in the loss after 6 epochs; bit for bit in the benchmark
-    # configuration); the hook really compiles with and without the option
+    # configuration); the hook really compiles with and without the option (the default emitters
+    # named explicitly: tests/conftest.py turns them off for the whole suite through XLA_FLAGS)
     import jaxdrn
     from jaxdrn import _compile
 
@@ -244,9 +245,9 @@ def test_quick_compile_keeps_lm_results(monkeypatch, cfg):
     u = rng.normal(size=(120, model.n_in))
     y = np.tanh(np.cumsum(u, axis=0) * 0.1)[:, : model.n_out]
     results = {}
-    for options in ({"xla_cpu_use_fusion_emitters": False}, None):
-        monkeypatch.setattr(_compile, "CPU_OPTIONS", options)
-        results[bool(options)] = jaxdrn.fit(model, u, y, method="lm", epochs=6)
+    for quick in (True, False):
+        monkeypatch.setattr(_compile, "CPU_OPTIONS", {"xla_cpu_use_fusion_emitters": not quick})
+        results[quick] = jaxdrn.fit(model, u, y, method="lm", epochs=6)
     assert results[True].epochs == results[False].epochs == 6
     loss = {k: np.asarray(r.history["loss"]) for k, r in results.items()}
     np.testing.assert_allclose(loss[True], loss[False], rtol=1e-10, atol=0)
