@@ -141,13 +141,7 @@ class ARX(eqx.Module):
             if y0.shape[0] != self.na:
                 raise ValueError(f"`y_init` must have {self.na} rows (na); got {y0.shape[0]}.")
         forced = jnp.einsum("koq,tkq->to", self.B, lagged) + self.c  # the input part, all t at once
-
-        def step(hist, f):
-            y = f + jnp.einsum("iop,ip->o", self.A, hist) if self.na else f
-            return (jnp.concatenate([y[None], hist[:-1]]) if self.na else hist), y
-
-        _, ys = jax.lax.scan(step, y0, forced)
-        return self._out(ys)
+        return self._out(_free_run(self.A, forced, y0))
 
     __call__ = simulate
 
@@ -173,6 +167,18 @@ class ARX(eqx.Module):
         for i in range(1, self.na + 1):
             pred = pred + padded[self.na - i : self.na - i + q] @ self.A[i - 1].T
         return self._out(pred)
+
+
+@jax.jit
+def _free_run(A, forced, y0):
+    # The output recursion of `ARX.simulate`, compiled once per shape: a bare `lax.scan` holding
+    # the coefficients as constants compiled anew for every model (64 times in one quick run of
+    # the main job, 13 % of its time).
+    def step(hist, f):
+        y = f + jnp.einsum("iop,ip->o", A, hist) if A.shape[0] else f
+        return (jnp.concatenate([y[None], hist[:-1]]) if A.shape[0] else hist), y
+
+    return jax.lax.scan(step, y0, forced)[1]
 
 
 def fit_arx(u, y, *, na: int, nb: int, nk: int = 1, intercept: bool = False) -> ARX:
