@@ -1,8 +1,9 @@
 """Identify a system from measured logs: CSV in, chosen DRN, metrics, residual tests and plots out.
 
 Without real logs at hand, this script first writes synthetic ones: the simulated two-link robot
-(P servo with kd = 0, APRBS commands, the default M_u) with sensor noise on the angles, each record cut so
-that it starts in mid-motion (not at rest). Then it runs what a user with their own files runs:
+(P servo with kd = 0, APRBS commands, the default M_u) with sensor noise on the angles, each
+record cut so that it starts in mid-motion (not at rest). Then it runs what a user with their own
+files runs:
 
     python examples/identify_measured.py --out out/identify
     # the same from the shell, on your own files:

@@ -3,8 +3,8 @@
     python examples/identify_physics.py [--out DIR] [--quick]
 
 1. The main job's data: `jaxdrn.make_dataset()` with its defaults (the default robot with its
-   M_u, the P servo (kd = 0), 1000 APRBS training observations, and an APRBS validation record that stops
-   training of the DRN and of the hybrid).
+   M_u, the P servo (kd = 0), 1000 APRBS training observations, and an APRBS validation record
+   that stops training of the DRN and of the hybrid).
 2. `fit_physics`: payload, Coulomb friction and motor constants (armature resistance, back-EMF
    constant and rotor inertia, per joint) from the training block, starting 20-60 % away from the
    values of the plant's deterministic part; everything else is the nominal robot.

@@ -59,7 +59,8 @@ def main(argv=None):
         axes[0, j].legend(loc="upper right", fontsize=8)
     r = data.report
     fig.suptitle(
-        f"default robot, P servo (kd = 0), dt = {data.dt} s: max |theta| = {r.max_abs_theta:.2f} rad, "
+        f"default robot, P servo (kd = 0), dt = {data.dt} s: "
+        f"max |theta| = {r.max_abs_theta:.2f} rad, "
         f"voltage saturated {100 * r.saturated_fraction:.0f}% of samples, "
         f"clipped {r.clipped_train + r.clipped_val}"
     )
