@@ -13,7 +13,7 @@ from ._convert import as_experiments
 from ._data import IOData
 from ._drn import DRN
 from ._loss import as_dataset, check_data, check_drn, prepare, raw_sequences, stack
-from ._records_in import model_records, record_windows
+from ._records_in import is_records, model_records, record_windows
 from ._rtrl import SENSITIVITIES, rtrl_loss_and_flat_grad, rtrl_scan
 from ._rtrl_lanes import (
     default_workers,
@@ -233,14 +233,21 @@ def ensemble_loss_and_grad(
     if native_threads is not None:
         native_threads = check_positive_int("native_threads", native_threads)
     fast = chunk if lanes and method == "rtrl" and supported(models) else 0
-    template = jax.tree_util.tree_map(lambda a: a[0], models)
+    # the configuration only (static fields, per-member shapes and dtypes): slicing member 0 out
+    # of every array was five dispatches, 1.4 ms a call (1.7 % of a K = 4096 gradient)
+    shapes = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype) if eqx.is_array(a) else a, models
+    )
     # chosen here, not in the jitted pass, so that JAXDRN_NATIVE counts at every call
-    native = bool(fast) and native_choice(template, template.w1.dtype, native)
+    native = bool(fast) and native_choice(shapes, shapes.w1.dtype, native)
     if native:
         workers, threads = kernel_split(workers, native_threads)
     else:
         workers, threads = default_workers() if workers is None else workers, 1
-    records = model_records(template, u, y)
+    records = None
+    if is_records(u):  # the records' windows are normalised with member 0's scaling
+        template = jax.tree_util.tree_map(lambda a: a[0], models)
+        records = model_records(template, u, y)
     inits = None
     if records is not None:
         win = record_windows(template, records)
