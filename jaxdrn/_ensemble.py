@@ -185,7 +185,7 @@ def fit_ensemble(
     checkpoint: Checkpoint | None = None,
     progress: bool | Callable = False,
     chunk: int | None = None,
-    block: int = 256,
+    block: int | None = None,
     mesh=None,
     native_threads: int | None = None,
     method: str | None = None,
@@ -217,7 +217,10 @@ def fit_ensemble(
         `variants=True`, a list of V `(u_val, y_val)` pairs (or of V `IOData` variants).
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
         K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
-        formed within each device's share of the members.
+        formed within each device's share of the members. None (the default): 256, or up to
+        4096 members in one block for first-order training where the native lane kernel runs
+        (it keeps its own blocks of members in cache, and fewer calls cut the serial work
+        between them: K = 4096 Adam epochs 1.25x faster on two cores, the same results).
     - `mesh`: None (one device), `"auto"` (a 1-D mesh over all `jax.devices()`; nothing changes
         with one device) or a `jax.sharding.Mesh`: the members are split evenly over all its
         devices (over all its axes at once) and trained there with JAX's SPMD partitioning;

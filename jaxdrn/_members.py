@@ -188,6 +188,19 @@ def _n_variants(data, variants: bool, name: str) -> int:
     return int(jnp.shape(leaves[0])[0])
 
 
+def _auto_block(problem, plan, k: int, dtype, mesh) -> int:
+    """`train_ensemble`'s block when none is given: 256 members, or up to 4096 in one block for
+    first-order epochs on one device that run the native lane kernel."""
+    # The kernel blocks its members in L1 itself (16 float64 lanes, 32 float32), so fewer, larger
+    # calls only cut the serial work between them: K = 4096 Adam, Q = 1000, float64, 2 cores:
+    # 109 -> 87 ms an epoch (37.5 -> 47.1 M network-steps/s, CPU/wall 1.49 -> 1.92), the same
+    # losses. LM keeps 256: its per-member (P, P) Gauss-Newton terms ran slower in larger blocks
+    # (K = 1024: 0.97 -> 1.40 s an epoch). Meshes keep 256 within each device's share.
+    if mesh is None and plan.kind != "lm" and problem.native_lanes(dtype):
+        return max(256, min(k, 4096))
+    return 256
+
+
 def train_ensemble(
     problem: AbstractProblem,
     x0s,
@@ -200,7 +213,7 @@ def train_ensemble(
     progress: bool | Callable = False,
     chunk: int | None = None,
     variants: bool = False,
-    block: int = 256,
+    block: int | None = None,
     mesh=None,
     native_threads: int | None = None,
 ) -> EnsembleOutcome:
@@ -214,7 +227,8 @@ def train_ensemble(
         variants, and every initial point is trained on every variant (K * V members).
     - `validation`: validation data PyTree (with `variants=True`, also with the V axis) or None.
     - `variants`: whether `data` and `validation` hold V variants on their leading axis.
-    - `block`: members vmapped together; larger ensembles run block after block.
+    - `block`: members vmapped together; larger ensembles run block after block. None: 256,
+        or up to 4096 for first-order epochs that run the native lane kernel (`_auto_block`).
     - `mesh`: None, `"auto"` or a `jax.sharding.Mesh` (see `jaxdrn.fit_ensemble`).
     - `native_threads`: threads of each native lane kernel call (see `jaxdrn.fit_ensemble`).
     - the other options: as for `train`.
@@ -227,7 +241,8 @@ def train_ensemble(
     mesh = resolve_mesh(mesh)
     check_progress(progress)
     path, every, resume, chunk = prepare_checkpoint(checkpoint, chunk)
-    block = check_positive_int("block", block)
+    if block is not None:
+        block = check_positive_int("block", block)
     chosen = None if native_threads is None else thread_count(native_threads)  # names it
     n_var = _n_variants(data, variants, "data")
     if not variants:  # one shared variant: the same code path as V variants
@@ -246,6 +261,8 @@ def train_ensemble(
         )
     k = x0s.shape[0]
     members = state.done.shape[0]
+    if block is None:
+        block = _auto_block(problem, plan, k, x0s.dtype, mesh)
     if mesh is None:
         # The native lane kernel splits each call over the cores itself; the XLA lane pass runs
         # one call on one core, so first-order epochs without validation data run one part of

@@ -132,6 +132,21 @@ class AbstractProblem(eqx.Module):
         """
         return False
 
+    def native_lanes(self, dtype) -> bool:
+        """Whether an ensemble's first-order epochs run the native lane kernel (`jaxdrn._native`),
+        which keeps its own blocks of members in cache: `train_ensemble` then vmaps more members
+        per call. Default False.
+
+        **Arguments:**
+
+        - `dtype`: the parameters' dtype.
+
+        **Returns:**
+
+        A bool.
+        """
+        return False
+
     def fingerprint(self) -> dict:
         """JSON-able values a checkpoint must match to be resumed (default: the class name).
 

@@ -25,7 +25,7 @@ from ._options import Checkpoint, Stopping, keyword_options
 from ._problem import AbstractProblem
 from ._records_in import model_records
 from ._rtrl import gauss_newton, uses_outputs
-from ._rtrl_lanes import member_fn
+from ._rtrl_lanes import member_fn, native_choice
 from ._rtrl_lanes import supported as lanes_supported
 from ._validate import check_choice
 
@@ -95,6 +95,9 @@ class DRNProblem(AbstractProblem):
     def parallel_members(self) -> bool:
         # the lane pass (fused loops only) is what loss_and_grad runs under vmap
         return self.gradient == "rtrl" and lanes_supported(self.model)
+
+    def native_lanes(self, dtype) -> bool:
+        return self.parallel_members() and native_choice(self.model, dtype)
 
     def fingerprint(self) -> dict:
         return {"model": model_config(self.model), "gradient": self.gradient}

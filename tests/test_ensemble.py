@@ -85,3 +85,41 @@ def test_bad_input():
         fit_ensemble([DRN(3, key=k) for k in KEYS], U, Y, epochs=-1)
     with pytest.raises(TypeError, match="stopping"):
         fit_ensemble(init_ensemble(KEYS, 3), U, Y, stopping=Stopping(), epochs=3)
+
+
+def test_default_block_follows_the_kernel():
+    # train_ensemble's block when none is given: all members (up to 4096) in one block for
+    # first-order epochs that run the native lane kernel, else 256; LM and other problems, 256
+    from jaxdrn import _native
+    from jaxdrn._members import _auto_block
+    from jaxdrn._plan import make_plan
+    from jaxdrn._problem import AbstractProblem
+    from jaxdrn._train import DRNProblem
+
+    adam = make_plan(optax.adam(1e-2), Stopping(epochs=2), False, jnp.float64)[0]
+    lm = make_plan(LevenbergMarquardt(), Stopping(epochs=2), False, jnp.float64)[0]
+    drn = DRNProblem(DRN(3, key=KEYS[0]), "rtrl")
+    native = _native.usable(jnp.float64)
+    assert drn.native_lanes(jnp.float64) == native
+    assert _auto_block(drn, adam, 1000, jnp.float64, None) == (1000 if native else 256)
+    assert _auto_block(drn, adam, 10000, jnp.float64, None) == (4096 if native else 256)
+    assert _auto_block(drn, adam, 10, jnp.float64, None) == 256
+    assert _auto_block(drn, lm, 1000, jnp.float64, None) == 256
+    assert (
+        _auto_block(DRNProblem(DRN(3, key=KEYS[0]), "bptt"), adam, 1000, jnp.float64, None) == 256
+    )
+    assert not AbstractProblem.native_lanes(drn, jnp.float64)  # the default for other problems
+
+
+def test_default_block_gives_the_blocked_results():
+    # 300 members: one block by default where the kernel runs, two of 150 with block=256; the
+    # members are independent lanes either way, so the results agree bit for bit
+    keys = jax.random.split(jax.random.key(5), 300)
+    kw = dict(method="adam", epochs=3, learning_rate=1e-2)
+    a = fit_ensemble(init_ensemble(keys, 3), U, Y, **kw)
+    b = fit_ensemble(init_ensemble(keys, 3), U, Y, block=256, **kw)
+    np.testing.assert_array_equal(a.history["loss"], b.history["loss"])
+    leaves = jax.tree_util.tree_leaves
+    assert all(
+        bool(jnp.array_equal(x, z)) for x, z in zip(leaves(a.models), leaves(b.models), strict=True)
+    )
