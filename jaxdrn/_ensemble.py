@@ -217,10 +217,12 @@ def fit_ensemble(
         `variants=True`, a list of V `(u_val, y_val)` pairs (or of V `IOData` variants).
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
         K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
-        formed within each device's share of the members. None (the default): 256, or up to
-        4096 members in one block for first-order training where the native lane kernel runs
-        (it keeps its own blocks of members in cache, and fewer calls cut the serial work
-        between them: K = 4096 Adam epochs 1.25x faster on two cores, the same results).
+        formed within each device's share of the members. None (the default): 64 members for
+        Levenberg-Marquardt (each member's Gauss-Newton blocks then stay in cache: K = 4096
+        epochs about 2x faster than with 256), up to 4096 in one block for first-order training
+        where the native lane kernel runs (it keeps its own blocks of members in cache, and fewer
+        calls cut the serial work between them: K = 4096 Adam epochs 1.25x faster), else 256.
+        First-order results do not depend on the block; LM's agree to rounding.
     - `mesh`: None (one device), `"auto"` (a 1-D mesh over all `jax.devices()`; nothing changes
         with one device) or a `jax.sharding.Mesh`: the members are split evenly over all its
         devices (over all its axes at once) and trained there with JAX's SPMD partitioning;

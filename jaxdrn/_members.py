@@ -189,14 +189,23 @@ def _n_variants(data, variants: bool, name: str) -> int:
 
 
 def _auto_block(problem, plan, k: int, dtype, mesh) -> int:
-    """`train_ensemble`'s block when none is given: 256 members, or up to 4096 in one block for
-    first-order epochs on one device that run the native lane kernel."""
-    # The kernel blocks its members in L1 itself (16 float64 lanes, 32 float32), so fewer, larger
-    # calls only cut the serial work between them: K = 4096 Adam, Q = 1000, float64, 2 cores:
-    # 109 -> 87 ms an epoch (37.5 -> 47.1 M network-steps/s, CPU/wall 1.49 -> 1.92), the same
-    # losses. LM keeps 256: its per-member (P, P) Gauss-Newton terms ran slower in larger blocks
-    # (K = 1024: 0.97 -> 1.40 s an epoch). Meshes keep 256 within each device's share.
-    if mesh is None and plan.kind != "lm" and problem.native_lanes(dtype):
+    """`train_ensemble`'s block when none is given: 64 members for Levenberg-Marquardt, up to
+    4096 in one block for first-order epochs on one device that run the native lane kernel, and
+    256 otherwise."""
+    # Measured (Q = 1000, m = 10, float64, 2 cores, 2026-12-22):
+    # - LM vmaps each member's blocked Gauss-Newton pass, whose (P, 1024-step) Jacobian blocks
+    #   are ~0.5 MB a member: 256 members a block left the cache. K = 4096, 3 epochs: blocks of
+    #   32 / 64 / 128 / 256 took 10.1 / 9.7 / 9.0 / 19.6 s; K = 1024: 0.63 / 0.63 / 0.62 /
+    #   1.12 s an epoch. 64 keeps a margin for smaller caches.
+    # - The native kernel blocks its members in L1 itself (16 float64 lanes, 32 float32), so
+    #   fewer, larger calls only cut the serial work between them: K = 4096 Adam: 109 -> 87 ms
+    #   an epoch with one block (37.5 -> 47.1 M network-steps/s, CPU/wall 1.49 -> 1.92).
+    # First-order results are bit for bit those of any other block; LM's agree to rounding
+    # (batched matrix products of another batch size), which its accept/reject steps can grow.
+    # Meshes keep 256 within each device's share.
+    if mesh is None and plan.kind == "lm":
+        return 64
+    if mesh is None and problem.native_lanes(dtype):
         return max(256, min(k, 4096))
     return 256
 
@@ -227,8 +236,9 @@ def train_ensemble(
         variants, and every initial point is trained on every variant (K * V members).
     - `validation`: validation data PyTree (with `variants=True`, also with the V axis) or None.
     - `variants`: whether `data` and `validation` hold V variants on their leading axis.
-    - `block`: members vmapped together; larger ensembles run block after block. None: 256,
-        or up to 4096 for first-order epochs that run the native lane kernel (`_auto_block`).
+    - `block`: members vmapped together; larger ensembles run block after block. None: 64 for
+        Levenberg-Marquardt, up to 4096 for first-order epochs that run the native lane kernel,
+        else 256 (`_auto_block`).
     - `mesh`: None, `"auto"` or a `jax.sharding.Mesh` (see `jaxdrn.fit_ensemble`).
     - `native_threads`: threads of each native lane kernel call (see `jaxdrn.fit_ensemble`).
     - the other options: as for `train`.

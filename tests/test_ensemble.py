@@ -88,8 +88,8 @@ def test_bad_input():
 
 
 def test_default_block_follows_the_kernel():
-    # train_ensemble's block when none is given: all members (up to 4096) in one block for
-    # first-order epochs that run the native lane kernel, else 256; LM and other problems, 256
+    # train_ensemble's block when none is given: 64 for LM; all members (up to 4096) in one
+    # block for first-order epochs that run the native lane kernel; else 256
     from jaxdrn import _native
     from jaxdrn._members import _auto_block
     from jaxdrn._plan import make_plan
@@ -104,7 +104,7 @@ def test_default_block_follows_the_kernel():
     assert _auto_block(drn, adam, 1000, jnp.float64, None) == (1000 if native else 256)
     assert _auto_block(drn, adam, 10000, jnp.float64, None) == (4096 if native else 256)
     assert _auto_block(drn, adam, 10, jnp.float64, None) == 256
-    assert _auto_block(drn, lm, 1000, jnp.float64, None) == 256
+    assert _auto_block(drn, lm, 1000, jnp.float64, None) == 64
     assert (
         _auto_block(DRNProblem(DRN(3, key=KEYS[0]), "bptt"), adam, 1000, jnp.float64, None) == 256
     )
