@@ -136,12 +136,20 @@ def peaks(quick: bool) -> dict:
     out = {}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), dt)
+        an = np.asarray(a)
         f = jax.jit(lambda x: x @ x)
-        t = timed({"mm": lambda a=a, f=f: f(a)}, 3 if quick else 7)["mm"]
-        out[f"matmul_gflops_{name}"] = 2 * n**3 / t["wall_min_s"] / 1e9
-        out[f"matmul_cpu_over_wall_{name}"] = t["cpu_over_wall"]
+        # XLA:CPU's dot and NumPy's BLAS (OpenBLAS in the NumPy wheels), both on all cores: the
+        # faster is the peak. XLA's dot alone understated it 2.3-2.6x on 2026-12-22 (35 and 70
+        # against 83 and 185 GFLOP/s), and the targets were then read against too low a roof.
+        t = timed({"xla": lambda a=a, f=f: f(a), "blas": lambda an=an: an @ an}, 3 if quick else 7)
+        for src, v in t.items():
+            out[f"matmul_{src}_gflops_{name}"] = 2 * n**3 / v["wall_min_s"] / 1e9
+        src = max(t, key=lambda k: out[f"matmul_{k}_gflops_{name}"])
+        out[f"matmul_source_{name}"] = {"xla": "XLA:CPU dot", "blas": "NumPy BLAS"}[src]
+        out[f"matmul_gflops_{name}"] = out[f"matmul_{src}_gflops_{name}"]
+        out[f"matmul_cpu_over_wall_{name}"] = t[src]["cpu_over_wall"]
         # per CPU-second: what one core delivers, robust to other processes on the machine
-        out[f"matmul_gflops_per_cpu_s_{name}"] = 2 * n**3 / t["cpu_s"] / 1e9
+        out[f"matmul_gflops_per_cpu_s_{name}"] = 2 * n**3 / t[src]["cpu_s"] / 1e9
         # the lane kernel's pattern: a few (P, B) arrays updated in place, step after step
         p, b, steps = 61, 128, 2000
         x0 = jnp.ones((p, b), dt)
@@ -169,6 +177,21 @@ def cpu_simd() -> str:
     except OSError:
         return ""
     return next((x for x in ("avx512f", "avx2", "avx", "sse2") if x in flags), "")
+
+
+def _matmul_source_text(pk: dict) -> str:
+    """Which matrix product gave the peak, and the other's figure (older results: XLA only)."""
+    if "matmul_source_float64" not in pk:
+        return "; XLA:CPU's dot"
+    parts = []
+    for name in ("float64", "float32"):
+        other = "xla" if pk[f"matmul_source_{name}"] == "NumPy BLAS" else "blas"
+        label = {"xla": "XLA:CPU's dot", "blas": "NumPy's BLAS"}[other]
+        parts.append(
+            f"{name} by {pk[f'matmul_source_{name}']}, {label} "
+            f"{pk[f'matmul_{other}_gflops_{name}']:.1f}"
+        )
+    return ", the faster of two products, n = " + str(pk.get("matrix_n")) + ": " + "; ".join(parts)
 
 
 def _simd_text(pk: dict) -> str:
@@ -861,6 +884,37 @@ def _lm_bound_text(res: dict) -> str:
     )
 
 
+def _gradient_target_text(res: dict) -> str:
+    """What the issue's ensemble-gradient targets take in FLOP/s against this run's peaks."""
+    pk, ps = res["peaks"], res["per_step"]
+    parts, above = [], []
+    for name, target in (("float64", 50e6), ("float32", 100e6)):
+        peak = pk.get(f"matmul_gflops_{name}")
+        if not peak:
+            continue
+        bare = ps["flops_grad"] * target / 1e9
+        full = (ps["flops_grad"] + 10 * NATIVE_TANH_FLOP[name]) * target / 1e9
+        parts.append(
+            f"{target / 1e6:.0f} M steps/s in {name} needs {bare:.1f} GFLOP/s for the "
+            f"gradient's {ps['flops_grad']} FLOP a step (rollout, eqs. 13-14) alone "
+            f"({100 * bare / peak:.0f} % of the matmul peak, {peak:.1f}) and {full:.1f} with its "
+            f"10 tanh as the native kernel computes them ({100 * full / peak:.0f} %)"
+        )
+        if full > peak:
+            above.append(name)
+    if not parts:
+        return ""
+    verdict = (
+        f" In {' and '.join(above)} that is above the peak: no code reaches it on this machine."
+        if above
+        else " Both lie below the peak, but a recurrence whose every step waits for the previous "
+        "one's tanh, with as many stores as FMAs in its update, runs at a fraction of a dense "
+        "product's rate: the kernel's own rate per CPU-second (the native table) is the bound "
+        "that applies."
+    )
+    return " What the targets ask of this machine: " + "; ".join(parts) + "." + verdict
+
+
 def _threads_ratio_text(eg: dict) -> str:
     """The default against the host-thread split and the XLA pass, same run (wall medians)."""
     parts = []
@@ -961,7 +1015,8 @@ def _native_table(res: dict) -> list[str]:
         "L1), and nothing of the state leaves the cache. Ensemble gradient, native over the XLA "
         "lane pass, each on its default (the kernel's threads; host threads), same run: "
         + ("; ".join(ratio) if ratio else "—")
-        + ".",
+        + "."
+        + _gradient_target_text(res),
     ]
     return out
 
@@ -973,17 +1028,19 @@ def markdown(res: dict) -> str:
     out = [
         "Each headline kernel next to this machine's peaks, measured in the same run (m = 10, "
         f"P = {ps['P']}). Peaks: matmul {f(pk['matmul_gflops_float64'])} GFLOP/s float64, "
-        f"{f(pk['matmul_gflops_float32'])} float32 (all cores); streaming update of cache-sized "
+        f"{f(pk['matmul_gflops_float32'])} float32 (all cores{_matmul_source_text(pk)}); "
+        "streaming update of cache-sized "
         f"(P, 128) arrays in an XLA loop {f(pk['stream_gbs_float64'])} GB/s per loop (by wall "
         f"time; per CPU-second {f(_peak(pk, 'matmul_gflops', 'float64'))} GFLOP float64, "
         f"{f(_peak(pk, 'matmul_gflops', 'float32'))} float32)." + _simd_text(pk) + " Per "
         f"network-step: gradient {ps['flops_grad']} FLOP and {ps['bytes_grad_float64']} B of "
         f"cache traffic (float64), Gauss-Newton {ps['flops_gn']} FLOP. Load average at start "
         f"{f(res['load_average_start'][0], 2)} on {os.cpu_count()} cores"
+        + f", {f(res['load_average_end'][0], 2)} at the end, which the run's own threads raise"
         + (
             " (the machine was shared: ratios within the run are the figures to trust)."
-            if max(res["load_average_start"][0], res["load_average_end"][0]) > 1.5
-            else f", {f(res['load_average_end'][0], 2)} at the end (a quiet machine)."
+            if res["load_average_start"][0] > 1.5
+            else " (a quiet machine at the start)."
         ),
         "",
         "Per CPU-second (one core's work, robust to the other processes; the default gradient "
@@ -1063,16 +1120,18 @@ def markdown(res: dict) -> str:
     out += [
         "",
         "Where it saturates: first-order training runs the members in lanes (the vmap hook of "
-        "`jaxdrn._rtrl_lanes.member_fn`), so its throughput per CPU-second climbs with K while "
-        "each step's fixed cost (a few fused loops) is spread over more lanes, and levels off "
-        "once the lane chunks are full (the engine vmaps blocks of 256 members, two chunks of "
-        "128), at the lane kernel's rate above. LM levels off already at small K: its "
+        "`jaxdrn._rtrl_lanes.member_fn`). Where the native kernel runs, `fit_ensemble` puts up "
+        "to 4096 members in one block, so an epoch is one kernel call split over the cores "
+        "(blocks of 256 before 2026-12-22: one call each, and the serial work between them held "
+        "K = 4096 Adam at 37.5 M steps/s on this machine); its throughput climbs with K while "
+        "the call's fixed cost is spread over more lanes and every core gets blocks of lanes, "
+        "up to the kernel's rate above. LM vmaps each member's blocked Gauss-Newton pass in "
+        "blocks of 64 members (with 256 their Jacobian blocks, about 0.5 MB a member, left the "
+        "cache: K = 4096 epochs twice as long), and levels off already at small K: its "
         "per-member J^T J (2 P^2 FLOP a step) dominates. "
         + _lm_bound_text(res)
-        + " Where the native kernel runs, every call of the lane pass in `fit_ensemble` (the "
-        "first-order gradient, LM's trial losses, validation losses) splits its member blocks "
-        "over the cores itself, so a block of 256 members uses both cores (16 blocks of 16 "
-        "float64 lanes); LM's Gauss-Newton terms (per member, XLA) run on one core. Where the "
+        + " LM's trial and validation losses run in the native kernel's lanes too, split over "
+        "the cores; its Gauss-Newton terms are XLA's batched products. Where the "
         "XLA lane pass runs instead, first-order epochs without validation data split the "
         "members over host threads, one part per core (parts of at least two blocks, so from "
         "K = 1024 on two cores); LM is never split that way: it hung (see "
