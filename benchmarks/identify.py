@@ -1,10 +1,11 @@
 """`jaxdrn.identify` with its defaults on synthetic measured logs: accuracy against the best linear
 model, and wall time against record length.
 
-Data: the simulated two-link robot (``jaxdrn.make_dataset``: PD servo, APRBS commands, the default
-M_u), both joints (a 2-input, 2-output system), angle sensor noise 0.005 rad, every record cut to
-start in mid-motion (``examples/identify_measured.py``'s generator). A separate test record
-(another seed of the signal) is scored in free run from its initial window; it decides nothing.
+Data: the simulated two-link robot (``jaxdrn.make_dataset``: P servo (kd = 0), APRBS commands,
+the default M_u), both joints (a 2-input, 2-output system), angle sensor noise 0.005 rad,
+every record cut to start in mid-motion (``examples/identify_measured.py``'s generator). A
+separate test record (another seed of the signal) is scored in free run from its initial
+window; it decides nothing.
 
 For each training length Q the run records the wall time and the process CPU time of
 ``identify(train, validation=test)`` with default settings (float64), the chosen candidate, the

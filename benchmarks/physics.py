@@ -1,8 +1,8 @@
 """Grey-box identification: cost of the plant's sensitivities, and time to fit 3 and 10 parameters.
 
 One sensitivity pass is the residuals r (N = 2 Q) and their Jacobian J = dr/dx (N x P) of the
-servoed robot's free-run simulation (default robot's deterministic part, PD servo, dt = 0.05 s,
-10 RK4 substeps), computed four ways, each jitted, median of several calls:
+servoed robot's free-run simulation (default robot's deterministic part, P servo (kd = 0),
+dt = 0.05 s, 10 RK4 substeps), computed four ways, each jitted, median of several calls:
 
 - forward sensitivities (`PhysicsProblem.gauss_newton`: `jax.jvp` of the `lax.scan` rollout,
   vmapped over the P unit tangents; what `fit_physics` uses);

@@ -1,15 +1,16 @@
 """Plant benchmark: simulated robot-samples per second for batches of payload variants, vs MuJoCo.
 
 jaxdrn: `jax.jit(jax.vmap(simulate))` over B payload variants (B = 1, 64, 4096), Q samples of
-dt = 10 ms each, 10 RK4 substeps (1 ms internal step), PD servo + saturating amplifier + L = 0 motor
-model (eq. 8), compiled first, then the median of several `block_until_ready` timings. Two plant
-variants are timed: with the default M_u (payload variation, Coulomb friction, disturbance) and
-without (the one MuJoCo can express exactly).
+dt = 10 ms each, 10 RK4 substeps (1 ms internal step), the default servo (`PDServo()`, kd = 0:
+a P servo) + saturating amplifier + L = 0 motor model (eq. 8), compiled first, then the median
+of several `block_until_ready` timings. Two plant variants are timed: with the default M_u
+(payload variation, Coulomb friction, disturbance) and without (the one MuJoCo can express
+exactly).
 
 MuJoCo: an MJCF of the same two links (masses, centres of mass, centroidal inertias, payload),
 hinge `armature` = n^2 J_a, joint `damping` = n^2 K_t K_b / R + n^2 B_m + B_d, and one actuator per
 joint with gear n K_t / R whose scalar force is the PD voltage `kp (ref - theta) - kd dtheta`,
-clamped to +-10 V by `forcerange`: with L = 0 this *is* eq. (8) with the PD servo and no M_u.
+clamped to +-10 V by `forcerange`: with L = 0 this *is* eq. (8) with that servo and no M_u.
 Integrator RK4 at 1 ms, `mj_step(nstep=10)` per sample from Python, robots stepped one after
 another (serial, one thread). The trajectories of both are compared (max |theta| difference),
 so the ratio is between the same simulation.

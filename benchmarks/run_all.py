@@ -710,7 +710,7 @@ def block_plant(r: dict) -> str:
     return "\n".join(
         [
             f"Robot-samples per second, `jit(vmap(simulate))` over B robots (payload variants), "
-            f"{r['dt'] * 1e3:.0f} ms samples × {r['substeps']} RK4 substeps, PD servo, "
+            f"{r['dt'] * 1e3:.0f} ms samples × {r['substeps']} RK4 substeps, P servo (kd = 0), "
             f"{env['precision']}, {env['cpu_model']} ({env['cpu_cores']} cores), jax {env['jax']}; "
             f"MuJoCo {env.get('mujoco')} steps the same model (RK4, `mj_step` from Python, robots "
             "one after another, so its rate does not grow with B):",

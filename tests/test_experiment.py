@@ -53,7 +53,7 @@ def test_default_dataset():
     assert float(jnp.max(jnp.abs(d.y_train))) <= 1.57
     assert float(jnp.max(jnp.abs(d.u_train))) <= 10.0
     assert float(jnp.max(jnp.abs(d.v_train))) <= 10.0 + 1e-9
-    # Nothing was clipped: the PD servo keeps the arm inside +-1.57 rad.
+    # Nothing was clipped: the P servo (kd = 0) keeps the arm inside +-1.57 rad.
     assert d.report.clipped_train == 0 and d.report.clipped_val == 0
     assert not d.report.messages
     # Validation is driven by a different signal.
