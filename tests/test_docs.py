@@ -108,3 +108,16 @@ def test_every_public_name_is_in_the_api_reference():
     assert not undocumented, (
         f"public names missing from docs/api/*.md: {undocumented} (add `::: jaxdrn.NAME`)"
     )
+
+
+def test_report_sections_render_from_the_results():
+    """Each benchmark's own `markdown` renders its committed results without an error: the report
+    falls back to a generic table when one fails, which would hide a broken section."""
+    results = run_all.measured(run_all.load_all(run_all.discover()))
+    rendered = []
+    for name, result in results.items():
+        fn = run_all.hook(name, "markdown")  # None where an optional peer is not installed
+        if fn is not None:
+            assert fn(result).strip(), name
+            rendered.append(name)
+    assert "limits" in rendered  # the performance targets' section (jax and jaxdrn only)
