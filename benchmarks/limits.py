@@ -488,25 +488,32 @@ def engine_epoch(k: int, q: int, repeats: int) -> dict:
     return {"K": k, "Q": q, **t}
 
 
-def fit_ensemble_scaling(ks, q: int, epochs: int, methods=("lm", "adam")) -> list[dict]:
-    """fit_ensemble time per epoch against K (LM and Adam), compile excluded."""
-    u, y = _signals(q, jnp.float64)
+def fit_ensemble_scaling(
+    ks, q: int, epochs: int, methods=("lm", "adam"), dtype=jnp.float64, repeats: int = 3
+) -> list[dict]:
+    """fit_ensemble time per epoch against K (LM and Adam), compile excluded: the median of
+    `repeats` calls (one call was seen 2x off on a machine whose speed drifts)."""
+    u, y = _signals(q, dtype)
     rows = []
     for k in ks:
-        models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M)
+        models = jaxdrn.init_ensemble(jax.random.split(jax.random.key(2), k), M, dtype=dtype)
         for method in methods:
             kw = dict(method=method, epochs=epochs, learning_rate=1e-2)
             C.block(jaxdrn.fit_ensemble(models, u, y, **kw).models)  # compile
-            t0, c0 = time.perf_counter(), time.process_time()
-            res = jaxdrn.fit_ensemble(models, u, y, **kw)
-            C.block(res.models)
-            wall = time.perf_counter() - t0
-            cpu = time.process_time() - c0
+            walls, cpus = [], []
+            for _ in range(repeats):
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = jaxdrn.fit_ensemble(models, u, y, **kw)
+                C.block(res.models)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            wall, cpu = statistics.median(walls), statistics.median(cpus)
             done = int(np.nanmax(np.sum(np.isfinite(res.history["loss"]), axis=1)))
             per = wall / max(done, 1)
             rows.append(
                 {
                     "K": k,
+                    "dtype": np.dtype(dtype).name,
                     "method": method,
                     "epochs": done,
                     "s_per_epoch": per,
@@ -609,7 +616,12 @@ def run(quick: bool = False) -> dict:
     res["engine_epoch"] = engine_epoch(k, q, 3)
     print(res["engine_epoch"], flush=True)
     ks = (1, 16, 256) if quick else (1, 16, 256, 1024, 4096)
-    res["fit_ensemble_scaling"] = fit_ensemble_scaling(ks, q, 2 if quick else 3)
+    ep, rep = (2, 1) if quick else (3, 3)
+    res["fit_ensemble_scaling"] = fit_ensemble_scaling(ks, q, ep, repeats=rep)
+    # float32 at the largest K only (the targets' size)
+    res["fit_ensemble_scaling"] += fit_ensemble_scaling(
+        ks[-1:], q, ep, dtype=jnp.float32, repeats=rep
+    )
     res["lm_vs_pyrenn"] = lm_vs_pyrenn(quick)
     print({kk: v for kk, v in res["lm_vs_pyrenn"].items()}, flush=True)
     qs = (1000, 10_000) if quick else (1000, 10_000, 100_000)
@@ -1110,11 +1122,20 @@ def markdown(res: dict) -> str:
             + f"; temporaries {C.fmt_bytes(rm['float64']['reverse_temp_bytes'])} (float64), "
             "growing with Q. " + verdict,
         ]
-    out += ["", f"fit_ensemble time per epoch against K (Q = {eg['Q']})", ""]
-    out += ["| K | method | s/epoch | M steps/s | M steps/CPU-s |", "|---|---|---|---|---|"]
+    out += [
+        "",
+        f"fit_ensemble time per epoch against K (Q = {eg['Q']}; one call's wall time over its "
+        "epochs, fixed costs included, the median of three calls):",
+        "",
+    ]
+    out += [
+        "| K | dtype | method | s/epoch | M steps/s | M steps/CPU-s |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in res["fit_ensemble_scaling"]:
         out.append(
-            f"| {r['K']} | {r['method']} | {f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} "
+            f"| {r['K']} | {r.get('dtype', 'float64')} | {r['method']} | "
+            f"{f(r['s_per_epoch'], 3)} | {f(r['msteps_per_s'], 2)} "
             f"| {f(r.get('msteps_per_cpu_s'), 2)} |"
         )
     out += [
