@@ -139,8 +139,9 @@ def peaks(quick: bool) -> dict:
         an = np.asarray(a)
         f = jax.jit(lambda x: x @ x)
         # XLA:CPU's dot and NumPy's BLAS (OpenBLAS in the NumPy wheels), both on all cores: the
-        # faster is the peak. XLA's dot alone understated it 2.3-2.6x on 2026-12-22 (35 and 70
-        # against 83 and 185 GFLOP/s), and the targets were then read against too low a roof.
+        # faster is the peak. XLA's dot alone understated it (one run, 2026-12-22: 65.8 and 134.8
+        # against 84.5 and 181.6 GFLOP/s, float64 and float32), so the kernels' "% of peak" read
+        # too high.
         t = timed({"xla": lambda a=a, f=f: f(a), "blas": lambda an=an: an @ an}, 3 if quick else 7)
         for src, v in t.items():
             out[f"matmul_{src}_gflops_{name}"] = 2 * n**3 / v["wall_min_s"] / 1e9
@@ -908,7 +909,7 @@ def _gradient_target_text(res: dict) -> str:
         full = (ps["flops_grad"] + 10 * NATIVE_TANH_FLOP[name]) * target / 1e9
         parts.append(
             f"{target / 1e6:.0f} M steps/s in {name} needs {bare:.1f} GFLOP/s for the "
-            f"gradient's {ps['flops_grad']} FLOP a step (rollout, eqs. 13-14) alone "
+            f"gradient's {ps['flops_grad']} FLOP a step (eqs. 9-14) alone "
             f"({100 * bare / peak:.0f} % of the matmul peak, {peak:.1f}) and {full:.1f} with its "
             f"10 tanh as the native kernel computes them ({100 * full / peak:.0f} %)"
         )
