@@ -1020,9 +1020,11 @@ def _native_table(res: dict) -> list[str]:
     ]
     out += [
         "",
-        "Which bound applies: the rollout half is the tanh's (its division and ~40 FLOP per "
-        "element, a chain that each step's feedback waits for: the four registers of a block "
-        "hide its latency), the update half is L1-bound (per sensitivity row and register "
+        "Which bound applies: the rollout half is the tanh's (~40 FLOP per element, a chain "
+        "that each step's feedback waits for: the four registers of a block hide its latency; "
+        "its polynomial's FMAs count, its division not: measured 2026-12-22, float64, one "
+        "thread, a 6-term polynomial ran 12 % faster and no division no faster, both only "
+        "timed, being wrong), the update half is L1-bound (per sensitivity row and register "
         "three loads, two stores and four FMA: as many store as FMA cycles; the same "
         f"{ps['bytes_grad_float64']} B a step in float64 as the XLA pass's streams, here from "
         "L1), and nothing of the state leaves the cache. Ensemble gradient, native over the XLA "
