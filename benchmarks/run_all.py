@@ -758,10 +758,11 @@ def block_scaling(r: dict, rb: dict | None) -> str:
         if one and two:
             text += [
                 "",
-                f"The raw ensemble gradient shards better: `ensemble_loss_and_grad` for K = 4096 "
-                f"(float64) runs {one / 1e6:.1f} M network-steps/s on one device and "
-                f"{two / 1e6:.1f} M/s on two host devices ({two / one:.2f}×; "
-                "`benchmarks/rtrl_vs_bptt.py`).",
+                f"The raw ensemble gradient: `ensemble_loss_and_grad` for K = 4096 (float64) runs "
+                f"{one / 1e6:.1f} M network-steps/s on one device and {two / 1e6:.1f} M/s on two "
+                f"host devices ({two / one:.2f}×; `benchmarks/rtrl_vs_bptt.py`, run "
+                f"{rb['environment']['date_utc'][:10]}). Where the native lane kernel runs, one "
+                "device already splits the members over the cores, so host devices add little.",
             ]
     text += ["", f"(`benchmarks/scaling.py`, run {env['date_utc'][:10]}.)"]
     return "\n".join(text)
