@@ -142,3 +142,18 @@ def test_ensemble_loss_and_grad_blocked_equals_vmap():
         ensemble_loss_and_grad(DRN(4, key=jax.random.PRNGKey(0)), u, y)
     with pytest.raises(ValueError, match="block"):
         ensemble_loss_and_grad(models, u, y, block=0)
+
+
+def test_rtrl_gradient_is_differentiable():
+    # loss_and_grad stays an ordinary JAX function: jax.jvp of the RTRL gradient (a Hessian-
+    # vector product) matches central differences of the gradient itself (float64)
+    model = DRN(3, key=jax.random.key(4))
+    u = jnp.sin(0.1 * jnp.arange(60.0))
+    y = jnp.cos(0.1 * jnp.arange(60.0))
+    x, unravel = ravel_pytree(model)
+    grad = lambda v: ravel_pytree(loss_and_grad(unravel(v), u, y, gradient="rtrl")[1])[0]
+    direction = jax.random.normal(jax.random.key(5), x.shape)
+    hvp = jax.jvp(grad, (x,), (direction,))[1]
+    h = 1e-5
+    fd = (grad(x + h * direction) - grad(x - h * direction)) / (2 * h)
+    np.testing.assert_allclose(hvp, fd, rtol=1e-6, atol=1e-6 * float(jnp.max(jnp.abs(hvp))))
