@@ -312,12 +312,16 @@ def _leaves_bounds(model: DRN, stress, band=None) -> bool:
     return any(np.any(~np.isfinite(y) | (y < low) | (y > high)) for y in sims)
 
 
+def _member(models, i: int) -> DRN:
+    """Member `i` of a stacked ensemble."""
+    return jax.tree_util.tree_map(lambda a: a[i], models)
+
+
 def _member_scores(models, k: int, hold, trained=None) -> list[float]:
     """Each member's selection score: hold-out NRMSE, guarded by `trained` records when given."""
-    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
     if trained is None:
-        return [_score(pick(i), hold) for i in range(k)]
-    return [_guarded_score(pick(i), trained, hold) for i in range(k)]
+        return [_score(_member(models, i), hold) for i in range(k)]
+    return [_guarded_score(_member(models, i), trained, hold) for i in range(k)]
 
 
 def _stress_flags(models, k: int, stress) -> np.ndarray:
@@ -330,8 +334,7 @@ def _stress_flags(models, k: int, stress) -> np.ndarray:
     # the (equally long) search window. Vmapped over members and records (measured on a
     # loaded 2-core machine, 12 members, hidden 4 to 11) the first call took 5.0-8.6 s
     # against the loop's 2.4-4.8 s; only repeated calls were faster (0.09 s against 0.8 s).
-    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
-    return np.array([_leaves_bounds(pick(i), *stress) for i in range(k)])
+    return np.array([_leaves_bounds(_member(models, i), *stress) for i in range(k)])
 
 
 def _excluded(scores, flags) -> list[float]:
@@ -363,7 +366,7 @@ def committee_network(members) -> DRN:
     stacked = members if isinstance(members, DRN) else stack_drns(list(members), name="members")
     if stacked.w1.ndim != 3:
         raise TypeError("`members` must be a list of single DRNs or a stacked DRN.")
-    m, first = int(stacked.w1.shape[0]), jax.tree_util.tree_map(lambda a: a[0], stacked)
+    m, first = int(stacked.w1.shape[0]), _member(stacked, 0)
     net = DRN(
         m * first.hidden, key=jax.random.PRNGKey(0), n_in=first.n_in, n_out=first.n_out,
         input_delays=first.input_delays, feedback_delays=first.feedback_delays,
@@ -387,29 +390,27 @@ def _committee_choice(models, scores, score, stress=None) -> tuple:
     **Returns:** `(network, size, scores)`: the winner, its number of members (1: the single
     best member) and the score of every size tried (1 first)."""
     order = [int(i) for i in np.argsort(scores) if math.isfinite(scores[i])]
-    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
-    best, tried = pick(order[0]), [float(scores[order[0]])]
+    nets, tried = [_member(models, order[0])], [float(scores[order[0]])]
     for size in range(2, len(order) + 1):
-        net = committee_network([pick(i) for i in order[:size]])
+        net = committee_network([_member(models, i) for i in order[:size]])
         value = score(net)
         if stress is not None and _leaves_bounds(net, *stress):
             value = math.inf
+        nets.append(net)
         tried.append(value)
     size = 1 + int(np.argmin(tried))
-    if size == 1:
-        return best, 1, tried
-    return committee_network([pick(i) for i in order[:size]]), size, tried
+    return nets[size - 1], size, tried
 
 
 def _row(cand: Candidate, res, scores, seconds: float, hold, trained) -> dict:
     """One row of the candidate table from its `fit_records` outcome and member scores."""
     j = int(np.argmin(scores))
-    best = jax.tree_util.tree_map(lambda a: a[j], res.models)
+    best = _member(res.models, j)
     return {
         "hidden": cand.hidden,
         "input_delays": list(cand.input_delays),
         "feedback_delays": list(cand.feedback_delays),
-        "n_params": jax.tree_util.tree_map(lambda a: a[0], res.models).n_params,
+        "n_params": _member(res.models, 0).n_params,
         "score": scores[j],
         "holdout_nrmse": _score(best, hold),
         "train_nrmse": _score(best, trained),
@@ -548,8 +549,10 @@ def _linear_members(models: DRN, arx, n: int) -> DRN:
     """The ensemble with its first `n` members replaced by their linear initialisation."""
     from ._arx import drn_from_arx
 
-    pick = lambda i: jax.tree_util.tree_map(lambda a: a[i], models)
-    members = [drn_from_arx(arx, pick(i)) if i < n else pick(i) for i in range(_size(models))]
+    members = [
+        drn_from_arx(arx, _member(models, i)) if i < n else _member(models, i)
+        for i in range(_size(models))
+    ]
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *members)
 
 
@@ -880,7 +883,7 @@ def identify(
         )
     clock.mark("continued")
     j = int(np.argmin(scores))
-    model = jax.tree_util.tree_map(lambda a: a[j], res.models)
+    model = _member(res.models, j)
     from_linear = bool(linear[j])
     chosen_committee = None
     if committee > 1 and n_search == n_fit:
@@ -903,7 +906,7 @@ def identify(
         stacked = jax.tree_util.tree_map(lambda a: a[None], model)
         res = fit_records(stacked, fit_parts, hold_parts, training="closed",
                           epochs=refine_epochs, **train_kw, progress=progress)  # fmt: skip
-        cand_model = _bounded(jax.tree_util.tree_map(lambda a: a[0], res.models), bounds)
+        cand_model = _bounded(_member(res.models, 0), bounds)
         # judged by the hold-out error alone: the guard would weigh the chosen model's error
         # on training samples outside its search window, which it never saw, and it accepted
         # a refinement that raised the hold-out error (Silverbox-like stand-in: 0.22 -> 0.38)
