@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _io, _native
+from . import _io
 from ._engine import TrainOutcome, TrainState, init_state, run_chunk
 from ._grad import blocked_vmap
 from ._loop import (
@@ -280,7 +280,7 @@ def train_ensemble(
         # Never both: host parts run the kernel on one thread each.
         threads = thread_count() if chosen is None else chosen
         split = plan.kind != "lm" and not has_val and n_var == 1 and problem.parallel_members()
-        split = split and not _native.usable(x0s.dtype)
+        split = split and not problem.native_lanes(x0s.dtype)
         threads = 1 if split else threads
         whole = lambda s, n: _run_ensemble_chunk(s, problem, data, validation, plan, hp, n,
                                                  n_var, block, threads)  # fmt: skip
