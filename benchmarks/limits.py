@@ -906,7 +906,7 @@ def _gradient_target_text(res: dict) -> str:
         if not peak:
             continue
         bare = ps["flops_grad"] * target / 1e9
-        full = (ps["flops_grad"] + 10 * NATIVE_TANH_FLOP[name]) * target / 1e9
+        full = _native_flops(ps, name) * target / 1e9
         parts.append(
             f"{target / 1e6:.0f} M steps/s in {name} needs {bare:.1f} GFLOP/s for the "
             f"gradient's {ps['flops_grad']} FLOP a step (eqs. 9-14) alone "
@@ -980,6 +980,11 @@ def _parts_table(res: dict) -> list[str]:
 NATIVE_TANH_FLOP = {"float64": 39, "float32": 29}
 
 
+def _native_flops(ps: dict, name: str) -> int:
+    """FLOP of one native-kernel gradient step: eqs. (9)-(14) and its m = 10 tanh."""
+    return ps["flops_grad"] + ps["tanh"] * NATIVE_TANH_FLOP[name]
+
+
 def _native_table(res: dict) -> list[str]:
     """The native kernel's parts and its roofline (results that have it)."""
     kp, eg = res.get("kernel_parts") or {}, res["ensemble_gradient"]
@@ -1004,7 +1009,7 @@ def _native_table(res: dict) -> list[str]:
     ]
     for name in names:
         v, x = kp[f"native_{name}"], kp[name]
-        fl = (ps["flops_grad"] + 10 * NATIVE_TANH_FLOP[name]) / v["grad_ns_per_step"]
+        fl = _native_flops(ps, name) / v["grad_ns_per_step"]
         out.append(
             f"| {name} | {f(v['grad_ns_per_step'])} | {f(v['loss_ns_per_step'])} | "
             f"{f(v['sensitivity_ns_per_step'])} | {f(v['tanh_ns_per_step'])} | {f(fl)} "
