@@ -573,7 +573,9 @@ def long_records(qs, epochs: int) -> list[dict]:
         _, rec = C.compile_stats(lambda mm, d: gauss_newton(mm, d), model, data)
         # the lane pass streams the raw record (delayed and scaled step by step)
         x = ravel_pytree(model)[0][None]
-        lane = lambda x, u, y: lanes_pass(model, x, raw_sequences(model, u, y), want="gn", chunk=1)
+        lane = lambda x, u, y: lanes_pass(
+            model, x, raw_sequences(model, u, y), want="gn", chunk=1, native=False
+        )
         _, rec_lane = C.compile_stats(lane, x, u, y)
         lm = jaxdrn.LevenbergMarquardt()
         jaxdrn.fit(model, u, y, optimiser=lm, stopping=jaxdrn.Stopping(epochs=epochs))  # compile
@@ -777,15 +779,20 @@ def _roof_rows(res: dict) -> list[tuple]:
     for key, label, fl_key in (
         ("grad_lanes", "gradient, lane hook under vmap (engine)", "flops_grad"),
         ("grad_per_member", "gradient, vmapped per member (fit_ensemble before)", "flops_grad"),
-        ("gn_lanes", "Gauss-Newton terms (LM), lane hook under vmap", "flops_gn"),
-        ("gn_per_member", "Gauss-Newton terms (LM), vmapped per member", "flops_gn"),
+        ("gn_lanes", "Gauss-Newton terms (LM), lane hook under vmap (fit_ensemble)", "flops_gn"),
+        ("gn_per_member", "Gauss-Newton terms (LM), vmapped per member (before)", "flops_gn"),
     ):
         sps = ee[key]["msteps_per_cpu_s"] * 1e6
         fl = sps * ps[fl_key] / 1e9
         bound = {
             "grad_lanes": "as the ensemble gradient (same kernel)",
             "grad_per_member": "per-step op dispatch on (P,)-vectors",
-            "gn_lanes": "tiny batched matrix products (CPU)",
+            "gn_lanes": (
+                "native kernel: J^T J's 3 x 4 register tiles (FMAs, rows from L1/L2) and the "
+                "gradient pass"
+                if eg.get("native_float64")
+                else "tiny batched matrix products (CPU)"
+            ),
             "gn_per_member": "FLOPs of J^T J (2 P^2 per step), far from peak",
         }[key]
         peak = _peak(pk, "matmul_gflops", "float64")

@@ -193,10 +193,12 @@ def _auto_block(problem, plan, k: int, dtype, mesh) -> int:
     4096 in one block for first-order epochs on one device that run the native lane kernel, and
     256 otherwise."""
     # Measured (Q = 1000, m = 10, float64, 2 cores, 2026-12-22):
-    # - LM vmaps each member's blocked Gauss-Newton pass, whose (P, 1024-step) Jacobian blocks
-    #   are ~0.5 MB a member: 256 members a block left the cache. K = 4096, 3 epochs: blocks of
-    #   32 / 64 / 128 / 256 took 10.1 / 9.7 / 9.0 / 19.6 s; K = 1024: 0.63 / 0.63 / 0.62 /
-    #   1.12 s an epoch. 64 keeps a margin for smaller caches.
+    # - LM: every trial of an epoch waits for the block's slowest member (the vmapped while
+    #   loop), so larger blocks take more trials. With the one-step scan's Gauss-Newton terms,
+    #   K = 4096, 3 epochs: blocks of 32 / 64 / 128 / 256 took 10.1 / 9.7 / 9.0 / 19.6 s;
+    #   K = 1024: 0.63 / 0.63 / 0.62 / 1.12 s an epoch. With the native kernel's terms (lanes
+    #   of 16 members, J^T J in register tiles), K = 1024: blocks of 16 / 32 / 64 / 256 / 1024
+    #   took 0.43 / 0.37 / 0.34 / 0.37 / 0.47 s an epoch. 64 either way.
     # - The native kernel blocks its members in L1 itself (16 float64 lanes, 32 float32), so
     #   fewer, larger calls only cut the serial work between them: K = 4096 Adam: 109 -> 87 ms
     #   an epoch with one block (37.5 -> 47.1 M network-steps/s, CPU/wall 1.49 -> 1.92).

@@ -37,7 +37,7 @@ One compiled call of the XLA pass runs on one core: to use several, `in_workers`
 members into parts dispatched from host threads, one per core. `groups` > 1 (independent loops
 in one program) is kept for experiments; XLA:CPU ran them one after another (jax 0.10.2).
 
-On a CPU, `want="grad"` and `"loss"` run by default in a native kernel instead
+On a CPU, every `want` runs by default in a native kernel instead
 (`jaxdrn._native`, lanes.cc: an XLA FFI custom call built on first use), the XLA pass being its
 reference and fallback. There a block of 16 members (float64; 32 in float32: four AVX2
 registers) runs all Q steps with its whole state (outputs, the h x P ring, the gradient) in L1,
@@ -61,6 +61,14 @@ copied before its rows (no reload per register) and one polynomial term fewer in
 (Chebyshev-economised) made it 324 (165) and 154 (73), timed within the noise of the shared
 machine (115 against 116 CPU ns a step, float64, under load 9). Also not kept: 6 or 8 registers
 a block (float64 127-131 against 115-117 ns: the state no longer fits L1).
+
+For `want="gn"` (an ensemble's Levenberg-Marquardt epochs) the kernel keeps 16 steps of
+sensitivity rows, times sqrt(w), and adds them to J^T W J's upper triangle in register tiles of
+3 x 4 entries (3 + 4 loads feed 12 FMAs; the (P, P) accumulator is loaded and stored once per 16
+steps instead of once per step). Measured (2 cores, Q = 1000, m = 10, 2026-12-22, medians of 5):
+float64 K = 256 / 1024 / 4096 8.1 / 8.4 / 7.8 M network-steps/s against 2.6 for the vmapped
+one-step scan (blocks of 64), float32 16.2 / 16.9 / 15.9 against 3.6-4.0. Tiles of 4 x 3 ran
+the same, 2 x 6 at 0.4x; 8 or 32 steps a flush within 10 %.
 
 The kernel uses the cores itself: one call splits its member blocks over `native_threads()`
 threads (default one per core the process may use), so the callers (`ensemble_loss_and_grad`,
@@ -279,7 +287,7 @@ def _reader(template: DRN, seq: RawSeq | SeqData, dtype):
 
 
 def native_choice(template: DRN, dtype, native: bool | None = None) -> bool:
-    """Whether the lane pass of this configuration runs the native kernel (`want` "grad"/"loss").
+    """Whether the lane pass of this configuration runs the native kernel (every `want`).
 
     **Arguments:**
 
@@ -450,10 +458,10 @@ def lanes_pass(
     - `groups`: independent loops the chunks are split into, in one program; `None` for one
       per CPU core (`default_groups`). XLA:CPU ran such loops one after another (measured), so
       1 is the default; `in_workers` is what uses several cores.
-    - `native`: `want="grad"` and `"loss"` only: run the native CPU kernel (`jaxdrn._native`)
-      instead of the XLA pass. None (default): where it is usable (`JAXDRN_NATIVE` decides,
-      see `jaxdrn._native`); False: the XLA pass; True: the kernel or an error. `chunk`,
-      `unroll` and `groups` apply to the XLA pass only.
+    - `native`: run the native CPU kernel (`jaxdrn._native`) instead of the XLA pass. None
+      (default): where it is usable (`JAXDRN_NATIVE` decides, see `jaxdrn._native`); False:
+      the XLA pass; True: the kernel or an error. `chunk`, `unroll` and `groups` apply to the
+      XLA pass only.
     - `native_threads`: threads the kernel splits its member blocks over (default: the count
       of the enclosing `kernel_threads`, else `native_threads()`: one per core). Fixed when the
       pass is traced.
@@ -462,7 +470,7 @@ def lanes_pass(
     """
     if want not in WANTS:
         raise ValueError(f"`want` must be one of {WANTS}; got {want!r}.")
-    if want != "gn" and native_choice(template, xs.dtype, native):
+    if native_choice(template, xs.dtype, native):
         streams = [_streams(template, s, xs.dtype) for s in seqs]
         return _native.lanes_call(
             xs, streams, hidden=template.hidden, delays=template.feedback_delays, want=want,

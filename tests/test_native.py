@@ -63,6 +63,80 @@ def test_native_equals_xla_lane_pass_float64(cfg):
     close(_run(template, xs, seqs, "loss", True)[0], f)
 
 
+@needs_kernel
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_native_gauss_newton_equals_xla_lane_pass(cfg):
+    # F, J^T W J (the kernel's register tiles, upper triangle mirrored) and J^T W r, K = 11
+    # (a padded block) over two experiments: the XLA lane pass's numbers to rounding
+    template, xs, us, ys = _case(cfg, k=11)
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    seqs[1] = seqs[1]._replace(c0=seqs[1].c0 - 0.3)
+    ref = _run(template, xs, seqs, "gn", False)
+    out = _run(template, xs, seqs, "gn", True)
+    for a, b in zip(out, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13 * float(jnp.max(jnp.abs(b))))
+    jtj = np.asarray(out[1])
+    np.testing.assert_array_equal(jtj, jtj.transpose(0, 2, 1))
+    # dF/dx = 2 J^T W r: the kernel's own gradient, exactly (halving is exact)
+    np.testing.assert_array_equal(2 * np.asarray(out[2]), _run(template, xs, seqs, "grad", True)[1])
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_native_gauss_newton_weighted_data_under_vmap(dtype):
+    # the engine's hook (prepared data) with zero and unequal weights of eq. (12), against the
+    # one-network Gauss-Newton pass of each member (J^T W J = sum_t w (t) s s^T)
+    from jaxdrn._rtrl import gauss_newton
+
+    template, xs, us, ys = _case(CONFIGS[1], k=13, seed=7, dtype=dtype)
+    data = as_dataset(template, us, ys)
+    rng = np.random.default_rng(7)
+    w = np.asarray(data.w) * rng.choice([0.0, 0.5, 1.0, 2.0], size=data.w.shape)
+    data = data._replace(w=jnp.asarray(w, dtype))
+    unravel = ravel_pytree(template)[1]
+    one = lambda x, d: gauss_newton(unravel(x), d)
+    hook = member_fn(template, "gn", chunk=4, single=one, min_lanes=2)
+    out = jax.jit(jax.vmap(hook, (0, None)))(xs, data)
+    ref = jax.jit(jax.vmap(one, (0, None)))(xs, data)
+    tol = dict(rtol=1e-10, atol=1e-12) if dtype == jnp.float64 else dict(rtol=2e-4, atol=2e-5)
+    for a, b in zip(out, ref, strict=True):
+        scale = float(jnp.max(jnp.abs(b)))
+        np.testing.assert_allclose(a, b, rtol=tol["rtol"], atol=tol["atol"] * scale)
+
+
+@needs_kernel
+def test_fit_ensemble_lm_native_gauss_newton_agrees_with_the_xla_pass(monkeypatch):
+    # LM epochs of an ensemble with the kernel's Gauss-Newton terms and without the kernel
+    # at all: the same training to rounding, grown by three epochs' solves (measured: 7.6e-9
+    # relative in the losses)
+    keys = jax.random.split(jax.random.PRNGKey(4), 5)
+    models = jaxdrn.init_ensemble(keys, 4)
+    rng = np.random.default_rng(4)
+    u, y = rng.uniform(-1, 1, (120, 1)), np.tanh(np.cumsum(rng.uniform(-1, 1, 120)) * 0.2)
+    from jaxdrn import _train
+
+    calls = []
+    spy = lambda *a, **k: (calls.append(k["want"]), lanes_call(*a, **k))[1]
+    lanes_call = _native.lanes_call
+    monkeypatch.setattr(_native, "lanes_call", spy)
+    out = jaxdrn.fit_ensemble(models, u, y, method="lm", epochs=3)
+    n_native = calls.count("gn")
+    assert n_native > 0
+    # the compiled training chunk is cached by shape: clear it, or the switch is never traced
+    jax.clear_caches()
+    monkeypatch.setenv("JAXDRN_NATIVE", "0")
+    one_network = []
+    xla_gn = _train.gauss_newton
+    spy_xla = lambda *a, **k: (one_network.append(1), xla_gn(*a, **k))[1]
+    monkeypatch.setattr(_train, "gauss_newton", spy_xla)
+    ref = jaxdrn.fit_ensemble(models, u, y, method="lm", epochs=3)
+    assert one_network and calls.count("gn") == n_native
+    np.testing.assert_allclose(out.history["loss"], ref.history["loss"], rtol=1e-6)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(out.models), leaves(ref.models), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_experiments_shorter_than_the_delays():
     # Q = 2 and 1 with h = 3: the XLA pass runs only its tail (its loop body's slices would not
     # fit), the kernel its steps; both equal the one-network rollout's F

@@ -1,9 +1,10 @@
 """The native CPU kernel of the lane RTRL pass (lanes.cc), built on first use and cached.
 
-`jaxdrn._rtrl_lanes.lanes_pass` calls it for F and dF/dx (`want="grad"`) and F alone
-(`want="loss"`) when it is usable, and runs its XLA pass otherwise. Usable means: an x86-64 CPU
-with AVX2 and FMA, the default JAX backend is the CPU, a C++ compiler (`$CXX`, else `g++`) built
-lanes.cc against `jax.ffi.include_dir()` and the library loaded. Any failure is logged at debug
+`jaxdrn._rtrl_lanes.lanes_pass` calls it for F and dF/dx (`want="grad"`), F with the
+Gauss-Newton terms J^T W J and J^T W r (`want="gn"`) and F alone (`want="loss"`) when it is
+usable, and runs its XLA pass otherwise. Usable means: an x86-64 CPU with AVX2 and FMA, the
+default JAX backend is the CPU, a C++ compiler (`$CXX`, else `g++`) built lanes.cc against
+`jax.ffi.include_dir()` and the library loaded. Any failure is logged at debug
 level (logger `jaxdrn.native`) and the XLA pass runs instead.
 
 The environment variable `JAXDRN_NATIVE` chooses: `0` never uses the kernel, `1` always does (an
@@ -174,7 +175,7 @@ def tanh(x, out=None) -> np.ndarray:
 
 
 def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1):
-    """F (and dF/dx) of K members by the native kernel.
+    """F (and dF/dx, or the Gauss-Newton terms) of K members by the native kernel.
 
     **Arguments:**
 
@@ -183,10 +184,10 @@ def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1)
         with c0[k] = c(-1 - k).
     - `hidden`: hidden units m.
     - `delays`: the feedback delays (each in 1..h).
-    - `want`: `"grad"` or `"loss"`.
+    - `want`: `"grad"`, `"gn"` or `"loss"`.
     - `threads`: threads the kernel splits its member blocks over.
 
-    **Returns:** `(F (K,),)` or `(F, dF/dx (K, P))`.
+    **Returns:** `(F (K,),)`, `(F, dF/dx (K, P))` or `(F, J^T W J (K, P, P), J^T W r (K, P))`.
     """
     dtype = xs.dtype
     k, p = xs.shape
@@ -195,10 +196,14 @@ def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1)
     wt = jnp.concatenate([s[2] for s in streams]).astype(dtype)
     c0 = jnp.stack([s[3] for s in streams]).astype(dtype)
     off = np.cumsum([0] + [s[0].shape[0] for s in streams]).astype(np.int64)
-    grad = want == "grad"
-    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((k, p) if grad else (1,), dtype))
+    code = {"loss": 0, "grad": 1, "gn": 2}[want]
+    shapes = [(k,), (k, p) if code else (1,), (k, p, p) if code == 2 else (1,)]
+    out = tuple(jax.ShapeDtypeStruct(s, dtype) for s in shapes)
     call = jax.ffi.ffi_call(TARGETS[np.dtype(dtype)], out, vmap_method="sequential")
-    f, g = call(xs, zin, yn, wt, c0, jnp.asarray(off), m=np.int64(hidden),
-                delays=np.asarray(delays, np.int64), want_grad=np.int64(grad),
-                threads=np.int64(threads))  # fmt: skip
-    return (f, g) if grad else (f,)
+    f, g, jtj = call(xs, zin, yn, wt, c0, jnp.asarray(off), m=np.int64(hidden),
+                     delays=np.asarray(delays, np.int64), want=np.int64(code),
+                     threads=np.int64(threads))  # fmt: skip
+    if want == "loss":
+        return (f,)
+    # the kernel sums 2 w r s (eq. 13); J^T W r is half of it, exactly (a power of two)
+    return (f, g) if want == "grad" else (f, jtj, 0.5 * g)

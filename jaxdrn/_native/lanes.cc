@@ -211,9 +211,11 @@ struct Problem {
   const T* c0;      // (E, h): c(-1 - k) of each experiment
   const int64_t* off;  // (E + 1,) experiment boundaries in the rows above
   int64_t n_exp;
-  bool grad;
-  T* f;  // (K,)
-  T* g;  // (K, P) when grad
+  bool grad;  // also set for gn: J^T W r is half the gradient
+  bool gn;
+  T* f;    // (K,)
+  T* g;    // (K, P) when grad
+  T* jtj;  // (K, P, P) when gn
 };
 
 template <typename T>
@@ -223,14 +225,87 @@ constexpr int block_lanes() {
 
 // One block of members [k0, k0 + block_lanes) (lanes past K copy member K - 1 and are not
 // written back).
-template <typename T, int DF>
+// J^T W J of Levenberg-Marquardt (want "gn"), accumulated in the kernel: the sensitivity rows
+// s(t) of GN_STEPS steps are kept (times sqrt(w(t)), so that J^T W J = sum_t (sqrt(w) s)(sqrt(w)
+// s)^T; eq. (12)'s weights are never negative), then added to the upper triangle in register
+// tiles of GN_TI x GN_TJ entries per register: 3 + 4 loads feed 12 FMAs, where a rank-one update
+// per step would load and store every (P, P) entry for one FMA. Rows are padded to a multiple of
+// both tile sizes with zeros (never written), so a tile never reads past the rows.
+#ifndef JAXDRN_GN_STEPS
+#define JAXDRN_GN_STEPS 16
+#endif
+#ifndef JAXDRN_GN_TI
+#define JAXDRN_GN_TI 3
+#define JAXDRN_GN_TJ 4
+#endif
+constexpr int GN_STEPS = JAXDRN_GN_STEPS;
+constexpr int GN_TI = JAXDRN_GN_TI, GN_TJ = JAXDRN_GN_TJ;
+
+struct GnTile {
+  int i0, j0;
+};
+
+// The tiles that hold an entry with i <= j < P: enough to fill the symmetric (P, P) matrix.
+inline std::vector<GnTile> gn_tiles(int64_t P) {
+  std::vector<GnTile> tiles;
+  for (int i0 = 0; i0 < P; i0 += GN_TI)
+    for (int j0 = 0; j0 < P; j0 += GN_TJ)
+      if (j0 + GN_TJ - 1 >= i0) tiles.push_back({i0, j0});
+  return tiles;
+}
+
+inline int64_t gn_rows(int64_t P) {
+  constexpr int64_t lcm = GN_TI * GN_TJ;  // a common multiple of both
+  return (P + lcm - 1) / lcm * lcm;
+}
+
+// acc[tile] += sum over the kept steps of rows[i] rows[j], one register (W lanes) at a time;
+// `rows` holds n steps of Pp padded rows, `acc` GN_TI * GN_TJ registers per tile.
+template <typename V>
+void gn_update(const V* rows, int n, int64_t Pp, const std::vector<GnTile>& tiles, V* acc) {
+  for (size_t ti = 0; ti < tiles.size(); ++ti) {
+    const int i0 = tiles[ti].i0, j0 = tiles[ti].j0;
+    V a[GN_TI * GN_TJ];
+#pragma GCC unroll 12
+    for (int e = 0; e < GN_TI * GN_TJ; ++e) a[e] = acc[ti * GN_TI * GN_TJ + e];
+    for (int t = 0; t < n; ++t) {
+      const V* row = rows + t * Pp;
+      V xi[GN_TI], yj[GN_TJ];
+#pragma GCC unroll 4
+      for (int r = 0; r < GN_TI; ++r) xi[r] = row[i0 + r];
+#pragma GCC unroll 4
+      for (int c = 0; c < GN_TJ; ++c) yj[c] = row[j0 + c];
+#pragma GCC unroll 4
+      for (int r = 0; r < GN_TI; ++r)
+#pragma GCC unroll 4
+        for (int c = 0; c < GN_TJ; ++c) a[r * GN_TJ + c] = a[r * GN_TJ + c] + xi[r] * yj[c];
+    }
+#pragma GCC unroll 12
+    for (int e = 0; e < GN_TI * GN_TJ; ++e) acc[ti * GN_TI * GN_TJ + e] = a[e];
+  }
+}
+
+template <typename T, int DF, bool GN>
 void run_block(const Problem<T>& pr, int64_t k0) {
   using X = Pk<T>;
+  using V = typename Lanes<T>::V;
   constexpr int W = Lanes<T>::W;
   constexpr int L = block_lanes<T>();
   const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df, h = pr.h, P = pr.p;
   const X zero = splat<T>(0), one = splat<T>(1);
   std::vector<X> x(P), slots(pr.grad ? h * P : 0), g(pr.grad ? P : 0);
+  // GN only: GN_STEPS kept rows per register of the block (zero-padded to Pp), the tiles' sums
+  const int64_t Pp = GN ? gn_rows(P) : 0;
+  const std::vector<GnTile> tiles = GN ? gn_tiles(P) : std::vector<GnTile>();
+  const int64_t per_reg = static_cast<int64_t>(tiles.size()) * GN_TI * GN_TJ;
+  std::vector<V> kept(GN ? NV * GN_STEPS * Pp : 0, V{} + T(0));
+  std::vector<V> jacc(GN ? NV * per_reg : 0, V{} + T(0));
+  int n_kept = 0;
+  auto update = [&]() {
+    for (int u = 0; u < NV; ++u)
+      gn_update(kept.data() + u * GN_STEPS * Pp, n_kept, Pp, tiles, jacc.data() + u * per_reg);
+    n_kept = 0;
+  };
   for (int64_t q = 0; q < P; ++q)
     for (int l = 0; l < L; ++l) x[q].v[l / W][l % W] = pr.xs[std::min(k0 + l, pr.k - 1) * P + q];
   const X* w1 = x.data();
@@ -287,13 +362,15 @@ void run_block(const Problem<T>& pr, int64_t k0) {
       // The slot written is s(t - h)'s, read (when h is a delay) before it is overwritten.
       // register by register (a whole row's work on one register before the next: fewer live
       // values than op by op across the block)
-      using V = typename Lanes<T>::V;
+      const T sqw = GN ? std::sqrt(pr.wt[t]) : T(0);
+      V* keep = GN ? kept.data() + n_kept * Pp : nullptr;
       auto row = [&](int64_t q, auto ex) __attribute__((always_inline)) {
         FOR_U {
           V s = ex(u);
           for (int64_t kk = 0; kk < df; ++kk) s = s + coef[kk].v[u] * sl[srcs[kk] + q].v[u];
           dst[q].v[u] = s;
           g[q].v[u] = g[q].v[u] + wr2.v[u] * s;  // eq. (13), summed over the experiments too
+          if constexpr (GN) keep[u * GN_STEPS * Pp + q] = s * sqw;
         }
       };
       int64_t q = 0;
@@ -312,19 +389,39 @@ void run_block(const Problem<T>& pr, int64_t k0) {
       for (int64_t j = 0; j < m; ++j)
         row(q++, [&](int u) __attribute__((always_inline)) { return y[j].v[u]; });
       row(q++, [&](int u) __attribute__((always_inline)) { return one.v[u]; });
+      if constexpr (GN)
+        if (++n_kept == GN_STEPS) update();
     }
     ftot = ftot + fe;
   }
+  if constexpr (GN)
+    if (n_kept > 0) update();
   for (int l = 0; l < L && k0 + l < pr.k; ++l) {
     pr.f[k0 + l] = ftot.v[l / W][l % W];
     if (pr.grad)
       for (int64_t q = 0; q < P; ++q) pr.g[(k0 + l) * P + q] = g[q].v[l / W][l % W];
+    if constexpr (GN) {
+      const V* au = jacc.data() + (l / W) * per_reg;
+      T* out = pr.jtj + (k0 + l) * P * P;
+      for (size_t ti = 0; ti < tiles.size(); ++ti)
+        for (int r = 0; r < GN_TI; ++r)
+          for (int c = 0; c < GN_TJ; ++c) {
+            const int64_t i = tiles[ti].i0 + r, j = tiles[ti].j0 + c;
+            if (i > j || j >= P) continue;
+            out[i * P + j] = out[j * P + i] = au[(ti * GN_TI + r) * GN_TJ + c][l % W];
+          }
+    }
   }
 }
 
 template <typename T, int DF>
 struct Stepwise {
-  static void run(const Problem<T>& pr, int64_t k0) { run_block<T, DF>(pr, k0); }
+  static void run(const Problem<T>& pr, int64_t k0) {
+    if (pr.gn)
+      run_block<T, DF, true>(pr, k0);
+    else
+      run_block<T, DF, false>(pr, k0);
+  }
 };
 
 // The member blocks split over `threads` threads (the calling one included), each taking the
@@ -355,8 +452,8 @@ void run_all(const Problem<T>& pr, int64_t threads) {
 template <ffi::DataType DT>
 ffi::Error LanesImpl(ffi::Buffer<DT> xs, ffi::Buffer<DT> zin, ffi::Buffer<DT> yn, ffi::Buffer<DT> wt,
                  ffi::Buffer<DT> c0, ffi::Buffer<ffi::S64> off, ffi::ResultBuffer<DT> f,
-                 ffi::ResultBuffer<DT> g, int64_t m, ffi::Span<const int64_t> delays,
-                 int64_t want_grad, int64_t threads) {
+                 ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> jtj, int64_t m,
+                 ffi::Span<const int64_t> delays, int64_t want, int64_t threads) {
   using T = ffi::NativeType<DT>;
   auto xd = xs.dimensions(), zd = zin.dimensions(), cd = c0.dimensions();
   if (xd.size() != 2 || zd.size() != 2 || cd.size() != 2)
@@ -381,11 +478,17 @@ ffi::Error LanesImpl(ffi::Buffer<DT> xs, ffi::Buffer<DT> zin, ffi::Buffer<DT> yn
   pr.wt = wt.typed_data();
   pr.c0 = c0.typed_data();
   pr.off = off.typed_data();
-  pr.grad = want_grad != 0;
+  // want: 0 F alone, 1 F and dF/dx, 2 F, J^T W J and 2 J^T W r (= dF/dx)
+  if (want < 0 || want > 2) return ffi::Error::InvalidArgument("jaxdrn lanes: bad want");
+  pr.grad = want >= 1;
+  pr.gn = want == 2;
   pr.f = f->typed_data();
   pr.g = g->typed_data();
+  pr.jtj = jtj->typed_data();
   if (pr.grad && static_cast<int64_t>(g->element_count()) != pr.k * pr.p)
     return ffi::Error::InvalidArgument("jaxdrn lanes: gradient output has the wrong size");
+  if (pr.gn && static_cast<int64_t>(jtj->element_count()) != pr.k * pr.p * pr.p)
+    return ffi::Error::InvalidArgument("jaxdrn lanes: J^T W J output has the wrong size");
   switch (pr.df) {  // the common feedback-delay counts with the inner loops unrolled
     case 1: run_all<T, Stepwise<T, 1>>(pr, threads); break;
     case 2: run_all<T, Stepwise<T, 2>>(pr, threads); break;
@@ -423,9 +526,10 @@ void tanh_array(const T* x, T* y, int64_t n) {
       .Arg<ffi::Buffer<ffi::S64>>()                  \
       .Ret<ffi::Buffer<DT>>()                        \
       .Ret<ffi::Buffer<DT>>()                        \
+      .Ret<ffi::Buffer<DT>>()                        \
       .Attr<int64_t>("m")                            \
       .Attr<ffi::Span<const int64_t>>("delays")      \
-      .Attr<int64_t>("want_grad")                    \
+      .Attr<int64_t>("want")                         \
       .Attr<int64_t>("threads")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdrn_lanes_f64, LanesImpl<ffi::F64>, JAXDRN_BIND(ffi::F64));
