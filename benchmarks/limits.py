@@ -788,8 +788,10 @@ def _roof_rows(res: dict) -> list[tuple]:
             "grad_lanes": "as the ensemble gradient (same kernel)",
             "grad_per_member": "per-step op dispatch on (P,)-vectors",
             "gn_lanes": (
-                "native kernel: J^T J's 3 x 4 register tiles (FMAs, rows from L1/L2) and the "
-                "gradient pass"
+                "native kernel: J^T J's upper triangle in 3 x 4 register tiles (FMAs, rows "
+                f"from L1/L2): {_gn_tile_flops(ps['P'])} of the {ps['flops_gn']} FLOP counted "
+                "here are executed, so the FLOP rate it runs at is "
+                f"{_gn_tile_flops(ps['P']) / ps['flops_gn']:.0%} of this row's"
                 if eg.get("native_float64")
                 else "tiny batched matrix products (CPU)"
             ),
@@ -891,6 +893,14 @@ def _breakdown_table(lm: dict) -> list[str]:
     return out
 
 
+def _gn_tile_flops(p: int) -> int:
+    """FLOP a network-step of the native kernel's Gauss-Newton pass: the gradient's 589 (for
+    m = 10, eqs. 9-14) plus two per entry of the 3 x 4 register tiles that cover J^T J's upper
+    triangle (lanes.cc, `gn_tiles`), diagonal tiles' lower entries included."""
+    tiles = sum(1 for i in range(0, p, 3) for j in range(0, p, 4) if j + 3 >= i)
+    return 2 * 12 * tiles + per_step()["flops_grad"]
+
+
 def _lm_bound_text(res: dict) -> str:
     """What 50 M network-steps/s of Levenberg-Marquardt would take in FLOP/s (J^T J alone)."""
     p, pk = res["per_step"]["P"], res["peaks"]
@@ -900,7 +910,27 @@ def _lm_bound_text(res: dict) -> str:
         f"{need:.0f} GFLOP/s, above this machine's matmul peak "
         f"({pk['matmul_gflops_float64']:.0f} GFLOP/s float64, both cores; {need / 2:.0f} with "
         "only its symmetric half): no LM that forms J^T J each epoch (as trainlm does) reaches "
-        "that target here, and the batched small matrix products run far below the peak."
+        "that target here."
+    )
+
+
+def _gn_share_text(res: dict) -> str:
+    """The Gauss-Newton pass's share of a K = 4096 LM epoch (float64), from the same run."""
+    ee = res["engine_epoch"]
+    row = next(
+        (
+            r
+            for r in res["fit_ensemble_scaling"]
+            if r["K"] == ee["K"] and r["method"] == "lm" and r.get("dtype", "float64") == "float64"
+        ),
+        None,
+    )
+    gn_s = ee["gn_lanes"]["wall_s"]
+    if row is None:
+        return f"{gn_s:.2f} s for K = {ee['K']} in one call"
+    return (
+        f"{gn_s:.2f} s for K = {ee['K']} in one call, {gn_s / row['s_per_epoch']:.0%} of the "
+        f"{row['s_per_epoch']:.2f} s epoch"
     )
 
 
@@ -1161,13 +1191,19 @@ def markdown(res: dict) -> str:
         "(blocks of 256 before 2026-12-22: one call each, and the serial work between them held "
         "K = 4096 Adam at 37.5 M steps/s on this machine); its throughput climbs with K while "
         "the call's fixed cost is spread over more lanes and every core gets blocks of lanes, "
-        "up to the kernel's rate above. LM vmaps each member's blocked Gauss-Newton pass in "
-        "blocks of 64 members (with 256 their Jacobian blocks, about 0.5 MB a member, left the "
-        "cache: K = 4096 epochs twice as long), and levels off already at small K: its "
-        "per-member J^T J (2 P^2 FLOP a step) dominates. "
+        "up to the kernel's rate above. LM runs in blocks of 64 members and levels off from "
+        "K = 256: its Gauss-Newton terms run in the native kernel (J^T W J in register tiles; "
+        "the lane hook row of the roofline table, "
+        f"{_gn_share_text(res)}), and the rest of an epoch is trainlm's trial steps, each a "
+        "Cholesky solve per member and a rollout of the block, repeated until the block's "
+        "slowest member accepts (the vmapped while loop), which is why larger blocks are not "
+        "faster (K = 1024: blocks of 16 / 32 / 64 / 256 / 1024 took 0.43 / 0.37 / 0.34 / 0.37 "
+        "/ 0.47 s an epoch, 2026-12-22). Before 2026-12-22 the Gauss-Newton terms were the "
+        "vmapped one-step scan's (the row 'vmapped per member (before)'): K = 4096 LM 1.96 M "
+        "steps/s float64, 3.08 float32 on this machine. "
         + _lm_bound_text(res)
         + " LM's trial and validation losses run in the native kernel's lanes too, split over "
-        "the cores; its Gauss-Newton terms are XLA's batched products. Where the "
+        "the cores. Where the "
         "XLA lane pass runs instead, first-order epochs without validation data split the "
         "members over host threads, one part per core (parts of at least two blocks, so from "
         "K = 1024 on two cores); LM is never split that way: it hung (see "
