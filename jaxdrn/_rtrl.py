@@ -11,7 +11,9 @@ One network's Gauss-Newton terms (what `fit`'s Levenberg-Marquardt needs each ep
 block by block instead (`gauss_newton_blocks`): per block of `GN_BLOCK` steps the rollout gives
 every output, the explicit derivatives of all steps are formed at once, only eq. (14)'s linear
 recursion loops over time, and J^T W J is one matrix product per block. Memory is one block's,
-whatever Q; under `vmap` (ensembles) `gauss_newton` keeps the one-step scan.
+whatever Q; under `vmap` (ensembles) `gauss_newton` keeps the one-step scan. (The training
+engine's DRN problem hands vmapped single-output members to the native lane kernel instead where
+it runs: `jaxdrn._train.DRNProblem.gauss_newton`.)
 
 Three ways of getting the per-step derivatives are offered (`sensitivity=`):
 - `"structured"` (default): the explicit derivatives written out by hand from eqs. (9)-(11) (the
