@@ -188,6 +188,10 @@ def test_native_nan_parameter_gives_nan():
     xs = xs.at[1, 0].set(jnp.nan)
     f, g = (np.asarray(a) for a in _run(template, xs, seqs, "grad", True))
     assert np.isnan(f[1]) and np.all(np.isfinite(f[[0, 2]])) and np.all(np.isfinite(g[[0, 2]]))
+    # the Gauss-Newton tiles work lane by lane: the NaN member's J^T W J alone is NaN
+    f, jtj, jtr = (np.asarray(a) for a in _run(template, xs, seqs, "gn", True))
+    assert np.isnan(f[1]) and np.isnan(jtj[1]).any() and np.isnan(jtr[1]).any()
+    assert np.all(np.isfinite(jtj[[0, 2]])) and np.all(np.isfinite(jtr[[0, 2]]))
 
 
 @needs_kernel
