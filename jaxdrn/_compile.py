@@ -1,4 +1,5 @@
-"""How the training programs of `fit` are compiled: `quick_jit`, with XLA:CPU's quicker emitters.
+"""How the training programs of `fit` and `fit_ensemble` are compiled: `quick_jit`, with
+XLA:CPU's quicker emitters.
 
 `fit`'s first call is mostly compilation, and most of that is XLA:CPU turning each of the training
 chunk's 85 fusions into machine code (profiled: per-fusion MLIR pipelines and LLVM). XLA:CPU
@@ -16,6 +17,9 @@ from `jaxdrn._train`). The compiled programs run as fast (same-process repeats, 
 differently. Float64 LM: bit-identical in the benchmark configuration (also MIMO and with
 validation), 2.4e-12 relative in the loss after 6 epochs in tests/test_perf_kernels.py's; float64
 Adam 8e-16 relative in the final loss; float32 LM can then take other steps.
+
+`fit_ensemble` / `train_ensemble` compile their chunk the same way (2026-12-22): `identify`
+compiles it about nine times a call, 7.4 -> 4.2 s of a 25 s call on a 750-sample record.
 
 Only on the CPU backend. Where the running jaxlib no longer knows the option, the first compile
 that meets the error compiles again without it, and so does every later one.

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
+from ._compile import quick_jit
 from ._engine import TrainOutcome, TrainState, init_state, run_chunk
 from ._grad import blocked_vmap
 from ._loop import (
@@ -61,7 +62,13 @@ def _ensemble_chunk(state, problem, data, val, plan, hp, n, n_variants, block, t
     return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), s)
 
 
-_run_ensemble_chunk = eqx.filter_jit(_ensemble_chunk)
+# With XLA:CPU's faster-compiling emitters, as `fit`'s chunk (`jaxdrn._compile.quick_jit`):
+# `identify` compiles this chunk about nine times a call (every candidate's configuration and
+# phase). Measured 2026-12-22 (2 cores): on a 750-sample record its compiles took 7.4 -> 4.2 s
+# of a 25 s `identify` call (the computing itself: 1.7 s); K = 4096 training ran as fast within
+# the machine's drift (Adam float32 104.6 against 99.1 M network-steps/s, LM K = 1024 float64
+# 2.96 against 3.04; the losses equal to 10 digits).
+_run_ensemble_chunk = quick_jit(_ensemble_chunk)
 
 
 def _sharded_chunk(
