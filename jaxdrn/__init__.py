@@ -62,6 +62,7 @@ from ._train import FitResult as FitResult
 from ._train import fit as fit
 
 # --- the training engine: option objects, stop reasons, the problem protocol ---
+from ._compile import enable_compile_cache as enable_compile_cache
 from ._engine import train as train
 from ._engine import TrainOutcome as TrainOutcome
 from ._members import EnsembleOutcome as EnsembleOutcome

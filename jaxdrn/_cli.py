@@ -106,6 +106,12 @@ def _data_args(p: argparse.ArgumentParser) -> None:
         help="time column giving the sample time (default: a column named t or time, if any)",
     )  # fmt: skip
     p.add_argument("--float32", action="store_true", help="train and run in float32")
+    p.add_argument(
+        "--no-compile-cache", action="store_true",
+        help="do not keep compiled programs on disk between runs (default: kept, see "
+        "jaxdrn.enable_compile_cache; a second run on records of the same lengths compiles "
+        "little)",
+    )  # fmt: skip
 
 
 def _read(path, args, what: str):
@@ -413,6 +419,10 @@ def main(argv=None) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    if not args.no_compile_cache:
+        from ._compile import enable_compile_cache
+
+        enable_compile_cache()
     t0 = time.perf_counter()
     status = _identify(args) if args.command == "identify" else _evaluate(args)
     print(f"done in {time.perf_counter() - t0:.1f} s", file=sys.stderr)

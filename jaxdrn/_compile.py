@@ -25,7 +25,10 @@ Only on the CPU backend. Where the running jaxlib no longer knows the option, th
 that meets the error compiles again without it, and so does every later one.
 """
 
+import hashlib
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -67,3 +70,50 @@ def quick_jit(fn: Callable) -> Callable:
     call.__wrapped__ = fn
     call.__doc__ = fn.__doc__
     return call
+
+
+def enable_compile_cache(path=None) -> str | None:
+    """Keep XLA's compiled programs on disk (JAX's persistent compilation cache), so that a later
+    process compiling the same programs loads them instead.
+
+    An `identify` call on records of a thousand samples is mostly compilation (measured
+    2026-12-22, 2 cores: 24 s for a 750-sample record, of which about 2 s computing); the same
+    call in a new process with the cache filled took 10 s, and on a record of another length 16
+    s (the programs that do not depend on the length are shared). Every program is kept, however
+    quick its compilation (most of that time is hundreds of small ones); a call of that kind
+    adds about 3 MB. The `jaxdrn` command enables it unless given `--no-compile-cache`. JAX's
+    configuration is global: this affects every later compilation of the process.
+
+    **Arguments:**
+
+    - `path`: the folder; default a folder per CPU model, CPU flags and jax version (XLA:CPU
+      compiles for the host's instructions, and a home folder may be shared by machines of
+      several kinds) under `$JAXDRN_CACHE/xla`, else `$XDG_CACHE_HOME/jaxdrn/xla`, else
+      `~/.cache/jaxdrn/xla`.
+
+    **Returns:**
+
+    The folder in use, or None where it could not be created (nothing is changed then). A
+    cache folder the process already set (`jax_compilation_cache_dir`) is kept and returned.
+    """
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return str(current)
+    if path is None:
+        base = os.environ.get("JAXDRN_CACHE") or os.path.join(
+            os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
+            "jaxdrn",
+        )
+        from ._native import _cpu
+
+        model, flags = _cpu()
+        key = hashlib.sha256("\0".join([model, " ".join(sorted(flags)), jax.__version__]).encode())
+        path = os.path.join(base, "xla", key.hexdigest()[:16])
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return str(path)

@@ -23,6 +23,47 @@ def _csv(path, q, seed):
     return path
 
 
+@pytest.fixture(autouse=True)
+def _no_disk_cache(monkeypatch):
+    # `main` turns JAX's persistent compilation cache on for its process; in-process here it
+    # would stay on for every later test of the worker, so the switch is only recorded
+    calls = []
+    monkeypatch.setattr(jaxdrn._compile, "enable_compile_cache", lambda *a: calls.append(a))
+    return calls
+
+
+def test_compile_cache_switch(tmp_path, _no_disk_cache):
+    train = _csv(tmp_path / "train.csv", 200, 0)
+    argv = ["identify", str(train), "--input", "cmd", "--output", "nope", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit):  # a missing column: the cache was switched on before
+        main(argv)
+    assert _no_disk_cache == [()]
+    with pytest.raises(SystemExit):
+        main(argv + ["--no-compile-cache"])
+    assert _no_disk_cache == [()]
+
+
+def test_enable_compile_cache_keeps_programs(tmp_path):
+    # in a fresh process (JAX's configuration is global): the folder is made, every compiled
+    # program lands there, and a folder the process already chose is kept
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, jaxdrn, os, sys\n"
+        "p = jaxdrn.enable_compile_cache(sys.argv[1])\n"
+        "assert p == sys.argv[1], p\n"
+        "jax.jit(lambda x: x * 2 + 1)(jax.numpy.arange(3.0)).block_until_ready()\n"
+        "assert jaxdrn.enable_compile_cache(sys.argv[1] + '-other') == p\n"
+        "print(len(os.listdir(p)))\n"
+    )
+    folder = tmp_path / "xla"
+    out = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.split()[-1]) >= 1
+
+
 def test_console_script_declared():
     root = Path(__file__).resolve().parents[1]
     scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
