@@ -68,7 +68,11 @@ sensitivity rows, times sqrt(w), and adds them to J^T W J's upper triangle in re
 steps instead of once per step). Measured (2 cores, Q = 1000, m = 10, 2026-12-22, medians of 5):
 float64 K = 256 / 1024 / 4096 8.1 / 8.4 / 7.8 M network-steps/s against 2.6 for the vmapped
 one-step scan (blocks of 64), float32 16.2 / 16.9 / 15.9 against 3.6-4.0. Tiles of 4 x 3 ran
-the same, 2 x 6 at 0.4x; 8 or 32 steps a flush within 10 %.
+the same, 2 x 6 at 0.4x; 8 or 32 steps a flush within 10 %. Loading one column register at a
+time (12 sums + 3 rows + 1 column: the 16 AVX2 registers, no spills) instead of all four made
+the tiles 1.2-1.6x faster (three alternated runs, K = 1024, 2 threads: 8.3 / 9.3 / 10.8 against
+6.9 / 6.8 / 8.1 M network-steps/s, a noisy machine); a step-major layout of the kept rows
+changed nothing.
 
 The kernel uses the cores itself: one call splits its member blocks over `native_threads()`
 threads (default one per core the process may use), so the callers (`ensemble_loss_and_grad`,

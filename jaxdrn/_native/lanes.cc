@@ -270,15 +270,16 @@ void gn_update(const V* rows, int n, int64_t Pp, const std::vector<GnTile>& tile
     for (int e = 0; e < GN_TI * GN_TJ; ++e) a[e] = acc[ti * GN_TI * GN_TJ + e];
     for (int t = 0; t < n; ++t) {
       const V* row = rows + t * Pp;
-      V xi[GN_TI], yj[GN_TJ];
+      V xi[GN_TI];
 #pragma GCC unroll 4
       for (int r = 0; r < GN_TI; ++r) xi[r] = row[i0 + r];
+      // one column register at a time: 12 sums + 3 rows + 1 column = the 16 AVX2 registers
 #pragma GCC unroll 4
-      for (int c = 0; c < GN_TJ; ++c) yj[c] = row[j0 + c];
+      for (int c = 0; c < GN_TJ; ++c) {
+        const V yj = row[j0 + c];
 #pragma GCC unroll 4
-      for (int r = 0; r < GN_TI; ++r)
-#pragma GCC unroll 4
-        for (int c = 0; c < GN_TJ; ++c) a[r * GN_TJ + c] = a[r * GN_TJ + c] + xi[r] * yj[c];
+        for (int r = 0; r < GN_TI; ++r) a[r * GN_TJ + c] = a[r * GN_TJ + c] + xi[r] * yj;
+      }
     }
 #pragma GCC unroll 12
     for (int e = 0; e < GN_TI * GN_TJ; ++e) acc[ti * GN_TI * GN_TJ + e] = a[e];
