@@ -223,8 +223,6 @@ constexpr int block_lanes() {
   return Lanes<T>::W * NV;
 }
 
-// One block of members [k0, k0 + block_lanes) (lanes past K copy member K - 1 and are not
-// written back).
 // J^T W J of Levenberg-Marquardt (want "gn"), accumulated in the kernel: the sensitivity rows
 // s(t) of GN_STEPS steps are kept (times sqrt(w(t)), so that J^T W J = sum_t (sqrt(w) s)(sqrt(w)
 // s)^T; eq. (12)'s weights are never negative), then added to the upper triangle in register
@@ -286,6 +284,8 @@ void gn_update(const V* rows, int n, int64_t Pp, const std::vector<GnTile>& tile
   }
 }
 
+// One block of members [k0, k0 + block_lanes) (lanes past K copy member K - 1 and are not
+// written back). With GN, also J^T W J of each member (see `gn_update`).
 template <typename T, int DF, bool GN>
 void run_block(const Problem<T>& pr, int64_t k0) {
   using X = Pk<T>;
