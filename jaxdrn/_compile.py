@@ -26,7 +26,6 @@ that meets the error compiles again without it, and so does every later one.
 """
 
 import hashlib
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -100,15 +99,11 @@ def enable_compile_cache(path=None) -> str | None:
     if current:
         return str(current)
     if path is None:
-        base = os.environ.get("JAXDRN_CACHE") or os.path.join(
-            os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
-            "jaxdrn",
-        )
-        from ._native import _cpu
+        from ._native import _cache_dir, _cpu  # the native kernel's cache folder and CPU key
 
         model, flags = _cpu()
         key = hashlib.sha256("\0".join([model, " ".join(sorted(flags)), jax.__version__]).encode())
-        path = os.path.join(base, "xla", key.hexdigest()[:16])
+        path = _cache_dir() / "xla" / key.hexdigest()[:16]
     try:
         Path(path).mkdir(parents=True, exist_ok=True)
     except OSError:
