@@ -29,9 +29,10 @@ from ._rtrl_lanes import member_fn, native_choice
 from ._rtrl_lanes import supported as lanes_supported
 from ._validate import check_choice
 
-# Fewer members than this in one vmapped Gauss-Newton call run the vmapped one-network pass
-# instead of the native kernel's lanes (see DRNProblem.gauss_newton).
-GN_MIN_LANES = 2
+# Fewer members than this in one vmapped call of `DRNProblem.loss` or `gauss_newton` run the
+# vmapped one-network pass instead of the lanes (one lane's rollout is slower than the one-network
+# scan; LM members on a CPU mesh run one at a time).
+MIN_LANES = 2
 
 
 class DRNProblem(AbstractProblem):
@@ -68,11 +69,11 @@ class DRNProblem(AbstractProblem):
         # One member at a time (LM on a CPU mesh) keeps the scan, which is faster on one lane.
         shape, unravel = self._layout()
         one = lambda xx, d: total_sse(unravel(xx), d)
-        return member_fn(shape, "loss", chunk=LANE_CHUNK, single=one, min_lanes=2)(x, data)
+        return member_fn(shape, "loss", chunk=LANE_CHUNK, single=one, min_lanes=MIN_LANES)(x, data)
 
     def gauss_newton(self, x, data):
         sensitivity = SENSITIVITY[self.gradient]
-        if not (self.native_lanes(x.dtype) and uses_outputs(data, sensitivity)):
+        if not self.native_lanes(x.dtype):
             return gauss_newton(self._unravel(x), data, sensitivity=sensitivity)
         # Under vmap (an ensemble's LM epochs) the members run in the native kernel's lanes,
         # J^T W J accumulated in register tiles (jaxdrn._native), the same numbers to rounding;
@@ -80,7 +81,7 @@ class DRNProblem(AbstractProblem):
         # K = 256, float64 8.1 against 2.6 M network-steps/s (the vmapped one-step scan).
         shape, unravel = self._layout()
         one = lambda xx, d: gauss_newton(unravel(xx), d, sensitivity=sensitivity)
-        return member_fn(shape, "gn", chunk=LANE_CHUNK, single=one, min_lanes=GN_MIN_LANES)(x, data)
+        return member_fn(shape, "gn", chunk=LANE_CHUNK, single=one, min_lanes=MIN_LANES)(x, data)
 
     def loss_and_outputs(self, x, data):
         # F as `loss` computes it (`total_sse`), keeping the closed-loop outputs, which the
