@@ -218,10 +218,11 @@ def fit_ensemble(
     - `block`: members vmapped together; larger ensembles run block after block (a divisor of
         K near `block` is used), which keeps each block's state in cache. With a mesh, blocks are
         formed within each device's share of the members. None (the default): 64 members for
-        Levenberg-Marquardt (each member's Gauss-Newton blocks then stay in cache: K = 4096
-        epochs about 2x faster than with 256), up to 4096 in one block for first-order training
-        where the native lane kernel runs (it keeps its own blocks of members in cache, and fewer
-        calls cut the serial work between them: K = 4096 Adam epochs 1.25x faster), else 256.
+        Levenberg-Marquardt (every trial step waits for the block's slowest member, so larger
+        blocks take more trials: K = 1024 epochs 0.34 s against 0.37 with 256), up to 4096 in
+        one block for first-order training where the native lane kernel runs (it keeps its own
+        blocks of members in cache, and fewer calls cut the serial work between them: K = 4096
+        Adam epochs 1.25x faster), else 256.
         First-order results do not depend on the block; LM's agree to rounding.
     - `mesh`: None (one device), `"auto"` (a 1-D mesh over all `jax.devices()`; nothing changes
         with one device) or a `jax.sharding.Mesh`: the members are split evenly over all its

@@ -133,9 +133,10 @@ class AbstractProblem(eqx.Module):
         return False
 
     def native_lanes(self, dtype) -> bool:
-        """Whether an ensemble's first-order epochs run the native lane kernel (`jaxdrn._native`),
-        which keeps its own blocks of members in cache: `train_ensemble` then vmaps more members
-        per call. Default False.
+        """Whether an ensemble's epochs run the native lane kernel (`jaxdrn._native`: first-order
+        gradients, LM's Gauss-Newton terms and trial losses), which keeps its own blocks of
+        members in cache: `train_ensemble` then vmaps more members per first-order call.
+        Default False.
 
         **Arguments:**
 
