@@ -789,9 +789,9 @@ def _roof_rows(res: dict) -> list[tuple]:
             "grad_per_member": "per-step op dispatch on (P,)-vectors",
             "gn_lanes": (
                 "native kernel: J^T J's upper triangle in 3 x 4 register tiles (FMAs, rows "
-                f"from L1/L2): {_gn_tile_flops(ps['P'])} of the {ps['flops_gn']} FLOP counted "
+                f"from L1/L2): {_gn_tile_flops(ps)} of the {ps['flops_gn']} FLOP counted "
                 "here are executed, so the FLOP rate it runs at is "
-                f"{_gn_tile_flops(ps['P']) / ps['flops_gn']:.0%} of this row's"
+                f"{_gn_tile_flops(ps) / ps['flops_gn']:.0%} of this row's"
                 if eg.get("native_float64")
                 else "tiny batched matrix products (CPU)"
             ),
@@ -893,12 +893,13 @@ def _breakdown_table(lm: dict) -> list[str]:
     return out
 
 
-def _gn_tile_flops(p: int) -> int:
+def _gn_tile_flops(ps: dict) -> int:
     """FLOP a network-step of the native kernel's Gauss-Newton pass: the gradient's 589 (for
     m = 10, eqs. 9-14) plus two per entry of the 3 x 4 register tiles that cover J^T J's upper
     triangle (lanes.cc, `gn_tiles`), diagonal tiles' lower entries included."""
+    p = ps["P"]
     tiles = sum(1 for i in range(0, p, 3) for j in range(0, p, 4) if j + 3 >= i)
-    return 2 * 12 * tiles + per_step()["flops_grad"]
+    return 2 * 12 * tiles + ps["flops_grad"]
 
 
 def _lm_bound_text(res: dict) -> str:
