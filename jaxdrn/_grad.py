@@ -125,10 +125,11 @@ def blocked_vmap(fn, k: int, block: int):
 
 @eqx.filter_jit
 def _ensemble_loss_and_grad(
-    models, u, y, method, block, lanes, unroll, inits=None, native=False, threads=1
+    models, u, y, method, block, lanes, unroll, inits=None, native=False, threads=1, reverse=False
 ):  # fmt: skip
     # `inits`: per experiment (u_init, y_init) (records' initial windows), else zeros;
-    # `threads`: the native kernel's (static: a new count compiles anew)
+    # `threads`: the native kernel's (static: a new count compiles anew); `reverse`: the native
+    # kernel's reverse mode (gradient="bptt")
     template = jax.tree_util.tree_map(lambda a: a[0], models)
     if lanes:
         if inits is None:
@@ -137,8 +138,9 @@ def _ensemble_loss_and_grad(
             seqs = [s for (ui, yi), a, b in zip(inits, u, y, strict=True)
                     for s in raw_sequences(template, a, b, u_init=ui, y_init=yi)]  # fmt: skip
         f, g = lanes_loss_and_flat_grad(
-            models, seqs, chunk=lanes, unroll=unroll, native=native, native_threads=threads
-        )
+            models, seqs, chunk=lanes, unroll=unroll, native=native, native_threads=threads,
+            reverse=reverse,
+        )  # fmt: skip
         return f, jax.vmap(ravel_pytree(template)[1])(g)
     if inits is None:
         data = as_dataset(template, u, y)
@@ -192,8 +194,13 @@ def ensemble_loss_and_grad(
 
     Equal to `vmap(loss_and_grad)` over the members (to rounding), and much faster for large K on
     a CPU. With `gradient="rtrl"` and single-output networks the members are laid along the last
-    (lane) axis and eq. (14) is written out in closed form (`jaxdrn._rtrl_lanes`); otherwise the
-    one-network gradient is vmapped in blocks.
+    (lane) axis and eq. (14) is written out in closed form (`jaxdrn._rtrl_lanes`). With
+    `gradient="bptt"`, single-output networks and the native kernel (`native`), the members run
+    in the kernel's lanes by reverse mode: the rollout kept on a tape, then the adjoint
+    recursion backwards (the same F, the gradient to rounding, faster than eq. 14's lanes on a
+    CPU; its memory grows with the record: `jaxdrn._native.reverse_tape_bytes` per kernel
+    thread, 1.9 MB at Q = 1000, m = 10, two feedback delays). Otherwise the one-network
+    gradient is vmapped in blocks.
 
     **Arguments:**
 
@@ -212,8 +219,8 @@ def ensemble_loss_and_grad(
         one call.
     - `native`: lane layout only: run it in the native CPU kernel (`jaxdrn._native`: C++ built
         on first use, the same F and gradient to rounding, faster). None (default): where it
-        works, unless the environment variable `JAXDRN_NATIVE=0`; False: the XLA lane pass;
-        True: the kernel or an error.
+        works, unless the environment variable `JAXDRN_NATIVE=0`; False: the XLA lane pass
+        (`gradient="bptt"`: the blocked vmap); True: the kernel or an error.
     - `native_threads`: native kernel only: threads one call splits its member blocks over.
         Default: the cores the process may use (`JAXDRN_NATIVE_THREADS` overrides), divided
         by `workers` when that is given. Host parts times kernel threads may not exceed the
@@ -232,14 +239,18 @@ def ensemble_loss_and_grad(
         workers = check_positive_int("workers", workers)
     if native_threads is not None:
         native_threads = check_positive_int("native_threads", native_threads)
-    fast = chunk if lanes and method == "rtrl" and supported(models) else 0
+    lane_layout = lanes and method in ("rtrl", "bptt") and supported(models)
     # the configuration only (static fields, per-member shapes and dtypes): slicing member 0 out
     # of every array was five dispatches, 1.4 ms a call (1.7 % of a K = 4096 gradient)
     shapes = jax.tree_util.tree_map(
         lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype) if eqx.is_array(a) else a, models
     )
     # chosen here, not in the jitted pass, so that JAXDRN_NATIVE counts at every call
-    native = bool(fast) and native_choice(shapes, shapes.w1.dtype, native)
+    native = lane_layout and native_choice(shapes, shapes.w1.dtype, native)
+    # BPTT in lanes is the native kernel's reverse mode; without the kernel it keeps the
+    # blocked vmap of the one-network reverse pass
+    reverse = method == "bptt" and native
+    fast = chunk if lane_layout and (method == "rtrl" or reverse) else 0
     if native:
         workers, threads = kernel_split(workers, native_threads)
     else:
@@ -259,7 +270,7 @@ def ensemble_loss_and_grad(
         u, y = _convert_data(models, u, y)
         check_data(u, y)
     run = lambda mm: _ensemble_loss_and_grad(
-        mm, u, y, method, block, fast, unroll, inits, native, threads
+        mm, u, y, method, block, fast, unroll, inits, native, threads, reverse
     )
     if not fast:  # only the lane pass is split: see in_workers on programs with parallel ops
         return run(models)

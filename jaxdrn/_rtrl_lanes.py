@@ -446,7 +446,7 @@ def _chunk_pass(template: DRN, xc, seqs: list, unroll: int, want: str):
 
 def lanes_pass(
     template: DRN, xs, seqs: list[RawSeq], *, want: str, chunk: int, unroll: int = 1, groups=1,
-    native: bool | None = None, native_threads: int | None = None,
+    native: bool | None = None, native_threads: int | None = None, reverse: bool = False,
 ):  # fmt: skip
     """F (and its derivatives) for K flat parameter vectors of one configuration, in lanes.
 
@@ -469,16 +469,22 @@ def lanes_pass(
     - `native_threads`: threads the kernel splits its member blocks over (default: the count
       of the enclosing `kernel_threads`, else `native_threads()`: one per core). Fixed when the
       pass is traced.
+    - `reverse`: with `want="grad"` in the native kernel, dF/dx by reverse mode (the adjoint
+      recursion with a tape of the rollout, `jaxdrn._native.lanes_call`) instead of eq. (14):
+      the same F, the gradient to rounding, faster, memory growing with the record. The XLA pass
+      computes the same numbers by eq. (14).
 
     **Returns:** `(F (K,),)`, `(F, grads (K, P))` or `(F, JtJ (K, P, P), Jtr (K, P))`.
     """
     if want not in WANTS:
         raise ValueError(f"`want` must be one of {WANTS}; got {want!r}.")
+    if reverse and want != "grad":
+        raise ValueError(f"`reverse` applies to want='grad' only; got want={want!r}.")
     if native_choice(template, xs.dtype, native):
         streams = [_streams(template, s, xs.dtype) for s in seqs]
         return _native.lanes_call(
             xs, streams, hidden=template.hidden, delays=template.feedback_delays, want=want,
-            threads=_kernel_thread_count(native_threads),
+            threads=_kernel_thread_count(native_threads), reverse=reverse,
         )  # fmt: skip
     k, p = xs.shape
     b = min(chunk, k)
@@ -510,7 +516,7 @@ def _kernel_thread_count(threads: int | None) -> int:
 
 def lanes_loss_and_flat_grad(
     models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1, native=None,
-    native_threads: int | None = None,
+    native_threads: int | None = None, reverse: bool = False,
 ):  # fmt: skip
     """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
 
@@ -518,7 +524,7 @@ def lanes_loss_and_flat_grad(
 
     - `models`: DRNs stacked on a leading member axis (one configuration, `n_out == 1`).
     - `seqs`: the experiments (`jaxdrn._loss.raw_sequences`); F is summed over them.
-    - `chunk`, `unroll`, `groups`, `native`, `native_threads`: as for `lanes_pass`.
+    - `chunk`, `unroll`, `groups`, `native`, `native_threads`, `reverse`: as for `lanes_pass`.
 
     **Returns:**
 
@@ -528,7 +534,7 @@ def lanes_loss_and_flat_grad(
     xs = jax.vmap(lambda mm: ravel_pytree(mm)[0])(models)  # (K, P)
     return lanes_pass(
         template, xs, seqs, want="grad", chunk=chunk, unroll=unroll, groups=groups, native=native,
-        native_threads=native_threads,
+        native_threads=native_threads, reverse=reverse,
     )  # fmt: skip
 
 
@@ -539,7 +545,7 @@ def _experiments(data: SeqData) -> list[SeqData]:
 
 def member_fn(
     template: DRN, want: str, *, chunk: int, unroll: int = 1, groups=1, single=None,
-    min_lanes: int = 1,
+    min_lanes: int = 1, reverse: bool = False,
 ):  # fmt: skip
     """A one-member function `(x (P,), data) -> results` whose `vmap` runs all members in lanes.
 
@@ -560,6 +566,7 @@ def member_fn(
     - `min_lanes`: batches of fewer members run `single` vmapped instead of the lanes (one
       lane's rollout, 0.12 ms at Q = 1000, m = 10, is slower than the one-network scan's 0.094;
       LM members on a CPU mesh run one at a time).
+    - `reverse`: as for `lanes_pass` (used under `vmap`).
 
     **Returns:** a function of (x, data) with data a `SeqData` with a leading experiment axis;
     it returns `F`, `(F, grad)` or `(F, JtJ, Jtr)` for one member (grad = dF/dx = 2 Jtr).
@@ -596,8 +603,9 @@ def member_fn(
         else:
             seqs = _experiments(data)
             out = lanes_pass(
-                template, x, seqs, want=want, chunk=chunk, unroll=unroll, groups=groups
-            )
+                template, x, seqs, want=want, chunk=chunk, unroll=unroll, groups=groups,
+                reverse=reverse,
+            )  # fmt: skip
             out = out[0] if want == "loss" else out
         return out, jax.tree_util.tree_map(lambda _: True, out)
 

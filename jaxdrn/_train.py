@@ -98,19 +98,26 @@ class DRNProblem(AbstractProblem):
         return gauss_newton(model, data, sensitivity=SENSITIVITY[self.gradient], outputs=outputs)
 
     def loss_and_grad(self, x, data):
-        if self.gradient != "rtrl" or not lanes_supported(self.model):
+        reverse = self.gradient == "bptt" and self._native_reverse(x.dtype)
+        if not (self.gradient == "rtrl" and lanes_supported(self.model) or reverse):
             return flat_loss_and_grad(self._unravel(x), data, self.gradient)
         # Under vmap (ensembles) the members run in lanes (jaxdrn._rtrl_lanes), the same numbers
-        # to rounding; one network runs the one-network scan.
+        # to rounding; one network runs the one-network scan. BPTT runs in lanes only in the
+        # native kernel (its reverse mode); elsewhere it keeps the vmapped reverse pass.
         shape, unravel = self._layout()
-        one = lambda xx, d: flat_loss_and_grad(unravel(xx), d, "rtrl")
-        return member_fn(shape, "grad", chunk=LANE_CHUNK, single=one)(x, data)
+        one = lambda xx, d: flat_loss_and_grad(unravel(xx), d, self.gradient)
+        return member_fn(shape, "grad", chunk=LANE_CHUNK, single=one, reverse=reverse)(x, data)
+
+    def _native_reverse(self, dtype) -> bool:
+        return lanes_supported(self.model) and native_choice(self.model, dtype)
 
     def parallel_members(self) -> bool:
         # the lane pass (fused loops only) is what loss_and_grad runs under vmap
         return self.gradient == "rtrl" and lanes_supported(self.model)
 
     def native_lanes(self, dtype) -> bool:
+        if self.gradient == "bptt":
+            return self._native_reverse(dtype)
         return self.parallel_members() and native_choice(self.model, dtype)
 
     def fingerprint(self) -> dict:

@@ -89,7 +89,7 @@ def test_bad_input():
 
 def test_default_block_follows_the_kernel():
     # train_ensemble's block when none is given: 64 for LM; all members (up to 4096) in one
-    # block for first-order epochs that run the native lane kernel; else 256
+    # block for first-order epochs that run the native lane kernel (RTRL or BPTT); else 256
     from jaxdrn import _native
     from jaxdrn._members import _auto_block
     from jaxdrn._plan import make_plan
@@ -105,9 +105,11 @@ def test_default_block_follows_the_kernel():
     assert _auto_block(drn, adam, 10000, jnp.float64, None) == (4096 if native else 256)
     assert _auto_block(drn, adam, 10, jnp.float64, None) == 256
     assert _auto_block(drn, lm, 1000, jnp.float64, None) == 64
-    assert (
-        _auto_block(DRNProblem(DRN(3, key=KEYS[0]), "bptt"), adam, 1000, jnp.float64, None) == 256
-    )
+    # BPTT runs in the kernel's lanes too (its reverse mode); the other RTRL variants do not
+    bptt = DRNProblem(DRN(3, key=KEYS[0]), "bptt")
+    assert _auto_block(bptt, adam, 1000, jnp.float64, None) == (1000 if native else 256)
+    vjp = DRNProblem(DRN(3, key=KEYS[0]), "vjp")
+    assert _auto_block(vjp, adam, 1000, jnp.float64, None) == 256
     assert not AbstractProblem.native_lanes(drn, jnp.float64)  # the default for other problems
 
 

@@ -40,8 +40,10 @@ def _case(cfg, k, hidden=4, seed=0, dtype=jnp.float64, lengths=(37, 11)):
     return template, xs, us, ys
 
 
-def _run(template, xs, seqs, want, native):
-    fn = jax.jit(lambda x: lanes_pass(template, x, seqs, want=want, chunk=4, native=native))
+def _run(template, xs, seqs, want, native, reverse=False):
+    fn = jax.jit(
+        lambda x: lanes_pass(template, x, seqs, want=want, chunk=4, native=native, reverse=reverse)
+    )
     return fn(xs)
 
 
@@ -61,6 +63,86 @@ def test_native_equals_xla_lane_pass_float64(cfg):
     close(gn, g)
     # the rollout alone (`want="loss"`) against the same F (one XLA compile fewer)
     close(_run(template, xs, seqs, "loss", True)[0], f)
+
+
+@needs_kernel
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_native_reverse_mode_equals_eq14(cfg):
+    # the kernel's reverse mode (want 3: tape, then the adjoint backwards) against its eq. (14)
+    # and the XLA lane pass, K = 11 (a padded block), two experiments, one from a nonzero
+    # output history: F bit for bit (the same forward pass), the gradient to rounding
+    template, xs, us, ys = _case(cfg, k=11)
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    seqs[1] = seqs[1]._replace(c0=seqs[1].c0 + 0.25)
+    f, g = _run(template, xs, seqs, "grad", True)
+    fr, gr = _run(template, xs, seqs, "grad", True, reverse=True)
+    np.testing.assert_array_equal(fr, f)
+    scale = float(jnp.max(jnp.abs(g)))
+    np.testing.assert_allclose(gr, g, rtol=1e-11, atol=1e-13 * scale)
+    gx = _run(template, xs, seqs, "grad", False)[1]
+    np.testing.assert_allclose(gr, gx, rtol=1e-11, atol=1e-13 * scale)
+
+
+@needs_kernel
+def test_native_reverse_mode_float32_short_records_and_nan():
+    # float32 against eq. (14) in the kernel; records shorter than the delays (only c0 feeds
+    # back); a NaN member stays NaN alone
+    template, xs, us, ys = _case(CONFIGS[0], k=40, seed=2, dtype=jnp.float32)
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    f, g = _run(template, xs, seqs, "grad", True)
+    fr, gr = _run(template, xs, seqs, "grad", True, reverse=True)
+    np.testing.assert_array_equal(fr, f)
+    np.testing.assert_allclose(gr, g, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(g))))
+    template, xs, us, ys = _case(CONFIGS[3], k=3, lengths=(2, 1, 5))
+    seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
+    seqs[0] = seqs[0]._replace(c0=seqs[0].c0 - 0.4)
+    f, g = _run(template, xs, seqs, "grad", True)
+    fr, gr = _run(template, xs, seqs, "grad", True, reverse=True)
+    np.testing.assert_array_equal(fr, f)
+    np.testing.assert_allclose(gr, g, rtol=1e-11, atol=1e-13 * float(jnp.max(jnp.abs(g))))
+    xs = xs.at[1, 2].set(jnp.nan)
+    f, g = (np.asarray(a) for a in _run(template, xs, seqs, "grad", True, reverse=True))
+    assert np.isnan(f[1]) and np.isnan(g[1]).any()
+    assert np.all(np.isfinite(f[[0, 2]])) and np.all(np.isfinite(g[[0, 2]]))
+
+
+def test_reverse_mode_is_a_gradient_only():
+    template, xs, us, ys = _case(CONFIGS[0], k=2)
+    seqs = raw_sequences(template, us[0], ys[0])
+    with pytest.raises(ValueError, match="reverse"):
+        lanes_pass(template, xs, seqs, want="gn", chunk=4, reverse=True)
+
+
+@needs_kernel
+def test_bptt_ensembles_run_the_kernels_reverse_mode(monkeypatch):
+    # gradient="bptt": ensemble_loss_and_grad and fit_ensemble's first-order epochs hand the
+    # members to the kernel's reverse mode; the same numbers as without the kernel (the
+    # blocked vmap of the one-network reverse pass)
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    models = jaxdrn.init_ensemble(keys, 4, input_scaling=(0.0, 2.0), output_scaling=(0.5, 2.0))
+    rng = np.random.default_rng(3)
+    u, y = rng.normal(size=(80, 1)), np.sin(np.arange(80) * 0.2)
+    calls = []
+    lanes_call = _native.lanes_call
+    spy = lambda *a, **k: (calls.append(k.get("reverse", False)), lanes_call(*a, **k))[1]
+    monkeypatch.setattr(_native, "lanes_call", spy)
+    out = jaxdrn.ensemble_loss_and_grad(models, u, y, gradient="bptt")
+    assert calls == [True]
+    ref = jaxdrn.ensemble_loss_and_grad(models, u, y, gradient="bptt", native=False)
+    assert calls == [True]
+    np.testing.assert_allclose(out[0], ref[0], rtol=1e-12)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(out[1]), leaves(ref[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    kw = dict(method="adam", epochs=4, learning_rate=1e-2, gradient="bptt")
+    fit = jaxdrn.fit_ensemble(models, u, y, **kw)
+    assert calls.count(True) > 1
+    jax.clear_caches()  # the compiled training chunk is cached by shape
+    monkeypatch.setenv("JAXDRN_NATIVE", "0")
+    n = len(calls)
+    fit_ref = jaxdrn.fit_ensemble(models, u, y, **kw)
+    assert len(calls) == n
+    np.testing.assert_allclose(fit.history["loss"], fit_ref.history["loss"], rtol=1e-9)
 
 
 @needs_kernel
@@ -153,11 +235,16 @@ def test_experiments_shorter_than_the_delays():
 
 
 @needs_kernel
-def test_native_gradient_matches_finite_differences():
-    # central differences of F in float64 along every parameter of two members
-    template, xs, us, ys = _case(CONFIGS[0], k=2, hidden=3, seed=3)
+@pytest.mark.parametrize(
+    "reverse, cfg, seed, lengths",
+    [(False, CONFIGS[0], 3, (37, 11)), (True, CONFIGS[1], 6, (29, 8, 15))],
+)
+def test_native_gradient_matches_finite_differences(reverse, cfg, seed, lengths):
+    # central differences of F in float64 along every parameter of two members: eq. (14) and
+    # the reverse mode (three experiments)
+    template, xs, us, ys = _case(cfg, k=2, hidden=3, seed=seed, lengths=lengths)
     seqs = [s for u, y in zip(us, ys, strict=True) for s in raw_sequences(template, u, y)]
-    f, g = _run(template, xs, seqs, "grad", True)
+    f, g = _run(template, xs, seqs, "grad", True, reverse=reverse)
     loss = jax.jit(lambda x: lanes_pass(template, x, seqs, want="loss", chunk=4, native=True)[0])
     eps = 1e-6
     eye = jnp.eye(xs.shape[1], dtype=xs.dtype)

@@ -174,7 +174,30 @@ def tanh(x, out=None) -> np.ndarray:
     return y
 
 
-def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1):
+# Lanes of one kernel block (four AVX2 registers: lanes.cc's block_lanes).
+BLOCK_LANES = {np.dtype(np.float64): 16, np.dtype(np.float32): 32}
+
+
+def reverse_tape_bytes(steps: int, hidden: int, delays: int, dtype) -> int:
+    """Bytes of the reverse-mode tape of one kernel block: y_1..y_m, c and dc/dc(t - d_k) of
+    every step (each kernel thread holds one while its call runs).
+
+    **Arguments:**
+
+    - `steps`: time steps of all experiments together.
+    - `hidden`: hidden units m.
+    - `delays`: the number of feedback delays.
+    - `dtype`: float32 or float64.
+
+    **Returns:** the bytes, an int.
+    """
+    dtype = np.dtype(dtype)
+    return int(steps) * (int(hidden) + 1 + int(delays)) * BLOCK_LANES[dtype] * dtype.itemsize
+
+
+def lanes_call(
+    xs, streams, *, hidden: int, delays, want: str, threads: int = 1, reverse: bool = False
+):
     """F (and dF/dx, or the Gauss-Newton terms) of K members by the native kernel.
 
     **Arguments:**
@@ -186,6 +209,9 @@ def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1)
     - `delays`: the feedback delays (each in 1..h).
     - `want`: `"grad"`, `"gn"` or `"loss"`.
     - `threads`: threads the kernel splits its member blocks over.
+    - `reverse`: with `want="grad"`, compute dF/dx by reverse mode (the adjoint recursion,
+        lanes.cc's `run_block_reverse`: the same F bit for bit and the gradient to rounding,
+        faster, with a tape of `reverse_tape_bytes` per kernel thread) instead of eq. (14).
 
     **Returns:** `(F (K,),)`, `(F, dF/dx (K, P))` or `(F, J^T W J (K, P, P), J^T W r (K, P))`.
     """
@@ -197,6 +223,10 @@ def lanes_call(xs, streams, *, hidden: int, delays, want: str, threads: int = 1)
     c0 = jnp.stack([s[3] for s in streams]).astype(dtype)
     off = np.cumsum([0] + [s[0].shape[0] for s in streams]).astype(np.int64)
     code = {"loss": 0, "grad": 1, "gn": 2}[want]
+    if reverse:
+        if want != "grad":
+            raise ValueError(f"`reverse` applies to want='grad' only; got want={want!r}.")
+        code = 3
     shapes = [(k,), (k, p) if code else (1,), (k, p, p) if code == 2 else (1,)]
     out = tuple(jax.ShapeDtypeStruct(s, dtype) for s in shapes)
     call = jax.ffi.ffi_call(TARGETS[np.dtype(dtype)], out, vmap_method="sequential")

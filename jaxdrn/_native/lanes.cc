@@ -13,6 +13,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <new>
 #ifdef __AVX__
 #include <immintrin.h>
 #endif
@@ -213,6 +214,7 @@ struct Problem {
   int64_t n_exp;
   bool grad;  // also set for gn: J^T W r is half the gradient
   bool gn;
+  bool reverse;  // the gradient by the adjoint recursion (`run_block_reverse`) instead of eq. (14)
   T* f;    // (K,)
   T* g;    // (K, P) when grad
   T* jtj;  // (K, P, P) when gn
@@ -221,6 +223,39 @@ struct Problem {
 template <typename T>
 constexpr int block_lanes() {
   return Lanes<T>::W * NV;
+}
+
+// A block's parameters lane by lane (lanes past K copy member K - 1), and the views of eqs.
+// (9)-(11) into them: w1 (m, di), w3 (m, df), b1 (m), w2 (m), b2.
+template <typename T>
+struct BlockWeights {
+  std::vector<Pk<T>> x;
+  const Pk<T> *w1, *w3, *b1, *w2;
+  Pk<T> b2;
+  BlockWeights(const Problem<T>& pr, int64_t k0, int64_t df) : x(pr.p) {
+    constexpr int W = Lanes<T>::W, L = block_lanes<T>();
+    for (int64_t q = 0; q < pr.p; ++q)
+      for (int l = 0; l < L; ++l)
+        x[q].v[l / W][l % W] = pr.xs[std::min(k0 + l, pr.k - 1) * pr.p + q];
+    w1 = x.data();
+    w3 = w1 + pr.m * pr.di;
+    b1 = w3 + pr.m * df;
+    w2 = b1 + pr.m;
+    b2 = w2[pr.m];
+  }
+};
+
+// y_j = tanh(b1_j + sum_i w1[j, i] z_in,i + sum_k w3[j, k] z_fb,k): eq. (11), then (10), (9)
+template <typename T>
+__attribute__((always_inline)) inline Pk<T> hidden_unit(const Pk<T>* w1, const Pk<T>* w3,
+                                                        const Pk<T>* b1, int64_t j, const T* zi,
+                                                        const Pk<T>* zfb, int64_t di, int64_t df) {
+  Pk<T> n = b1[j];
+  for (int64_t i = 0; i < di; ++i) n = n + w1[j * di + i] * zi[i];
+  for (int64_t kk = 0; kk < df; ++kk) n = n + w3[j * df + kk] * zfb[kk];
+  Pk<T> y;
+  FOR_U y.v[u] = vtanh<T>(n.v[u]);
+  return y;
 }
 
 // J^T W J of Levenberg-Marquardt (want "gn"), accumulated in the kernel: the sensitivity rows
@@ -294,7 +329,7 @@ void run_block(const Problem<T>& pr, int64_t k0) {
   constexpr int L = block_lanes<T>();
   const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df, h = pr.h, P = pr.p;
   const X zero = splat<T>(0), one = splat<T>(1);
-  std::vector<X> x(P), slots(pr.grad ? h * P : 0), g(pr.grad ? P : 0);
+  std::vector<X> slots(pr.grad ? h * P : 0), g(pr.grad ? P : 0);
   // GN only: GN_STEPS kept rows per register of the block (zero-padded to Pp), the tiles' sums
   const int64_t Pp = GN ? gn_rows(P) : 0;
   const std::vector<GnTile> tiles = GN ? gn_tiles(P) : std::vector<GnTile>();
@@ -307,13 +342,9 @@ void run_block(const Problem<T>& pr, int64_t k0) {
       gn_update(kept.data() + u * GN_STEPS * Pp, n_kept, Pp, tiles, jacc.data() + u * per_reg);
     n_kept = 0;
   };
-  for (int64_t q = 0; q < P; ++q)
-    for (int l = 0; l < L; ++l) x[q].v[l / W][l % W] = pr.xs[std::min(k0 + l, pr.k - 1) * P + q];
-  const X* w1 = x.data();
-  const X* w3 = w1 + m * di;
-  const X* b1 = w3 + m * df;
-  const X* w2 = b1 + m;
-  const X b2 = w2[m];
+  const BlockWeights<T> wb(pr, k0, df);
+  const X *w1 = wb.w1, *w3 = wb.w3, *b1 = wb.b1, *w2 = wb.w2;
+  const X b2 = wb.b2;
   std::vector<X> y(m), delta(m), cring(h), zfb(df), coef(df);
   std::vector<int64_t> srcs(df), back(df);
   X ftot = zero;
@@ -332,8 +363,8 @@ void run_block(const Problem<T>& pr, int64_t k0) {
         zfb[kk] = cring[back[kk]];
         srcs[kk] = back[kk] * P;
       }
-      for (int64_t j = 0; j < m; ++j) {  // eq. (11), then eqs. (10), (9)
-        X n = b1[j];
+      for (int64_t j = 0; j < m; ++j) {  // eq. (11), then eqs. (10), (9), as hidden_unit does
+        X n = b1[j];  // (written out here: calling hidden_unit made this loop 12-25 % slower)
         for (int64_t i = 0; i < di; ++i) n = n + w1[j * di + i] * zi[i];
         for (int64_t kk = 0; kk < df; ++kk) n = n + w3[j * df + kk] * zfb[kk];
         X yj;
@@ -415,10 +446,212 @@ void run_block(const Problem<T>& pr, int64_t k0) {
   }
 }
 
+// Steps per backward chunk of `run_block_reverse`: its lambda and z_fb are kept for these steps, and each gradient row is summed over them in a register before it is added.
+#ifndef JAXDRN_REV_STEPS
+#define JAXDRN_REV_STEPS 16
+#endif
+constexpr int REV_STEPS = JAXDRN_REV_STEPS;
+constexpr int REV_GI = 4;  // input rows of one hidden unit summed at once
+
+// One register u and hidden unit j: rows w1[j, i0 .. i0 + NI), and with FIRST also b1[j], w2[j]
+// and w3[j, 0 .. NF) (NF = df), summed over the chunk in registers (NI, NF known when compiled).
+template <typename T, int NI, int NF, bool FIRST>
+__attribute__((always_inline)) inline void reverse_unit(
+    const T* zin, int64_t di, int64_t i0, const Pk<T>* tape, int64_t stride, int64_t tc, int n,
+    typename Lanes<T>::V w2j, const Pk<T>* lb, const Pk<T>* zb, int64_t j, int u, Pk<T>* gw1,
+    Pk<T>* gw3, Pk<T>* gb1, Pk<T>* gw2) {
+  using V = typename Lanes<T>::V;
+  V ai[NI > 0 ? NI : 1], af[NF > 0 ? NF : 1];
+  V ab1 = V{} + T(0), aw2 = V{} + T(0);
+#pragma GCC unroll 8
+  for (int i = 0; i < NI; ++i) ai[i] = V{} + T(0);
+#pragma GCC unroll 8
+  for (int k = 0; k < NF; ++k) af[k] = V{} + T(0);
+  for (int tb = 0; tb < n; ++tb) {
+    const V lam = lb[tb].v[u], yj = tape[(tc - tb) * stride + j].v[u];
+    const V mu = lam * (w2j * (T(1) - yj * yj));  // lambda dc/dn_j
+    const T* zi = zin + (tc - tb) * di + i0;
+#pragma GCC unroll 8
+    for (int i = 0; i < NI; ++i) ai[i] = ai[i] + mu * zi[i];
+    if constexpr (FIRST) {
+#pragma GCC unroll 8
+      for (int k = 0; k < NF; ++k) af[k] = af[k] + mu * zb[tb * NF + k].v[u];
+      ab1 = ab1 + mu;
+      aw2 = aw2 + lam * yj;
+    }
+  }
+#pragma GCC unroll 8
+  for (int i = 0; i < NI; ++i) gw1[j * di + i0 + i].v[u] = gw1[j * di + i0 + i].v[u] + ai[i];
+  if constexpr (FIRST) {
+#pragma GCC unroll 8
+    for (int k = 0; k < NF; ++k) gw3[j * NF + k].v[u] = gw3[j * NF + k].v[u] + af[k];
+    gb1[j].v[u] = gb1[j].v[u] + ab1;
+    gw2[j].v[u] = gw2[j].v[u] + aw2;
+  }
+}
+
+// g += sum over the chunk's n steps t = tc, tc - 1, ... of lambda(t) times eq. (14)'s explicit
+// derivatives: mu_j z_in,i (w1), mu_j z_fb,k (w3), mu_j (b1), lambda y_j (w2), lambda (b2), with
+// mu_j = lambda phi_j, phi_j = w2_j (1 - y_j^2) from the tape's y, lambda (lb: n), z_fb (zb:
+// n x df). One register (W lanes) and one hidden unit at a time, its rows' sums in registers
+// (`reverse_unit`): with di <= 4 and df = 2, per step 6 loads feed 10 operations, and each row of g is loaded and stored once per chunk,
+// not once per step. A general df (DF = 0) sums its feedback rows one at a time.
+template <typename T, int DF>
+void reverse_rows(const Problem<T>& pr, const Pk<T>* w2, const Pk<T>* tape, int64_t stride,
+                  int64_t tc, int n, const Pk<T>* lb, const Pk<T>* zb, Pk<T>* g) {
+  using V = typename Lanes<T>::V;
+  const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df;
+  Pk<T>* gw1 = g;
+  Pk<T>* gw3 = gw1 + m * di;
+  Pk<T>* gb1 = gw3 + m * df;
+  Pk<T>* gw2 = gb1 + m;
+  constexpr int NF = DF > 0 ? DF : 0;  // DF = 0: the feedback rows below, one at a time
+  const int64_t first = std::min<int64_t>(di, REV_GI);
+  for (int u = 0; u < NV; ++u) {
+    V ab2 = V{} + T(0);
+    for (int tb = 0; tb < n; ++tb) ab2 = ab2 + lb[tb].v[u];
+    gw2[m].v[u] = gw2[m].v[u] + ab2;
+    for (int64_t j = 0; j < m; ++j) {
+#define JAXDRN_UNIT(NI, F, I0) \
+  reverse_unit<T, NI, NF, F>(pr.zin, di, I0, tape, stride, tc, n, w2[j].v[u], lb, zb, j, u, gw1, \
+                             gw3, gb1, gw2)
+      switch (first) {
+        case 0: JAXDRN_UNIT(0, true, 0); break;
+        case 1: JAXDRN_UNIT(1, true, 0); break;
+        case 2: JAXDRN_UNIT(2, true, 0); break;
+        case 3: JAXDRN_UNIT(3, true, 0); break;
+        default: JAXDRN_UNIT(4, true, 0); break;
+      }
+      for (int64_t i0 = REV_GI; i0 < di; i0 += REV_GI) {
+        switch (std::min<int64_t>(REV_GI, di - i0)) {
+          case 1: JAXDRN_UNIT(1, false, i0); break;
+          case 2: JAXDRN_UNIT(2, false, i0); break;
+          case 3: JAXDRN_UNIT(3, false, i0); break;
+          default: JAXDRN_UNIT(4, false, i0); break;
+        }
+      }
+#undef JAXDRN_UNIT
+      if constexpr (DF == 0)
+        for (int64_t k = 0; k < df; ++k) {
+          V a = V{} + T(0);
+          for (int tb = 0; tb < n; ++tb) {
+            const V yj = tape[(tc - tb) * stride + j].v[u];
+            a = a + (lb[tb].v[u] * (w2[j].v[u] * (T(1) - yj * yj))) * zb[tb * df + k].v[u];
+          }
+          gw3[j * df + k].v[u] = gw3[j * df + k].v[u] + a;
+        }
+    }
+  }
+}
+
+// The same F and dF/dx as `run_block`, by reverse mode (want 3: dynamic backpropagation through
+// time, the transpose of eq. (14)'s recursion). eq. (14) carries P sensitivity rows forward, each
+// step loading two earlier rows and storing one, plus the gradient sum; here the forward pass
+// keeps y_j(t), c(t) and psi_k(t) = dc(t)/dc(t - d_k) of every step on a tape, and a backward
+// pass carries one adjoint per lane, lambda(t) = dF/dc(t) = 2 w(t) r(t) + sum_k psi_k(t + d_k)
+// lambda(t + d_k), adding lambda(t) times each of eq. (14)'s explicit derivatives (the same
+// rows) to the gradient, summed over REV_STEPS steps in registers (`reverse_rows`). Measured
+// (K = 1024, Q = 1000, m = 10, one thread, CPU ns a network-step): float64 33 against eq. (14)'s
+// 40 and the rollout alone's 23; float32 13.4 against 17.4 and 8.8. The price is the tape,
+// (m + 1 + df) values per step and lane, growing with the record (reverse_tape_bytes in
+// jaxdrn._native). The forward pass is run_block's, operation for operation, so F is bit for bit
+// the same; the gradient's sums run in another order (equal to rounding).
+template <typename T, int DF>
+void run_block_reverse(const Problem<T>& pr, int64_t k0) {
+  using X = Pk<T>;
+  constexpr int W = Lanes<T>::W;
+  constexpr int L = block_lanes<T>();
+  const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df, h = pr.h, P = pr.p;
+  const int64_t stride = m + 1 + df;  // tape entries per step: y_1..y_m, c, psi_1..psi_df
+  const X zero = splat<T>(0), one = splat<T>(1);
+  // one tape per thread, reused by the blocks it takes (no allocation and page faults per block)
+  static thread_local std::vector<X> tape;
+  const size_t need = static_cast<size_t>(pr.off[pr.n_exp] * stride);
+  if (tape.size() < need) tape.resize(need);
+  std::vector<X> g(P, zero);
+  const BlockWeights<T> wb(pr, k0, df);
+  const X *w1 = wb.w1, *w3 = wb.w3, *b1 = wb.b1, *w2 = wb.w2;
+  const X b2 = wb.b2;
+  std::vector<X> cring(h), zfb(df), pend(h);
+  std::vector<X> lbuf(REV_STEPS), zbuf(REV_STEPS * df);  // one chunk's lambda (n), z_fb (n x df)
+  std::vector<int64_t> back(df), fwd(df);
+  X ftot = zero;
+  auto next = [h](int64_t p) { return p + 1 == h ? 0 : p + 1; };
+  auto prev = [h](int64_t p) { return p == 0 ? h - 1 : p - 1; };
+  for (int64_t e = 0; e < pr.n_exp; ++e) {
+    const int64_t t0 = pr.off[e], t1 = pr.off[e + 1];
+    // forward: run_block's rollout (eqs. 11, 10, 9 and eq. 12's sum), keeping y(t) and c(t)
+    for (int64_t kk = 0; kk < h; ++kk) cring[((-1 - kk) % h + h) % h] = splat(pr.c0[e * h + kk]);
+    X fe = zero;
+    int64_t ph = 0;
+    for (int64_t kk = 0; kk < df; ++kk) back[kk] = (h - pr.delays[kk]) % h;
+    for (int64_t t = t0; t < t1; ++t) {
+      const T* zi = pr.zin + t * di;
+      X* tp = tape.data() + t * stride;
+      for (int64_t kk = 0; kk < df; ++kk) zfb[kk] = cring[back[kk]];
+      for (int64_t j = 0; j < m; ++j) tp[j] = hidden_unit(w1, w3, b1, j, zi, zfb.data(), di, df);
+      X c = zero;
+      for (int64_t j = 0; j < m; ++j) c = c + w2[j] * tp[j];
+      c = c + b2;
+      tp[m] = c;
+      const X r = c - pr.yn[t];
+      const X wr = r * pr.wt[t];
+      fe = fe + wr * r;
+      cring[ph] = c;
+      ph = next(ph);
+      for (int64_t kk = 0; kk < df; ++kk) back[kk] = next(back[kk]);
+      // psi_k = dc(t)/dc(t - d_k) = sum_j phi_j w3[j, k], phi_j = dc/dn_j = w2_j (1 - y_j^2):
+      // off the step's chain (c is out), so the core fits it in while tanh's latency runs
+      for (int64_t kk = 0; kk < df; ++kk) {
+        X a = zero;
+        for (int64_t j = 0; j < m; ++j) a = a + (w2[j] * (one - tp[j] * tp[j])) * w3[j * df + kk];
+        tp[m + 1 + kk] = a;
+      }
+    }
+    ftot = ftot + fe;
+    // backward, REV_STEPS steps at a time from the last to the first. First the adjoint
+    // recursion, step by step: lambda(t) = 2 w r + pend[t mod h], where pend collects
+    // lambda(t + d_k) psi_k(t + d_k) of the steps already visited (those aimed before the
+    // experiment's start reach c0, which is fixed, and are never read): two operations from one
+    // step to the next. Then the gradient rows of the chunk's steps (`reverse_rows`).
+    std::fill(pend.begin(), pend.end(), zero);
+    ph = (t1 - 1 - t0) % h;  // slot of the last step
+    for (int64_t kk = 0; kk < df; ++kk) fwd[kk] = ((ph - pr.delays[kk]) % h + h) % h;
+    for (int64_t tc = t1 - 1; tc >= t0; tc -= REV_STEPS) {
+      const int n = static_cast<int>(std::min<int64_t>(REV_STEPS, tc - t0 + 1));
+      for (int tb = 0; tb < n; ++tb) {
+        const int64_t t = tc - tb, tl = t - t0;
+        const X* tp = tape.data() + t * stride;
+        for (int64_t kk = 0; kk < df; ++kk) {  // z_fb(t): c(t - d_k), or c0 before the start
+          const int64_t d = pr.delays[kk];
+          zbuf[tb * df + kk] = tl >= d ? tape[(t - d) * stride + m] : splat(pr.c0[e * h + (d - 1 - tl)]);
+        }
+        const X r = tp[m] - pr.yn[t];
+        const X wr = r * pr.wt[t];
+        const X lam = wr * T(2) + pend[ph];
+        pend[ph] = zero;
+        lbuf[tb] = lam;
+        for (int64_t kk = 0; kk < df; ++kk) {  // lambda(t) psi_k(t), for step t - d_k
+          pend[fwd[kk]] = pend[fwd[kk]] + lam * tp[m + 1 + kk];
+          fwd[kk] = prev(fwd[kk]);
+        }
+        ph = prev(ph);
+      }
+      reverse_rows<T, DF>(pr, w2, tape.data(), stride, tc, n, lbuf.data(), zbuf.data(), g.data());
+    }
+  }
+  for (int l = 0; l < L && k0 + l < pr.k; ++l) {
+    pr.f[k0 + l] = ftot.v[l / W][l % W];
+    for (int64_t q = 0; q < P; ++q) pr.g[(k0 + l) * P + q] = g[q].v[l / W][l % W];
+  }
+}
+
 template <typename T, int DF>
 struct Stepwise {
   static void run(const Problem<T>& pr, int64_t k0) {
-    if (pr.gn)
+    if (pr.reverse)
+      run_block_reverse<T, DF>(pr, k0);
+    else if (pr.gn)
       run_block<T, DF, true>(pr, k0);
     else
       run_block<T, DF, false>(pr, k0);
@@ -431,23 +664,28 @@ struct Stepwise {
 // computed the same way by whichever thread takes it, so the results do not depend on the
 // thread count.
 template <typename T, typename Block>
-void run_all(const Problem<T>& pr, int64_t threads) {
+bool run_all(const Problem<T>& pr, int64_t threads) {
   constexpr int L = block_lanes<T>();
   const int64_t blocks = (pr.k + L - 1) / L;
   threads = std::max<int64_t>(1, std::min(threads, blocks));
-  if (threads == 1) {
-    for (int64_t b = 0; b < blocks; ++b) Block::run(pr, b * L);
-    return;
-  }
+  // a block that cannot allocate (the reverse-mode tape of a very long record) stops the call
+  // with an error instead of ending the process (an exception must not leave a thread)
+  std::atomic<bool> failed{false};
   std::atomic<int64_t> next{0};
   auto part = [&]() {
-    for (int64_t b; (b = next.fetch_add(1, std::memory_order_relaxed)) < blocks;)
-      Block::run(pr, b * L);
+    try {
+      for (int64_t b; !failed.load(std::memory_order_relaxed) &&
+                      (b = next.fetch_add(1, std::memory_order_relaxed)) < blocks;)
+        Block::run(pr, b * L);
+    } catch (const std::bad_alloc&) {
+      failed = true;
+    }
   };
   std::vector<std::thread> pool;
   for (int64_t i = 1; i < threads; ++i) pool.emplace_back(part);
   part();
   for (auto& th : pool) th.join();
+  return !failed;
 }
 
 template <ffi::DataType DT>
@@ -479,10 +717,12 @@ ffi::Error LanesImpl(ffi::Buffer<DT> xs, ffi::Buffer<DT> zin, ffi::Buffer<DT> yn
   pr.wt = wt.typed_data();
   pr.c0 = c0.typed_data();
   pr.off = off.typed_data();
-  // want: 0 F alone, 1 F and dF/dx, 2 F, J^T W J and 2 J^T W r (= dF/dx)
-  if (want < 0 || want > 2) return ffi::Error::InvalidArgument("jaxdrn lanes: bad want");
+  // want: 0 F alone, 1 F and dF/dx, 2 F, J^T W J and 2 J^T W r (= dF/dx), 3 F and dF/dx by
+  // reverse mode (run_block_reverse)
+  if (want < 0 || want > 3) return ffi::Error::InvalidArgument("jaxdrn lanes: bad want");
   pr.grad = want >= 1;
   pr.gn = want == 2;
+  pr.reverse = want == 3;
   pr.f = f->typed_data();
   pr.g = g->typed_data();
   pr.jtj = jtj->typed_data();
@@ -490,11 +730,15 @@ ffi::Error LanesImpl(ffi::Buffer<DT> xs, ffi::Buffer<DT> zin, ffi::Buffer<DT> yn
     return ffi::Error::InvalidArgument("jaxdrn lanes: gradient output has the wrong size");
   if (pr.gn && static_cast<int64_t>(jtj->element_count()) != pr.k * pr.p * pr.p)
     return ffi::Error::InvalidArgument("jaxdrn lanes: J^T W J output has the wrong size");
+  bool ok;
   switch (pr.df) {  // the common feedback-delay counts with the inner loops unrolled
-    case 1: run_all<T, Stepwise<T, 1>>(pr, threads); break;
-    case 2: run_all<T, Stepwise<T, 2>>(pr, threads); break;
-    default: run_all<T, Stepwise<T, 0>>(pr, threads); break;
+    case 1: ok = run_all<T, Stepwise<T, 1>>(pr, threads); break;
+    case 2: ok = run_all<T, Stepwise<T, 2>>(pr, threads); break;
+    default: ok = run_all<T, Stepwise<T, 0>>(pr, threads); break;
   }
+  if (!ok)
+    return ffi::Error(ffi::ErrorCode::kResourceExhausted,
+                      "jaxdrn lanes: out of memory (the reverse-mode tape grows with the record)");
   return ffi::Error::Success();
 }
 
