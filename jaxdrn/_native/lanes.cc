@@ -544,6 +544,16 @@ void reverse_rows(const Problem<T>& pr, const Pk<T>* w2, const Pk<T>* tape, int6
   }
 }
 
+// The reverse-mode tape of the calling thread: reused by the blocks it takes and by later calls
+// (no allocation and page faults per block), given back after a call that made it larger than
+// KEEP_TAPE bytes (run_all), so a long record's tape does not stay allocated.
+template <typename T>
+std::vector<Pk<T>>& reverse_tape() {
+  static thread_local std::vector<Pk<T>> tape;
+  return tape;
+}
+constexpr size_t KEEP_TAPE = size_t{64} << 20;
+
 // The same F and dF/dx as `run_block`, by reverse mode (want 3: dynamic backpropagation through
 // time, the transpose of eq. (14)'s recursion). eq. (14) carries P sensitivity rows forward, each
 // step loading two earlier rows and storing one, plus the gradient sum; here the forward pass
@@ -564,8 +574,7 @@ void run_block_reverse(const Problem<T>& pr, int64_t k0) {
   const int64_t m = pr.m, di = pr.di, df = DF > 0 ? DF : pr.df, h = pr.h, P = pr.p;
   const int64_t stride = m + 1 + df;  // tape entries per step: y_1..y_m, c, psi_1..psi_df
   const X zero = splat<T>(0), one = splat<T>(1);
-  // one tape per thread, reused by the blocks it takes (no allocation and page faults per block)
-  static thread_local std::vector<X> tape;
+  std::vector<X>& tape = reverse_tape<T>();
   const size_t need = static_cast<size_t>(pr.off[pr.n_exp] * stride);
   if (tape.size() < need) tape.resize(need);
   std::vector<X> g(P, zero);
@@ -685,6 +694,8 @@ bool run_all(const Problem<T>& pr, int64_t threads) {
   for (int64_t i = 1; i < threads; ++i) pool.emplace_back(part);
   part();
   for (auto& th : pool) th.join();
+  auto& tape = reverse_tape<T>();  // (the pool's threads have ended, their tapes with them)
+  if (tape.capacity() * sizeof(Pk<T>) > KEEP_TAPE) std::vector<Pk<T>>().swap(tape);
   return !failed;
 }
 
