@@ -160,7 +160,9 @@ PAPER = Config(10, (0, 1), (1, 2), "siso", (("aprbs", 1.0),))
 # all four classes stop the training and rank the members by their mean gap to each record's
 # reference FIT (no other ranking rule, nor three times as many ranking records, did better on
 # fresh sets 130-154: round 7); the model per joint is the single best member (one DRN per joint,
-# as in the paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds
+# as in the paper): committees of the best 2-5 (`--committee`) were no better over 25 seeds;
+# 64 members instead of 32 met both targets on 6 of 10 fresh sets (seeds 200-249) against 4, with
+# 4 seed-cells below -3 of 400 against 7, never worse on a set (round 8)
 BEST = Config(
     8,
     (0, 1),
@@ -172,7 +174,7 @@ BEST = Config(
     selection=tuple(CLASSES),
     rank="mean-gap",
     early_stop="all",
-    members=32,
+    members=64,
 )
 
 

@@ -153,7 +153,7 @@ def test_training_options_parse_and_bad_ones_are_named(capsys):
     assert mod.parse_args([]).paper_config.members == 16
     assert mod.parse_args(["--members", "4"]).paper_config.members == 4
     for bad, flag in (
-        (["--committee", "33"], "--committee"),  # more than the 32 members
+        (["--committee", "65"], "--committee"),  # more than the 64 members
         (["--selection", "aprbs,sawtooth"], "--selection"),
         (["--selection", "aprbs,aprbs"], "--selection"),
         (["--early-stop", "all", "--method", "adam"], "--early-stop"),

@@ -446,7 +446,8 @@ void run_block(const Problem<T>& pr, int64_t k0) {
   }
 }
 
-// Steps per backward chunk of `run_block_reverse`: its lambda and z_fb are kept for these steps, and each gradient row is summed over them in a register before it is added.
+// Steps per backward chunk of `run_block_reverse`: its lambda and z_fb are kept for these steps,
+// and each gradient row is summed over them in a register before it is added.
 #ifndef JAXDRN_REV_STEPS
 #define JAXDRN_REV_STEPS 16
 #endif
@@ -494,8 +495,9 @@ __attribute__((always_inline)) inline void reverse_unit(
 // derivatives: mu_j z_in,i (w1), mu_j z_fb,k (w3), mu_j (b1), lambda y_j (w2), lambda (b2), with
 // mu_j = lambda phi_j, phi_j = w2_j (1 - y_j^2) from the tape's y, lambda (lb: n), z_fb (zb:
 // n x df). One register (W lanes) and one hidden unit at a time, its rows' sums in registers
-// (`reverse_unit`): with di <= 4 and df = 2, per step 6 loads feed 10 operations, and each row of g is loaded and stored once per chunk,
-// not once per step. A general df (DF = 0) sums its feedback rows one at a time.
+// (`reverse_unit`): with di <= 4 and df = 2, per step 6 loads feed 10 operations, and each row
+// of g is loaded and stored once per chunk, not once per step. A general df (DF = 0) sums its
+// feedback rows one at a time.
 template <typename T, int DF>
 void reverse_rows(const Problem<T>& pr, const Pk<T>* w2, const Pk<T>* tape, int64_t stride,
                   int64_t tc, int n, const Pk<T>* lb, const Pk<T>* zb, Pk<T>* g) {
@@ -633,7 +635,8 @@ void run_block_reverse(const Problem<T>& pr, int64_t k0) {
         const X* tp = tape.data() + t * stride;
         for (int64_t kk = 0; kk < df; ++kk) {  // z_fb(t): c(t - d_k), or c0 before the start
           const int64_t d = pr.delays[kk];
-          zbuf[tb * df + kk] = tl >= d ? tape[(t - d) * stride + m] : splat(pr.c0[e * h + (d - 1 - tl)]);
+          zbuf[tb * df + kk] =
+              tl >= d ? tape[(t - d) * stride + m] : splat(pr.c0[e * h + (d - 1 - tl)]);
         }
         const X r = tp[m] - pr.yn[t];
         const X wr = r * pr.wt[t];
