@@ -2,6 +2,9 @@
 differences and its own tanh's error; and the fallback to the XLA pass where it cannot run."""
 
 import logging
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -104,6 +107,35 @@ def test_native_reverse_mode_float32_short_records_and_nan():
     f, g = (np.asarray(a) for a in _run(template, xs, seqs, "grad", True, reverse=True))
     assert np.isnan(f[1]) and np.isnan(g[1]).any()
     assert np.all(np.isfinite(f[[0, 2]])) and np.all(np.isfinite(g[[0, 2]]))
+
+
+@needs_kernel
+def test_reverse_mode_out_of_memory_is_an_error_not_a_crash():
+    # a tape larger than the address space left: the call fails with XLA's RESOURCE_EXHAUSTED
+    # naming the tape, and the process lives on (in a child process: the limit stays there)
+    code = textwrap.dedent(
+        """
+        import os, resource
+        import jax, jax.numpy as jnp, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        from jaxdrn import _native
+        assert _native.library() is not None
+        q, m = 2_000_000, 10
+        st = [(jnp.zeros((q, 2)), jnp.zeros(q), jnp.ones(q), jnp.zeros(2))]
+        need = _native.reverse_tape_bytes(q, m, 2, np.float64)
+        vm = int(open(f"/proc/{os.getpid()}/statm").read().split()[0]) * 4096
+        resource.setrlimit(resource.RLIMIT_AS, (vm + need // 2, resource.RLIM_INFINITY))
+        try:
+            jax.block_until_ready(_native.lanes_call(
+                jnp.zeros((4, 61)), st, hidden=m, delays=(1, 2), want="grad", reverse=True))
+        except Exception as err:
+            print("ERROR", err)
+        print("ALIVE")
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert "RESOURCE_EXHAUSTED" in out.stdout and "reverse-mode tape" in out.stdout, out.stderr
+    assert "ALIVE" in out.stdout
 
 
 def test_reverse_mode_is_a_gradient_only():

@@ -14,6 +14,7 @@
 #include <cstdint>
 #include <cstring>
 #include <new>
+#include <stdexcept>
 #ifdef __AVX__
 #include <immintrin.h>
 #endif
@@ -689,7 +690,7 @@ bool run_all(const Problem<T>& pr, int64_t threads) {
       for (int64_t b; !failed.load(std::memory_order_relaxed) &&
                       (b = next.fetch_add(1, std::memory_order_relaxed)) < blocks;)
         Block::run(pr, b * L);
-    } catch (const std::bad_alloc&) {
+    } catch (const std::exception&) {  // bad_alloc, length_error: the tape did not fit
       failed = true;
     }
   };
