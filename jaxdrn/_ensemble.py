@@ -238,7 +238,11 @@ def fit_ensemble(
         may use (on a mesh, shared among its devices). Unused where the kernel does not run.
     - `optimiser`, `gradient`, `stopping`, `checkpoint`, `progress`, `chunk` and the shorthands
         `method`, `epochs`, ..., `resume`: as for `fit` (a progress callable receives "epoch",
-        "epochs", "best", "running", "members", "time" and "text").
+        "epochs", "best", "running", "members", "time" and "text"). With a first-order
+        optimiser, `gradient="bptt"` runs single-output members in the native kernel's lanes by
+        reverse mode where that kernel runs (see `ensemble_loss_and_grad`): the same gradients
+        to rounding, faster on a CPU than the default `"rtrl"`, with memory growing with the
+        record.
 
     **Returns:**
 

@@ -518,7 +518,8 @@ def lanes_loss_and_flat_grad(
     models: DRN, seqs: list[RawSeq], *, chunk: int, unroll: int = 1, groups=1, native=None,
     native_threads: int | None = None, reverse: bool = False,
 ):  # fmt: skip
-    """F and dF/dx for K stacked single-output DRNs on the same data, by eq. (14) in lanes.
+    """F and dF/dx for K stacked single-output DRNs on the same data, in lanes (eq. 14, or the
+    native kernel's reverse mode with `reverse`).
 
     **Arguments:**
 
