@@ -1142,7 +1142,7 @@ def _native_table(res: dict) -> list[str]:
         + _gradient_target_text(res),
         "",
         "The reverse mode (`gradient='bptt'`, lanes.cc's `run_block_reverse`): the same "
-        "rollout, keeping y_j(t), c(t) and dc(t)/dc(t - d_k) of every step on a tape (1.9 MB a "
+        "rollout, keeping y_j(t), c(t) and dc(t)/dc(t - d_k) of every step on a tape (1.7 MB a "
         "block at Q = 1000, float64; it grows with the record), then the adjoint recursion "
         "backwards, each gradient row summed over 16 steps in a register: one FMA and no store "
         "per row and step where eq. (14) has four FMAs and two stores, so its backward costs "

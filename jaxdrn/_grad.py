@@ -199,7 +199,7 @@ def ensemble_loss_and_grad(
     in the kernel's lanes by reverse mode: the rollout kept on a tape, then the adjoint
     recursion backwards (the same F, the gradient to rounding, faster than eq. 14's lanes on a
     CPU; its memory grows with the record: `jaxdrn._native.reverse_tape_bytes` per kernel
-    thread, 1.9 MB at Q = 1000, m = 10, two feedback delays). Otherwise the one-network
+    thread, 1.7 MB at Q = 1000, m = 10, two feedback delays). Otherwise the one-network
     gradient is vmapped in blocks.
 
     **Arguments:**
