@@ -98,7 +98,7 @@ class DRNProblem(AbstractProblem):
         return gauss_newton(model, data, sensitivity=SENSITIVITY[self.gradient], outputs=outputs)
 
     def loss_and_grad(self, x, data):
-        reverse = self.gradient == "bptt" and self._native_reverse(x.dtype)
+        reverse = self.gradient == "bptt" and self.native_lanes(x.dtype)
         if not (self.gradient == "rtrl" and lanes_supported(self.model) or reverse):
             return flat_loss_and_grad(self._unravel(x), data, self.gradient)
         # Under vmap (ensembles) the members run in lanes (jaxdrn._rtrl_lanes), the same numbers
@@ -108,17 +108,14 @@ class DRNProblem(AbstractProblem):
         one = lambda xx, d: flat_loss_and_grad(unravel(xx), d, self.gradient)
         return member_fn(shape, "grad", chunk=LANE_CHUNK, single=one, reverse=reverse)(x, data)
 
-    def _native_reverse(self, dtype) -> bool:
-        return lanes_supported(self.model) and native_choice(self.model, dtype)
-
     def parallel_members(self) -> bool:
         # the lane pass (fused loops only) is what loss_and_grad runs under vmap
         return self.gradient == "rtrl" and lanes_supported(self.model)
 
     def native_lanes(self, dtype) -> bool:
-        if self.gradient == "bptt":
-            return self._native_reverse(dtype)
-        return self.parallel_members() and native_choice(self.model, dtype)
+        # RTRL's lanes and BPTT's (the kernel's reverse mode) both run in the kernel
+        lanes = self.gradient in ("rtrl", "bptt") and lanes_supported(self.model)
+        return lanes and native_choice(self.model, dtype)
 
     def fingerprint(self) -> dict:
         return {"model": model_config(self.model), "gradient": self.gradient}
