@@ -614,10 +614,11 @@ void run_block_reverse(const Problem<T>& pr, int64_t k0) {
       for (int64_t kk = 0; kk < df; ++kk) back[kk] = next(back[kk]);
       // psi_k = dc(t)/dc(t - d_k) = sum_j phi_j w3[j, k], phi_j = dc/dn_j = w2_j (1 - y_j^2):
       // off the step's chain (c is out), so the core fits it in while tanh's latency runs
-      for (int64_t kk = 0; kk < df; ++kk) {
-        X a = zero;
-        for (int64_t j = 0; j < m; ++j) a = a + (w2[j] * (one - tp[j] * tp[j])) * w3[j * df + kk];
-        tp[m + 1 + kk] = a;
+      X* psi = tp + m + 1;
+      for (int64_t kk = 0; kk < df; ++kk) psi[kk] = zero;
+      for (int64_t j = 0; j < m; ++j) {
+        const X phi = w2[j] * (one - tp[j] * tp[j]);
+        for (int64_t kk = 0; kk < df; ++kk) psi[kk] = psi[kk] + phi * w3[j * df + kk];
       }
     }
     ftot = ftot + fe;
